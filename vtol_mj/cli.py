@@ -1,0 +1,119 @@
+"""Command line: ``vtol-mj run SCENARIO [overrides]``.
+
+A thin layer over :func:`vtol_mj.run`. Exit codes: 0 the run completed with the
+goal reached and no contact; 1 it completed otherwise (collided, timeout,
+aborted); 2 invalid input (one line on stderr, nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from datetime import datetime
+from pathlib import Path
+
+from . import __version__
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage + error otherwise)
+        self.exit(2, f"{self.prog}: {message}\n")
+
+
+def _write_json(path: Path, data) -> None:
+    """Write JSON atomically (temp file + rename): never a half-written file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def _fmt(v, unit="", digits=3):
+    return "n/a" if v is None else f"{v:.{digits}f}{unit}"
+
+
+def _print_summary(s: dict, out: Path) -> None:
+    lines = [
+        f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else ""),
+        f"  controller      MPC-{s['safety'].upper()} on {s['solver']}, N = {s['horizon']}, gamma = {s['gamma']}, "
+        f"vehicle {s['vehicle']}",
+        f"  clearance       centre {_fmt(s['min_center_clearance'], ' m')}, geometric "
+        f"{_fmt(s['min_geometric_clearance'], ' m')}, contacts {s['contacts']}",
+        f"  goal            final error {_fmt(s['final_position_error'], ' m', 4)}, time to goal "
+        f"{_fmt(s['time_to_goal'], ' s', 2)}",
+        f"  linear model    max prediction error {s['max_prediction_error']:.2e}, max constraint violation "
+        f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}",
+        f"  timing          step {_fmt(s['step_time_ms']['median'], ' ms', 2)} median / "
+        f"{_fmt(s['step_time_ms']['p95'], ' ms', 2)} p95, real-time factor {_fmt(s['real_time_factor'], 'x', 1)}",
+        f"  written         {out / 'summary.json'}",
+    ]
+    print("\n".join(lines))
+
+
+def _cmd_run(args) -> int:
+    from .runner import run
+    from .scenario import ScenarioError, load_scenario, with_overrides
+
+    try:
+        scenario = load_scenario(args.scenario)
+        scenario = with_overrides(
+            scenario, origin="command line", safety=args.safety, solver=args.solver, horizon=args.horizon,
+            gamma=args.gamma, noise_var=args.noise_var, seed=args.seed, duration=args.duration,
+        )
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-{scenario.name}"
+    if out.exists() and not out.is_dir():
+        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
+        return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
+        return 2
+
+    from tqdm import tqdm
+
+    with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
+              file=sys.stderr, disable=None, leave=False) as bar:
+        result = run(scenario, progress=lambda k, n: bar.update(k - bar.n))
+    summary = result.summary
+    _write_json(out / "summary.json", summary)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_summary(summary, out)
+    return 0 if summary["outcome"] == "reached" else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
+    parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="run one scenario in MuJoCo and write DIR/summary.json")
+    r.add_argument("scenario", help="scenario TOML file")
+    r.add_argument("--safety", help="cbf or ed")
+    r.add_argument("--solver", help="MPC backend (osqp)")
+    r.add_argument("--horizon", type=int, help="prediction horizon N")
+    r.add_argument("--gamma", type=float, help="CBF decay, 0 < gamma <= 1")
+    r.add_argument("--noise-var", type=float, dest="noise_var", help="feedback noise variance")
+    r.add_argument("--seed", type=int, help="noise seed")
+    r.add_argument("--duration", type=float, help="simulated seconds")
+    r.add_argument("--out", help="output folder (default: a new folder under logs/)")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    r.set_defaults(func=_cmd_run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

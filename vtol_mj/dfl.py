@@ -1,0 +1,158 @@
+"""Dynamic feedback linearization (Sec. IV) derived exactly by automatic differentiation.
+
+Outputs ``h(xbar) = (x, y, z, psi)`` have vector relative degree ``r = (4, 4, 4, 2)``
+on the extended model. With Lie derivatives ``L_f lambda = (d lambda / d xbar) f``:
+
+* ``Phi(xbar) = [h_i, L_f h_i, ..., L_f^{r_i - 1} h_i]_{i=1..4}`` (eq. 26-1), the
+  linearizing coordinates ``z`` (14 states);
+* the decoupling matrix ``Abar_ij = L_{g_j} L_f^{r_i - 1} h_i`` (eq. 25-1);
+* ``b_i = L_f^{r_i} h_i``, so that ``z^(r) = b + Abar ubar``  (eq. 27);
+* the DFL law ``ubar = Abar^-1 (v - b)`` (eq. 25-1), which renders
+  ``z_dot = A_z z + B_z v`` (eq. 28): four integrator chains.
+
+Nothing is copied from the printed matrices, which contain typos.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+from . import dynamics
+from .codegen import compile_function
+from .vehicle import VehiclePreset
+
+RELATIVE_DEGREE = (4, 4, 4, 2)
+#: Output h_i as an index into xbar: x, y, z, psi.
+OUTPUT_INDEX = (0, 1, 2, 5)
+N_Z = sum(RELATIVE_DEGREE)
+#: Index in z of each output (z1, z5, z9, z13 in the paper's 1-based numbering).
+Z_OUTPUT = tuple(int(i) for i in np.cumsum((0,) + RELATIVE_DEGREE[:-1]))
+Z_POSITION = Z_OUTPUT[:3]
+Z_YAW = Z_OUTPUT[3]
+
+#: Thrust below this fraction of hover makes Abar ill-conditioned (det ~ zeta^2).
+MIN_THRUST_FRACTION = 1e-3
+#: |cos(theta)| or |cos(phi)| below this is treated as the pi/2 singularity.
+MIN_COS = 1e-3
+
+
+class SingularDecouplingError(ValueError):
+    """The decoupling matrix ``Abar`` is singular: thrust near 0 or |theta|, |phi| near pi/2."""
+
+
+def lie_derivative(lam: ca.SX, x: ca.SX, vector_field: ca.SX) -> ca.SX:
+    """``L_f lambda = (d lambda / d x) f`` (Sec. II)."""
+    return ca.mtimes(ca.jacobian(lam, x), vector_field)
+
+
+def linear_equivalent() -> tuple[np.ndarray, np.ndarray]:
+    """``A_z, B_z`` of eq. 28: block-diagonal integrator chains of lengths (4, 4, 4, 2)."""
+    A = np.zeros((N_Z, N_Z))
+    B = np.zeros((N_Z, len(RELATIVE_DEGREE)))
+    for j, (start, r) in enumerate(zip(Z_OUTPUT, RELATIVE_DEGREE)):
+        A[start : start + r - 1, start + 1 : start + r] = np.eye(r - 1)
+        B[start + r - 1, j] = 1.0
+    return A, B
+
+
+@dataclass(frozen=True)
+class LieTerms:
+    """Symbolic ``Phi``, ``Abar`` and ``b = L_f^r h`` of the extended model."""
+
+    model: dynamics.AffineModel
+    Phi: ca.SX
+    Abar: ca.SX
+    b: ca.SX
+
+
+def lie_terms(vehicle: VehiclePreset) -> LieTerms:
+    """Derive ``Phi``, ``Abar``, ``b`` for the extended model of ``vehicle`` (exact AD)."""
+    model = dynamics.extended(vehicle)
+    xbar = model.x
+    chains, rows_A, rows_b = [], [], []
+    for idx, r in zip(OUTPUT_INDEX, RELATIVE_DEGREE):
+        lam = xbar[idx]
+        for _ in range(r):
+            chains.append(lam)
+            lam_prev, lam = lam, lie_derivative(lam, xbar, model.f)
+        rows_A.append(ca.mtimes(ca.jacobian(lam_prev, xbar), model.G))
+        rows_b.append(lam)
+    return LieTerms(model, ca.vertcat(*chains), ca.vertcat(*rows_A), ca.vertcat(*rows_b))
+
+
+@dataclass
+class DFL:
+    """Numeric DFL for one vehicle: ``Phi``, ``Abar``, ``b`` and the law, compiled once.
+
+    ``held_law(xbar, v, h)`` is called at the physics rate; it runs as generated C
+    code (see :mod:`vtol_mj.codegen`), so a call costs a few microseconds.
+    """
+
+    vehicle: VehiclePreset
+    terms: LieTerms = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.terms = lie_terms(self.vehicle)
+        xbar = self.terms.model.x
+        v = ca.SX.sym("v", len(RELATIVE_DEGREE))
+        ubar = ca.solve(self.terms.Abar, v - self.terms.b)
+        self._phi = ca.Function("Phi", [xbar], [self.terms.Phi])
+        self._decoupling = ca.Function("decoupling", [xbar], [self.terms.Abar, self.terms.b])
+        self._law_fn = ca.Function("dfl_law", [xbar, v], [ubar])
+        # Midpoint evaluation for a step of h s with the input held (MuJoCo's zero-order hold):
+        # u = law(xbar + h/2 xbar_dot(xbar, law(xbar, v)), v), second-order accurate in h.
+        h = ca.SX.sym("h")
+        model = self.terms.model
+        xbar_mid = xbar + 0.5 * h * ca.substitute(model.rhs(), model.u, ubar)
+        ubar_mid = ca.substitute(ubar, xbar, xbar_mid)
+        self._held_fn = ca.Function("dfl_held", [xbar, v, h], [ubar_mid])
+        self._held = compile_function(self._held_fn)
+        self._min_thrust = MIN_THRUST_FRACTION * self.vehicle.hover_thrust
+
+    @cached_property
+    def z_dot_fn(self) -> ca.Function:
+        """``dz/dt = (d Phi / d xbar)(f + G ubar)`` as a function of ``(xbar, ubar)``, for tests."""
+        t = self.terms
+        return ca.Function("z_dot", [t.model.x, t.model.u], [lie_derivative(t.Phi, t.model.x, t.model.rhs())])
+
+    def Phi(self, xbar: np.ndarray) -> np.ndarray:
+        """Linearizing coordinates ``z = Phi(xbar)`` (eq. 26-1), shape (14,)."""
+        return np.asarray(self._phi(xbar)).ravel()
+
+    def decoupling(self, xbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``Abar(xbar)`` (4, 4) and ``b(xbar) = L_f^r h`` (4,)."""
+        A, b = self._decoupling(xbar)
+        return np.asarray(A), np.asarray(b).ravel()
+
+    def check_regular(self, xbar: np.ndarray) -> None:
+        """Raise :class:`SingularDecouplingError` where ``Abar`` is (near) singular.
+
+        ``det Abar`` vanishes with the thrust ``zeta`` and with ``cos(theta)``; the
+        ZYX Euler kinematics also need ``|phi| < pi/2`` (Assumption 2).
+        """
+        zeta, phi, theta = xbar[dynamics.ZETA], xbar[3], xbar[4]
+        if not zeta > self._min_thrust:
+            raise SingularDecouplingError(
+                f"decoupling matrix singular: thrust {zeta:.3g} N is below {self._min_thrust:.3g} N"
+            )
+        if not (abs(np.cos(theta)) > MIN_COS and abs(np.cos(phi)) > MIN_COS):
+            raise SingularDecouplingError(
+                f"decoupling matrix singular: roll {phi:.3f} rad / pitch {theta:.3f} rad at the pi/2 limit"
+            )
+
+    def law(self, xbar: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """DFL law ``ubar = Abar^-1 (v - b)`` (eq. 25-1), after the singularity guard."""
+        self.check_regular(xbar)
+        return np.asarray(self._law_fn(xbar, v)).ravel()
+
+    def held_law(self, xbar: np.ndarray, v: np.ndarray, h: float) -> np.ndarray:
+        """The DFL law for an input held over a step of ``h`` seconds: eq. 25-1 evaluated at the
+        step's predicted midpoint state, so ``z`` follows the chain to O(h^2) per step rather
+        than O(h). Generated C; returns a buffer that the next call overwrites.
+        """
+        self.check_regular(xbar)
+        return self._held(xbar, v, h)

@@ -1,0 +1,362 @@
+"""Linear MPC with a discrete-time CBF (or distance) constraint on the linear-equivalent model.
+
+Problem (eqs. cost, 42-2 .. 46), for the sample ``delta`` and horizon ``N``::
+
+    min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
+          + rho * (sum of slacks)
+    s.t.  z_{k+1} = A_d z_k + B_d v_k,            z_0 = Phi(xbar) measured
+          v_min <= v_k <= v_max
+          zlo - s <= z_k[i] <= zhi + s            for i in (z1, z5, z9, z13)
+          safety margin_k + s_k >= 0              (cbf or ed, see :mod:`vtol_mj.safety`)
+          s >= 0
+
+``Qbar`` is the DARE solution for ``(A_d, B_d, Q, R)``. The safety constraint is
+non-convex; :class:`OsqpMpc` solves it by sequential convexification: linearize
+``H`` about the previous (shifted) plan, solve the QP with OSQP, re-linearize
+about the new plan, until the plan moves less than ``scp_tol``. Slacks under the
+exact (L1) penalty ``rho`` keep every QP feasible. The exact constraints are
+evaluated on the returned plan.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.linalg
+import scipy.sparse as sp
+
+from .dfl import N_Z, Z_OUTPUT, Z_POSITION, linear_equivalent
+from .safety import Safety, Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+
+N_V = 4
+
+
+def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretization.
+
+    ``A_d = e^{A delta}``, ``B_d = int_0^delta e^{A s} ds B``, from one matrix
+    exponential of ``[[A, B], [0, 0]] delta``. For the integrator chains this gives
+    ``A_d = sum_j (A delta)^j / j!`` (``delta^j / j!`` on the j-th superdiagonal) and
+    ``B_d = (delta^r / r!, ..., delta)``; the paper's ``I + delta A``, ``delta B``
+    (eq. 80) keeps only the first-order terms.
+    """
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = scipy.linalg.expm(M * delta)
+    return E[:n, :n], E[:n, n:]
+
+
+@dataclass(frozen=True)
+class MpcProblem:
+    """One description of the MPC, consumed by every backend.
+
+    Attributes
+    ----------
+    A, B : ndarray (14, 14), (14, 4)
+        ``A_d, B_d`` of the linear-equivalent model.
+    Q, R, Qbar : ndarray
+        Stage, input and terminal weights; ``Qbar`` solves the DARE.
+    K : ndarray (4, 14)
+        LQR gain, ``v = -K (z - z_ref)``, for the terminal extension of a plan.
+    horizon : int
+        Prediction horizon N.
+    v_min, v_max : ndarray (4,)
+        Bounds on ``v`` (snap in x, y, z [m/s^4]; yaw acceleration [rad/s^2]).
+    z_lo, z_hi : ndarray (4,)
+        Bounds on ``z1, z5, z9, z13`` (x, y, z [m], psi [rad]).
+    safety : {"cbf", "ed"}
+    gamma : float
+        CBF decay ``0 < gamma <= 1`` (eq. 46).
+    spheres : Spheres
+        Obstacles as constrained: radii already inflated by the vehicle's bounding radius
+        when ``inflate`` is on.
+    slack_penalty : float
+        Exact-penalty weight ``rho`` on every slack.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    Qbar: np.ndarray
+    K: np.ndarray
+    horizon: int
+    v_min: np.ndarray
+    v_max: np.ndarray
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+    safety: Safety
+    gamma: float
+    spheres: Spheres
+    slack_penalty: float
+
+
+def build_problem(
+    *,
+    delta: float,
+    horizon: int,
+    q_chain: tuple[float, float, float, float],
+    q_yaw: tuple[float, float],
+    r: tuple[float, float],
+    v_max: tuple[float, float],
+    z_lo: np.ndarray,
+    z_hi: np.ndarray,
+    safety: Safety,
+    gamma: float,
+    spheres: Spheres,
+    slack_penalty: float,
+) -> MpcProblem:
+    """Discretize, weight and solve the DARE once (``Qbar``, ``K``).
+
+    ``q_chain`` weighs (position, velocity, acceleration, jerk) of each of x, y, z;
+    ``q_yaw`` (psi, psi_dot); ``r`` = (snap weight, yaw-acceleration weight);
+    ``v_max`` = (snap bound, yaw-acceleration bound), symmetric.
+    """
+    A, B = discretize(*linear_equivalent(), delta)
+    Q = np.diag(np.concatenate([q_chain, q_chain, q_chain, q_yaw]))
+    R = np.diag([r[0], r[0], r[0], r[1]])
+    Qbar = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ Qbar @ B, B.T @ Qbar @ A)
+    vmax = np.array([v_max[0]] * 3 + [v_max[1]])
+    return MpcProblem(
+        A, B, Q, R, Qbar, K, int(horizon), -vmax, vmax, np.asarray(z_lo, float), np.asarray(z_hi, float),
+        safety, float(gamma), spheres, float(slack_penalty),
+    )
+
+
+@dataclass
+class Plan:
+    """One MPC solution.
+
+    ``z`` (N+1, 14) starts at the measured ``z_0``; ``v`` (N, 4); ``slack`` (N, n_obs)
+    on the safety rows; ``margin`` (N, n_obs) exact safety margins of the plan;
+    ``violation`` = worst exact violation of safety and state bounds (>= 0).
+    """
+
+    z: np.ndarray
+    v: np.ndarray
+    slack: np.ndarray
+    margin: np.ndarray
+    violation: float
+    status: str
+    iterations: int
+    qp_iterations: int
+    solve_time: float
+    ok: bool
+
+
+def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shift a plan by one sample, extending it with the LQR gain (terminal law)."""
+    v_last = np.clip(-problem.K @ (plan.z[-1] - z_ref), problem.v_min, problem.v_max)
+    z = np.vstack([plan.z[1:], problem.A @ plan.z[-1] + problem.B @ v_last])
+    v = np.vstack([plan.v[1:], v_last])
+    return z, v
+
+
+def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, float]:
+    """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds."""
+    margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
+    bounded = z[1:, list(Z_OUTPUT)]
+    bound_violation = np.maximum(problem.z_lo - bounded, bounded - problem.z_hi)
+    worst = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
+    return margin, worst
+
+
+def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Condensed prediction ``Z = Phi_N z_0 + Gamma V`` for stages 1..N.
+
+    ``Phi_N`` (N, 14, 14) holds ``A_d^k``; ``Gamma`` (N, 14, N, 4) holds
+    ``A_d^{k-1-j} B_d`` for j < k, else 0.
+    """
+    A, B, N = problem.A, problem.B, problem.horizon
+    powers = [np.eye(A.shape[0])]
+    for _ in range(N):
+        powers.append(A @ powers[-1])
+    Phi_N = np.array(powers[1:])
+    Gamma = np.zeros((N, A.shape[0], N, B.shape[1]))
+    for k in range(1, N + 1):
+        for j in range(k):
+            Gamma[k - 1, :, j, :] = powers[k - 1 - j] @ B
+    return Phi_N, Gamma
+
+
+class _CondensedQP:
+    """One OSQP problem over ``V`` (N*4) and, if ``slack_weight`` is given, one slack per safety row.
+
+    Rows: input box on V; bounds on z1, z5, z9, z13 (``Gamma_b V``); safety rows
+    ``c . V (+ s) >= lower``, whose pattern is the x, y, z inputs of stages 0..k.
+    A slack enters the cost as ``slack_weight / 2 * s^2`` and is otherwise free, so
+    an inactive row keeps ``s = 0`` with a zero multiplier.
+    """
+
+    def __init__(self, H: np.ndarray, Gamma_b: np.ndarray, N: int, o: int, *, slack_weight: float | None,
+                 eps: float, max_iter: int):
+        m = N_V
+        nv = N * m
+        ns = N * o if slack_weight is not None else 0
+        self.nv, self.ns = nv, ns
+        rows, cols, vals = list(range(nv)), list(range(nv)), [1.0] * nv
+        row = nv
+        for g in Gamma_b:
+            nz = np.flatnonzero(g)
+            rows += [row] * len(nz)
+            cols += list(nz)
+            vals += list(g[nz])
+            row += 1
+        self.row_safe = row
+        safe_coo = []
+        for k in range(N):
+            vcols = [j * m + a for j in range(k + 1) for a in range(3)]
+            for j in range(o):
+                safe_coo += range(len(vals), len(vals) + len(vcols))
+                rows += [row] * len(vcols)
+                cols += vcols
+                vals += [1.0] * len(vcols)
+                if ns:
+                    rows.append(row), cols.append(nv + k * o + j), vals.append(1.0)
+                row += 1
+        rows, cols, vals = np.array(rows), np.array(cols), np.array(vals)
+        order = np.lexsort((rows, cols))  # CSC order: by column, then row
+        self.A_data = vals[order]
+        A = sp.csc_matrix((self.A_data, (rows[order], cols[order])), shape=(row, nv + ns))
+        if not (np.array_equal(A.indices, rows[order]) and A.nnz == len(vals)):
+            raise RuntimeError("OSQP constraint pattern is not in canonical CSC order")
+        self.A = A
+        position = np.empty(len(order), dtype=int)
+        position[order] = np.arange(len(order))
+        self.safe_idx = position[np.array(safe_coo, dtype=int)]  # safety coefficients in A.data
+        self.q = np.zeros(nv + ns)
+        self.l = np.full(row, -np.inf)
+        self.u = np.full(row, np.inf)
+        blocks = [sp.csc_matrix(H)] + ([sp.identity(ns, format="csc") * slack_weight] if ns else [])
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(sp.block_diag(blocks, format="csc"), format="csc"), self.q, A, self.l, self.u,
+                          verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
+                          warm_starting=True)
+
+    def solve(self, q_v, box_lo, box_hi, bound_lo, bound_hi, safe_coef, safe_lower, v_warm):
+        """Write the values (the pattern never changes) and solve; returns OSQP's result."""
+        nv, rs = self.nv, self.row_safe
+        self.q[:nv] = q_v
+        self.l[:nv], self.u[:nv] = box_lo, box_hi
+        self.l[nv:rs], self.u[nv:rs] = bound_lo, bound_hi
+        self.l[rs:] = safe_lower
+        self.A_data[self.safe_idx] = safe_coef
+        self.solver.update(q=self.q, l=self.l, u=self.u, Ax=self.A_data)
+        self.solver.warm_start(x=np.concatenate([v_warm, np.zeros(self.ns)]))
+        return self.solver.solve()
+
+
+class OsqpMpc:
+    """The MPC of :class:`MpcProblem` on OSQP, condensed, by sequential convexification.
+
+    The states are eliminated (``Z = Phi_N z_0 + Gamma V``): the decision is the
+    input sequence ``V``, and the Hessian ``Gamma' Qb Gamma + R`` is well
+    conditioned (the sparse form, with ``B_d`` entries of ``delta^4 / 24``, is not).
+    Each SCP iteration first solves the QP with the linearized safety constraints
+    as hard constraints; only when that QP is infeasible is it solved again with a
+    slack per safety row under the penalty ``slack_penalty / 2 * |s|^2``, so slack
+    is used exactly when the constraints cannot be met. Two OSQP problems with
+    fixed sparsity patterns are set up once; iterations update values only.
+    """
+
+    def __init__(self, problem: MpcProblem, *, scp_tol: float = 1e-4, scp_max_iter: int = 10,
+                 eps: float = 1e-6, max_qp_iter: int = 2000):
+        self.problem = pr = problem
+        self.scp_tol, self.scp_max_iter = scp_tol, scp_max_iter
+        N, m, o = pr.horizon, N_V, pr.spheres.count
+        self.N, self.o = N, o
+        self.Phi_N, Gamma = prediction_matrices(pr)
+        self.Gamma = Gamma.reshape(N * N_Z, N * m)
+        self._Gamma_p = Gamma[:, list(Z_POSITION)].reshape(N, 3, N * m)  # positions of stages 1..N
+        Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
+        self._GtQ = self.Gamma.T @ Qb
+        H = self._GtQ @ self.Gamma + np.kron(np.eye(N), pr.R)
+        H[np.abs(H) < 1e-14 * np.abs(H).max()] = 0.0  # the axes are decoupled: keep H block-sparse
+        bounded = [(k, i) for k in range(N) for i in Z_OUTPUT]
+        self._Phi_b = np.array([self.Phi_N[k, i] for k, i in bounded])
+        Gamma_b = np.array([Gamma[k, i].ravel() for k, i in bounded])
+        self._lo_b, self._hi_b = np.tile(pr.z_lo, N), np.tile(pr.z_hi, N)
+        self._box = np.tile(pr.v_min, N), np.tile(pr.v_max, N)
+        # Safety coefficients are gathered from the dense (N*o, N*4) block at these positions.
+        r, c = [], []
+        for k in range(N):
+            vcols = [j * m + a for j in range(k + 1) for a in range(3)]
+            for j in range(o):
+                r += [k * o + j] * len(vcols)
+                c += vcols
+        self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
+        kw = dict(eps=eps, max_iter=max_qp_iter)
+        self.hard = _CondensedQP(H, Gamma_b, N, o, slack_weight=None, **kw)
+        self.soft = _CondensedQP(H, Gamma_b, N, o, slack_weight=pr.slack_penalty, **kw) if o else None
+        self.previous: Plan | None = None
+
+    def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
+        return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
+
+    def _linearize(self, z0: np.ndarray, z_bar: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Safety rows expanded about ``z_bar`` (N+1, 14): coefficients (pattern order) and lower bounds.
+
+        Each row reads ``a . p_{k+1} + b . p_k >= c`` with ``p = Phi_N z_0 + Gamma V``,
+        divided by ``|a| = 2 |p_bar - c|`` so that margins are in metres.
+        """
+        pr, N = self.problem, self.N
+        pts = tie_broken_points(z_bar[:, list(Z_POSITION)], pr.spheres, goal)  # (N+1, o, 3)
+        g, h0 = linearize_barrier(pts, pr.spheres)
+        p_free = np.vstack([z0[list(Z_POSITION)], (self.Phi_N[:, list(Z_POSITION)] @ z0)])  # (N+1, 3)
+        a = g[1:]  # (N, o, 3) on p_{k+1}
+        lower = -h0[1:] - np.einsum("koi,ki->ko", a, p_free[1:])
+        coef = np.einsum("koi,kiv->kov", a, self._Gamma_p)
+        if pr.safety == "cbf":
+            decay = 1.0 - pr.gamma
+            lower[0] += decay * barrier(p_free[0], pr.spheres)  # p_0 is measured: H(p_0) is exact
+            b = -decay * g[1:N]  # on p_k, k = 1..N-1
+            lower[1:] -= -decay * h0[1:N] + np.einsum("koi,ki->ko", b, p_free[1:N])
+            coef[1:] += np.einsum("koi,kiv->kov", b, self._Gamma_p[:-1])
+        scale = 1.0 / np.maximum(np.linalg.norm(a, axis=2), 1e-6)
+        flat = (coef * scale[..., None]).reshape(N * self.o, -1)
+        return flat[self._safe_rc], (lower * scale).ravel()
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,)."""
+        t0 = time.perf_counter()
+        pr, N, m = self.problem, self.N, N_V
+        v_bar = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, m))
+        z_bar = self.predict(z0, v_bar)
+        q_v = self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, N))
+        zb = self._Phi_b @ z0
+        fixed = (q_v, *self._box, self._lo_b - zb, self._hi_b - zb)
+        status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
+        for it in range(1, self.scp_max_iter + 1):
+            coef, lower = self._linearize(z0, z_bar, goal)
+            res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel())
+            qp_iters += res.info.iter
+            status = res.info.status
+            used_slack = False
+            if status not in ("solved", "solved inaccurate") and self.soft is not None:
+                res = self.soft.solve(*fixed, coef, lower, z_bar_v)
+                qp_iters += res.info.iter
+                status = res.info.status
+                used_slack = True
+            if status not in ("solved", "solved inaccurate"):
+                break
+            v = res.x[: N * m].reshape(N, m)
+            slack = np.maximum(res.x[N * m :].reshape(N, self.o), 0.0) if used_slack else np.zeros((N, self.o))
+            z_new = self.predict(z0, v)
+            step = np.max(np.abs(z_new[:, list(Z_POSITION)] - z_bar[:, list(Z_POSITION)]))
+            z_bar = z_new
+            if step < self.scp_tol:
+                break
+        ok = v is not None
+        if v is None:  # no QP solved: keep the shifted plan
+            v = v_bar
+        z = self.predict(z0, v)
+        margin, violation = exact_violation(pr, z)
+        plan = Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0, ok)
+        self.previous = plan
+        return plan

@@ -1,0 +1,165 @@
+"""The MuJoCo plant: named read-outs of the quadrotor's state, actuation, stepping, and
+safety measurements at every physics step.
+
+Only this module knows ``qpos``/``qvel``/``ctrl`` layout and MuJoCo's quaternion
+order (w, x, y, z). For a free joint MuJoCo stores the linear velocity in the
+world frame and the angular velocity in the body frame, which is exactly the
+paper's ``v`` and ``omega``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from .scene import Scene
+
+
+def quat_to_euler_zyx(q: np.ndarray) -> tuple[float, float, float]:
+    """ZYX Euler angles (phi, theta, psi) of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    phi = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    theta = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    psi = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return phi, theta, psi
+
+
+class Plant:
+    """Thin state wrapper around a compiled :class:`~vtol_mj.scene.Scene`.
+
+    Steps with raw ``mujoco.mj_step`` (the scene's RK4 integrator) for speed.
+    """
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.m, self.d = scene.model, scene.data
+        free = [j for j in range(self.m.njnt) if self.m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+        if len(free) != 1:
+            raise ValueError(f"scene must have exactly one free joint, found {len(free)}")
+        self._free = free[0]
+        qa, va = self.m.jnt_qposadr[free[0]], self.m.jnt_dofadr[free[0]]
+        self._scratch = mujoco.MjData(self.m)
+        self._qpos = self.d.qpos[qa : qa + 7]  # views: stay valid for the MjData's lifetime
+        self._qvel = self.d.qvel[va : va + 6]
+        self._ctrl = self.d.ctrl
+        self._vehicle = set(int(g) for g in scene.vehicle_geoms)
+        self._obstacle_index = {int(g): i for i, g in enumerate(scene.obstacle_geoms)}
+        self._centers = scene.spheres.centers
+        self._radii = scene.spheres.radii
+        self._state = np.zeros(12)
+
+    @property
+    def time(self) -> float:
+        return float(self.d.time)
+
+    @property
+    def timestep(self) -> float:
+        return float(self.m.opt.timestep)
+
+    def reset(self, position: np.ndarray, yaw: float, control: np.ndarray) -> None:
+        """Rest at ``position`` with heading ``yaw``, zero velocity, actuators at ``control``."""
+        mujoco.mj_resetData(self.m, self.d)
+        self._qpos[:3] = position
+        self._qpos[3:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+        self._ctrl[:] = control
+        mujoco.mj_forward(self.m, self.d)
+
+    # -- named read-outs -------------------------------------------------------------------------
+    def position(self) -> np.ndarray:
+        """Centre-of-mass position in the world frame [m]."""
+        return self._qpos[:3].copy()
+
+    def quaternion(self) -> np.ndarray:
+        """Attitude quaternion (w, x, y, z), body to world."""
+        return self._qpos[3:7].copy()
+
+    def pose(self) -> np.ndarray:
+        """Position and quaternion ``[p, (w, x, y, z)]`` (7,): a view, valid until the next step."""
+        return self._qpos
+
+    def euler(self) -> tuple[float, float, float]:
+        """ZYX Euler angles (phi, theta, psi) [rad]; psi is wrapped to (-pi, pi]."""
+        return quat_to_euler_zyx(self._qpos[3:7])
+
+    def velocity(self) -> np.ndarray:
+        """Linear velocity in the world frame [m/s]."""
+        return self._qvel[:3].copy()
+
+    def body_rates(self) -> np.ndarray:
+        """Angular velocity in the body frame [rad/s]."""
+        return self._qvel[3:6].copy()
+
+    def state(self) -> np.ndarray:
+        """``x = [p, (phi, theta, psi), v, omega]`` (12,), a buffer reused by the next call."""
+        s = self._state
+        s[0:3] = self._qpos[:3]
+        s[3:6] = quat_to_euler_zyx(self._qpos[3:7])
+        s[6:12] = self._qvel
+        return s
+
+    # -- actuation and stepping ------------------------------------------------------------------
+    def actuate(self, u: np.ndarray) -> None:
+        """Write ``[u1, u2, u3, u4]`` to the actuators (MuJoCo clamps them to ``ctrlrange``)."""
+        self._ctrl[:] = u
+
+    def ctrl_range(self) -> np.ndarray:
+        """Actuator ranges (4, 2) as compiled into the model."""
+        return self.m.actuator_ctrlrange.copy()
+
+    def step(self) -> None:
+        mujoco.mj_step(self.m, self.d)
+
+    def warnings(self) -> list[str]:
+        """MuJoCo warnings raised so far that invalidate the run (bad qacc / ctrl / qpos)."""
+        bad = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL, mujoco.mjtWarning.mjWARN_BADQPOS)
+        return [w.name for w in bad if self.d.warning[w].number]
+
+    # -- safety measurements ---------------------------------------------------------------------
+    def obstacle_contacts(self) -> int:
+        """Number of active MuJoCo contacts between a vehicle geom and an obstacle."""
+        n = 0
+        for i in range(self.d.ncon):
+            g1, g2 = (int(g) for g in self.d.contact.geom[i])
+            if (g1 in self._vehicle and g2 in self._obstacle_index) or (
+                g2 in self._vehicle and g1 in self._obstacle_index
+            ):
+                n += 1
+        return n
+
+    def center_clearance(self, positions: np.ndarray) -> np.ndarray:
+        """``||p - c|| - r`` (..., n_obstacles) [m] for positions (..., 3), real radii."""
+        return np.linalg.norm(positions[..., None, :] - self._centers, axis=-1) - self._radii
+
+    def geometric_clearance(self, position: np.ndarray, quaternion: np.ndarray, obstacle: int) -> float:
+        """Signed distance [m] between the nearest vehicle collision geom and an obstacle with the
+        vehicle at the given pose, from MuJoCo's ``mj_geomDistance`` (negative: penetration).
+
+        Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
+        any recorded physics step without touching the running simulation.
+        """
+        qa = self.m.jnt_qposadr[self._free]
+        self._scratch.qpos[qa : qa + 3] = position
+        self._scratch.qpos[qa + 3 : qa + 7] = quaternion
+        mujoco.mj_kinematics(self.m, self._scratch)
+        og = int(self.scene.obstacle_geoms[obstacle])
+        return min(mujoco.mj_geomDistance(self.m, self._scratch, int(g), og, 1e3, None)
+                   for g in self.scene.vehicle_geoms)
+
+    def min_geometric_clearance(self, positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
+        """Exact minimum over all given poses of the geometric clearance, per obstacle (n_obs,).
+
+        No vehicle point is farther than the bounding radius ``R_b`` from the centre of mass,
+        so ``centre clearance - R_b`` bounds the geometric clearance from below. Poses are
+        visited in increasing order of that bound and the search stops once the bound exceeds
+        the best exact value found: the result equals the minimum over every pose.
+        """
+        lower = self.center_clearance(positions) - self.scene.bounding_radius
+        out = np.full(self.scene.spheres.count, np.inf)
+        for j in range(len(out)):
+            for i in np.argsort(lower[:, j], kind="stable"):
+                if lower[i, j] >= out[j]:
+                    break
+                out[j] = min(out[j], self.geometric_clearance(positions[i], quaternions[i], j))
+        return out

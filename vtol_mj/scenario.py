@@ -1,0 +1,223 @@
+"""Scenario files: TOML, read with ``tomllib``, validated with pydantic.
+
+Every field is typed and checked; unknown keys are rejected with a "did you
+mean" hint. Any problem raises :class:`ScenarioError` with one line naming
+``file: field``, which the CLI prints and exits 2 on.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .safety import Spheres
+from .vehicle import PRESETS
+
+
+class ScenarioError(ValueError):
+    """A scenario (or an override) is invalid; the message is one line."""
+
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], Field()]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=False)
+
+
+class Vehicle(_Section):
+    preset: Literal[tuple(PRESETS)] = "paper"  # type: ignore[valid-type]
+
+
+class Pose(_Section):
+    position: Vec3
+    yaw: FiniteFloat = 0.0
+
+
+class Goal(Pose):
+    #: Radius [m] within which the goal counts as reached (and must stay).
+    tolerance: Positive = 0.05
+
+
+class Obstacle(_Section):
+    center: Vec3
+    radius: Positive
+
+
+class Controller(_Section):
+    """MPC settings; see ``vtol_mj.mpc.build_problem`` for the weights' meaning."""
+
+    safety: Literal["cbf", "ed"] = "cbf"
+    solver: Literal["osqp"] = "osqp"
+    horizon: Annotated[int, Field(ge=1, le=500)] = 20
+    gamma: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
+    dt: Positive = 0.05
+    inflate: bool = True
+    q_chain: tuple[NonNegative, NonNegative, NonNegative, NonNegative] = (1.0, 1.0, 0.2, 0.01)
+    q_yaw: tuple[NonNegative, NonNegative] = (1.0, 0.5)
+    r: tuple[Positive, Positive] = (0.01, 0.1)
+    snap_max: Positive = 40.0
+    yaw_acc_max: Positive = 4.0
+    position_min: Vec3 = (-50.0, -50.0, -50.0)
+    position_max: Vec3 = (50.0, 50.0, 50.0)
+    yaw_min: FiniteFloat = -2 * math.pi
+    yaw_max: FiniteFloat = 2 * math.pi
+    slack_penalty: Positive = 1e4
+
+    @model_validator(mode="after")
+    def _bounds_ordered(self):
+        if any(lo >= hi for lo, hi in zip(self.position_min, self.position_max)) or self.yaw_min >= self.yaw_max:
+            raise ValueError("position_min/yaw_min must be below position_max/yaw_max")
+        if self.q_chain[0] <= 0:
+            raise ValueError("q_chain[0] (position weight) must be > 0")
+        return self
+
+
+class Noise(_Section):
+    variance: NonNegative = 0.0
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class Physics(_Section):
+    timestep: Annotated[float, Field(gt=0, le=0.05, allow_inf_nan=False)] = 0.002
+    floor_height: FiniteFloat | None = None
+
+
+class Scenario(_Section):
+    name: Annotated[str, Field(min_length=1)]
+    duration: Positive
+    vehicle: Vehicle = Vehicle()
+    start: Pose
+    goal: Goal
+    obstacles: list[Obstacle] = []
+    controller: Controller = Controller()
+    noise: Noise = Noise()
+    physics: Physics = Physics()
+    #: The file's text, kept for logs; not a TOML key.
+    source_text: str = Field(default="", exclude=True)
+
+    @field_validator("name")
+    @classmethod
+    def _name_is_plain(cls, v: str) -> str:
+        if not all(ch.isalnum() or ch in "-_." for ch in v):
+            raise ValueError("use letters, digits, '-', '_' or '.'")
+        return v
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        ratio = self.controller.dt / self.physics.timestep
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ValueError(
+                f"controller.dt ({self.controller.dt}) must be an integer multiple of "
+                f"physics.timestep ({self.physics.timestep})"
+            )
+        for label, pose in (("start", self.start), ("goal", self.goal)):
+            for i, ob in enumerate(self.obstacles):
+                if math.dist(pose.position, ob.center) <= ob.radius:
+                    raise ValueError(f"{label}.position lies inside obstacles.{i}")
+        return self
+
+    @property
+    def spheres(self) -> Spheres:
+        """The real obstacles as arrays."""
+        return Spheres(
+            np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3),
+            np.array([o.radius for o in self.obstacles], dtype=float),
+        )
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per MPC sample."""
+        return round(self.controller.dt / self.physics.timestep)
+
+    def config(self) -> dict[str, Any]:
+        """The resolved configuration (every default filled in) as plain data."""
+        return self.model_dump(mode="json")
+
+
+#: CLI/API override names and the scenario fields they set.
+OVERRIDES = {
+    "safety": ("controller", "safety"),
+    "solver": ("controller", "solver"),
+    "horizon": ("controller", "horizon"),
+    "gamma": ("controller", "gamma"),
+    "noise_var": ("noise", "variance"),
+    "seed": ("noise", "seed"),
+    "duration": (None, "duration"),
+}
+
+
+def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
+    """Allowed keys at the location of an unknown key."""
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        ann = model.model_fields[part].annotation
+        ann = getattr(ann, "__args__", (ann,))[0] if getattr(ann, "__origin__", None) is list else ann
+        if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
+            return []
+        model = ann
+    return [n for n in model.model_fields if n != "source_text"]
+
+
+def _one_line(err: ValidationError, origin: str) -> str:
+    errors = sorted(err.errors(), key=lambda e: e["type"] != "extra_forbidden")
+    e = errors[0]
+    loc = tuple(e["loc"])
+    field = ".".join(str(p) for p in loc)
+    if e["type"] == "extra_forbidden":
+        names = _field_names(Scenario, loc)
+        hint = difflib.get_close_matches(str(loc[-1]), names, n=1)
+        msg = f"unknown key{'; did you mean ' + repr(hint[0]) + '?' if hint else ''} (allowed: {', '.join(names)})"
+    else:
+        msg = e["msg"].replace("Value error, ", "")
+        if e["type"] == "missing":
+            msg = "required field is missing"
+    return f"{origin}: {field}: {msg}" if field else f"{origin}: {msg}"
+
+
+def from_dict(data: dict[str, Any], origin: str = "<scenario>", source_text: str = "") -> Scenario:
+    """Validate a scenario given as a dict (as parsed from TOML)."""
+    try:
+        return Scenario.model_validate({**data, "source_text": source_text} if "source_text" not in data else data)
+    except ValidationError as err:
+        raise ScenarioError(_one_line(err, origin)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ScenarioError(f"{path}: cannot read: {getattr(err, 'strerror', None) or err}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"{path}: invalid TOML: {err}") from None
+    if "source_text" in data:
+        raise ScenarioError(f"{path}: source_text: unknown key")
+    return from_dict(data, str(path), text)
+
+
+def with_overrides(scenario: Scenario, origin: str = "override", **overrides: Any) -> Scenario:
+    """A copy of ``scenario`` with the named overrides (see :data:`OVERRIDES`), re-validated."""
+    data = scenario.model_dump(mode="python")
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if key not in OVERRIDES:
+            raise ScenarioError(f"{origin}: {key}: unknown override (allowed: {', '.join(OVERRIDES)})")
+        section, name = OVERRIDES[key]
+        (data.setdefault(section, {}) if section else data)[name] = value
+    data["source_text"] = scenario.source_text
+    return from_dict(data, origin)
