@@ -42,7 +42,8 @@ class Cascade:
 
     def __init__(self, dfl: DFL, mpc: OsqpMpc, goal_position, goal_yaw: float, start_yaw: float):
         self.dfl, self.mpc = dfl, mpc
-        self.z_ref = goal_state(goal_position, goal_yaw)
+        # Yaw is tracked continuously: aim at the goal heading nearest the start heading.
+        self.z_ref = goal_state(goal_position, start_yaw + wrap_angle(goal_yaw - start_yaw))
         self.goal = np.asarray(goal_position, dtype=float)
         self.xbar = np.zeros(N_XBAR)
         self.xbar[ZETA] = dfl.vehicle.hover_thrust  # start at hover thrust m g

@@ -248,7 +248,7 @@ class _CondensedQP:
         self.A_data[self.safe_idx] = safe_coef
         self.solver.update(q=self.q, l=self.l, u=self.u, Ax=self.A_data)
         self.solver.warm_start(x=np.concatenate([v_warm, np.zeros(self.ns)]))
-        return self.solver.solve()
+        return self.solver.solve(raise_error=False)
 
 
 class OsqpMpc:
@@ -306,6 +306,8 @@ class OsqpMpc:
         divided by ``|a| = 2 |p_bar - c|`` so that margins are in metres.
         """
         pr, N = self.problem, self.N
+        if self.o == 0:
+            return np.zeros(0), np.zeros(0)
         pts = tie_broken_points(z_bar[:, list(Z_POSITION)], pr.spheres, goal)  # (N+1, o, 3)
         g, h0 = linearize_barrier(pts, pr.spheres)
         p_free = np.vstack([z0[list(Z_POSITION)], (self.Phi_N[:, list(Z_POSITION)] @ z0)])  # (N+1, 3)

@@ -1,0 +1,28 @@
+import numpy as np
+import pytest
+
+from vtol_mj.dfl import DFL
+from vtol_mj.vehicle import PRESETS
+
+
+@pytest.fixture(scope="session", params=sorted(PRESETS))
+def vehicle(request):
+    return PRESETS[request.param]
+
+
+@pytest.fixture(scope="session")
+def dfls():
+    return {name: DFL(v) for name, v in PRESETS.items()}
+
+
+def random_xbar(rng: np.random.Generator, vehicle, n: int) -> np.ndarray:
+    """Random extended states away from the singularities (thrust > 0, |phi|, |theta| < 1.2)."""
+    xb = np.zeros((n, 14))
+    xb[:, 0:3] = rng.uniform(-5, 5, (n, 3))
+    xb[:, 3:5] = rng.uniform(-1.2, 1.2, (n, 2))
+    xb[:, 5] = rng.uniform(-np.pi, np.pi, n)
+    xb[:, 6:9] = rng.normal(0, 2, (n, 3))
+    xb[:, 9] = vehicle.hover_thrust * rng.uniform(0.3, 2.5, n)
+    xb[:, 10] = rng.normal(0, 5, n)
+    xb[:, 11:14] = rng.normal(0, 1.5, (n, 3))
+    return xb

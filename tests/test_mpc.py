@@ -1,0 +1,118 @@
+"""MPC building blocks: ZOH discretization, DARE terminal weight, condensed prediction, QP rows."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from vtol_mj.controller import goal_state
+from vtol_mj.dfl import Z_POSITION, linear_equivalent
+from vtol_mj.mpc import OsqpMpc, build_problem, discretize
+from vtol_mj.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+
+DT = 0.05
+
+
+def problem(safety="cbf", horizon=20, spheres=None, gamma=0.1):
+    spheres = spheres or Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42]))
+    return build_problem(delta=DT, horizon=horizon, q_chain=(1, 1, 0.2, 0.01), q_yaw=(1, 0.5), r=(0.01, 0.1),
+                         v_max=(40, 4), z_lo=[-50, -50, -50, -7], z_hi=[50, 50, 50, 7], safety=safety, gamma=gamma,
+                         spheres=spheres, slack_penalty=1e4)
+
+
+def test_zoh_discretization_closed_form():
+    A, B = discretize(*linear_equivalent(), DT)
+    chain = np.array([[DT**j / math.factorial(j) if j >= 0 else 0 for j in range(-i, 4 - i)] for i in range(4)])
+    chain[np.tril_indices(4, -1)] = 0
+    np.testing.assert_allclose(A[:4, :4], chain, atol=1e-15)
+    np.testing.assert_allclose(B[:4, 0], [DT**4 / 24, DT**3 / 6, DT**2 / 2, DT], atol=1e-15)
+    np.testing.assert_allclose(A[12:, 12:], [[1, DT], [0, 1]], atol=1e-15)
+    np.testing.assert_allclose(B[12:, 3], [DT**2 / 2, DT], atol=1e-15)
+    # The paper's I + delta A_z drops the higher-order terms: B_d would have no position entry.
+    Az, Bz = linear_equivalent()
+    assert (DT * Bz)[0, 0] == 0 and B[0, 0] > 0
+    assert not np.allclose(np.eye(14) + DT * Az, A)
+
+
+def test_terminal_weight_solves_the_dare():
+    pr = problem()
+    A, B, Q, R, P = pr.A, pr.B, pr.Q, pr.R, pr.Qbar
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    np.testing.assert_allclose(A.T @ P @ A - A.T @ P @ B @ K + Q, P, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(K, pr.K)
+    assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
+
+
+def test_condensed_prediction_matches_recursion():
+    pr = problem()
+    mpc = OsqpMpc(pr)
+    rng = np.random.default_rng(0)
+    z0, v = rng.normal(size=14), rng.normal(size=(pr.horizon, 4))
+    z = [z0]
+    for vk in v:
+        z.append(pr.A @ z[-1] + pr.B @ vk)
+    np.testing.assert_allclose(mpc.predict(z0, v), np.array(z), atol=1e-12)
+
+
+def test_barrier_and_margins():
+    s = Spheres(np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]]), np.array([1.0, 2.0]))
+    p = np.array([[2.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    np.testing.assert_allclose(barrier(p, s), [[3.0, 5.0], [8.0, 0.0]])
+    np.testing.assert_allclose(constraint_margin(p, s, "cbf", 0.5), [[8 - 1.5, 0 - 2.5]])
+    np.testing.assert_allclose(constraint_margin(p, s, "ed", 0.5), [[8.0, 0.0]])
+
+
+def test_linearized_barrier_is_a_lower_bound():
+    s = Spheres(np.array([[1.0, 2.0, 0.5]]), np.array([0.7]))
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(30, 1, 3)) * 3
+    g, h0 = linearize_barrier(pts, s)
+    for p in rng.normal(size=(50, 3)) * 3:
+        lin = np.einsum("noi,i->no", g, p) + h0
+        assert np.all(lin <= barrier(p, s) + 1e-12)
+    np.testing.assert_allclose(np.einsum("noi,noi->no", g, pts) + h0, barrier(pts[:, 0], s))
+
+
+def test_tie_break_turns_only_head_on_points():
+    s = Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.0]))
+    goal = np.zeros(3)
+    pts = np.array([[7.0, 7.0, 0.0], [7.0, 6.0, 0.0], [0.0, 7.0, 1.0]])
+    out = tie_broken_points(pts, s, goal)[:, 0]
+    d0, d = pts[0] - s.centers[0], out[0] - s.centers[0]
+    assert np.linalg.norm(d) == pytest.approx(np.linalg.norm(d0))
+    turn = math.atan2(d[1], d[0]) - math.atan2(d0[1], d0[0])
+    assert turn == pytest.approx(np.deg2rad(5.0))  # counterclockwise, seen from above
+    np.testing.assert_allclose(out[1:], pts[1:])  # off the line: untouched
+
+
+@pytest.mark.parametrize("safety", ["cbf", "ed"])
+def test_qp_safety_rows_are_the_linearized_constraints(safety):
+    pr = problem(safety)
+    mpc = OsqpMpc(pr)
+    rng = np.random.default_rng(2)
+    z0 = goal_state([7, 6.5, 0.3], 0.0)
+    z0[[1, 5]] = -1.0
+    v_bar = rng.normal(size=(pr.horizon, 4))
+    z_bar = mpc.predict(z0, v_bar)
+    coef, lower = mpc._linearize(z0, z_bar, np.array([100.0, 0, 0]))  # goal far off the line: no tie-break
+    qp = mpc.hard
+    data = qp.A_data.copy()
+    data[qp.safe_idx] = coef
+    A = sp.csc_matrix((data, qp.A.indices, qp.A.indptr), shape=qp.A.shape)
+    v = v_bar + 1e-4 * rng.normal(size=v_bar.shape)
+    rows = A[qp.row_safe:] @ v.ravel() - lower
+    z = mpc.predict(z0, v)
+    pts = z_bar[:, list(Z_POSITION)]
+    a = 2 * np.linalg.norm(pts[1:] - pr.spheres.centers, axis=1)
+    exact = constraint_margin(z[:, list(Z_POSITION)], pr.spheres, safety, pr.gamma)[:, 0] / a
+    np.testing.assert_allclose(rows, exact, atol=1e-6)
+
+
+def test_mpc_from_rest_is_feasible_without_slack():
+    pr = problem()
+    plan = OsqpMpc(pr).solve(goal_state([7, 7, 0], 0), goal_state([0, 0, 0], 0), np.zeros(3))
+    assert plan.ok and plan.status == "solved"
+    assert plan.slack.max() == 0.0
+    assert plan.violation < 1e-3
+    assert np.all(plan.v <= pr.v_max + 1e-6) and np.all(plan.v >= pr.v_min - 1e-6)
