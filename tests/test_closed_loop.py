@@ -126,3 +126,18 @@ def test_example_script_runs():
     clearances = [float(row[2].rstrip("m")) for row in rows]
     assert [row[1] for row in rows] == ["reached", "reached"]
     assert clearances[0] > clearances[1]  # smaller gamma: a larger margin
+
+
+def test_obstacle_straight_above_is_passed():
+    """Tie-break for a goal straight above an obstacle on the vertical line."""
+    sc = from_dict({"name": "climb", "duration": 12.0, "start": {"position": [0, 0, 0]},
+                    "goal": {"position": [0, 0, 6]}, "obstacles": [{"center": [0, 0, 3], "radius": 1.0}]})
+    s = vtol_mj.run(sc).summary
+    assert s["outcome"] == "reached" and s["contacts"] == 0 and s["min_geometric_clearance"] > 0
+
+
+def test_airframe_inside_an_obstacle_at_the_start_is_refused():
+    sc = from_dict({"name": "tight", "duration": 2.0, "start": {"position": [7, 7, 0]},
+                    "goal": {"position": [0, 0, 0]}, "obstacles": [{"center": [6.0, 6.0, 0], "radius": 1.2}]})
+    with pytest.raises(vtol_mj.ScenarioError, match="start.position: the vehicle's collision geometry intersects"):
+        vtol_mj.run(sc)

@@ -116,3 +116,11 @@ def test_mpc_from_rest_is_feasible_without_slack():
     assert plan.slack.max() == 0.0
     assert plan.violation < 1e-3
     assert np.all(plan.v <= pr.v_max + 1e-6) and np.all(plan.v >= pr.v_min - 1e-6)
+
+
+def test_tie_break_for_a_goal_straight_above():
+    s = Spheres(np.array([[0.0, 0.0, 3.0]]), np.array([1.0]))
+    out = tie_broken_points(np.array([[0.0, 0.0, 0.0]]), s, np.array([0.0, 0.0, 6.0]))[0, 0]
+    d = out - s.centers[0]
+    assert np.linalg.norm(d) == pytest.approx(3.0)
+    assert d[1] == 0.0 and d[0] == pytest.approx(-3.0 * np.sin(np.deg2rad(5.0)))  # (z, x) turned about +y

@@ -92,6 +92,8 @@ def _cli(*args, cwd):
         ("name = 'x'\nduration = \n", []),
         ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n", ["--gamma", "0"]),
         ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n", ["--horizon", "x"]),
+        ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [5, 0, 0]\n"
+         "[[obstacles]]\ncenter = [1.1, 0, 0]\nradius = 1.0\n", []),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, text, args):

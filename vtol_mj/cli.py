@@ -71,17 +71,21 @@ def _cmd_run(args) -> int:
     if out.exists() and not out.is_dir():
         print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
         return 2
+
+    from tqdm import tqdm
+
+    try:
+        with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
+                  file=sys.stderr, disable=None, leave=False) as bar:
+            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n))
+    except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
+        print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
+        return 2
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
-
-    from tqdm import tqdm
-
-    with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
-              file=sys.stderr, disable=None, leave=False) as bar:
-        result = run(scenario, progress=lambda k, n: bar.update(k - bar.n))
     summary = result.summary
     _write_json(out / "summary.json", summary)
     if args.json:

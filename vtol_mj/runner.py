@@ -24,7 +24,7 @@ from .dfl import DFL, SingularDecouplingError
 from .mpc import OsqpMpc, build_problem
 from .plant import Plant
 from .safety import Spheres
-from .scenario import Scenario, with_overrides
+from .scenario import Scenario, ScenarioError, with_overrides
 from .scene import compose
 from .vehicle import PRESETS, VehiclePreset
 
@@ -90,6 +90,11 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     )
     cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
+    start_pose = plant.pose().copy()
+    for j in range(real.count):
+        if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
+            raise ScenarioError(f"start.position: the vehicle's collision geometry intersects obstacles.{j} "
+                                f"(clearance {g:.3f} m)")
     setup_time = time.perf_counter() - setup_start
 
     h, sub = plant.timestep, sc.substeps
@@ -169,7 +174,6 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         )
     else:
         series["center_clearance"] = series["geometric_clearance"] = np.zeros((k, o))
-    start_pose = np.array([*sc.start.position, math.cos(sc.start.yaw / 2), 0, 0, math.sin(sc.start.yaw / 2)])
     all_pos = np.vstack([start_pose[:3], positions])
     all_quat = np.vstack([start_pose[3:], quaternions])
     min_center = float(plant.center_clearance(all_pos).min()) if o else None

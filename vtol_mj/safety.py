@@ -20,11 +20,12 @@ import numpy as np
 Safety = Literal["cbf", "ed"]
 SAFETY_KINDS: tuple[str, ...] = ("cbf", "ed")
 
-#: Head-on tie-break: a linearization point whose horizontal bearing from an obstacle
-#: lies within this angle [rad] of the far side of the obstacle-goal line is turned
-#: counterclockwise onto that angle, so a vehicle headed straight at an obstacle
-#: passes it counterclockwise (seen from above) instead of stalling on the symmetric
-#: saddle. Any linearization point gives a valid lower bound of the convex H.
+#: Head-on tie-break: a linearization point whose bearing from an obstacle lies within this
+#: angle [rad] of the far side of the obstacle-goal line is turned onto that angle, so a vehicle
+#: headed straight at an obstacle passes it instead of stalling on the symmetric saddle. The turn
+#: is about the obstacle's vertical axis (counterclockwise seen from above); when the goal lies
+#: straight above or below the obstacle, about the world y axis (positive sense). Any
+#: linearization point gives a valid lower bound of the convex H.
 TIE_BREAK_ANGLE = np.deg2rad(5.0)
 
 
@@ -60,21 +61,27 @@ def constraint_margin(path: np.ndarray, spheres: Spheres, safety: Safety, gamma:
 def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) -> np.ndarray:
     """Linearization points for each obstacle, shape (n_points, n_obstacles, 3).
 
-    A point lying (seen from above) within :data:`TIE_BREAK_ANGLE` of the ray
-    from the obstacle away from the goal is rotated about the obstacle's
-    vertical axis onto that angle, counterclockwise. Elsewhere the point is kept.
+    In the plane normal to the turn axis (world z, or world y for a goal straight above or
+    below the obstacle), a point within :data:`TIE_BREAK_ANGLE` of the ray from the obstacle
+    away from the goal is rotated about the axis through the obstacle's centre onto that angle,
+    in the positive sense. Elsewhere the point is kept: the map is continuous.
     """
     d = points[:, None, :] - spheres.centers  # (n, o, 3)
-    away = spheres.centers[:, :2] - goal[:2]  # far side of the obstacle, seen from the goal
-    bearing = np.arctan2(d[..., 1], d[..., 0]) - np.arctan2(away[:, 1], away[:, 0])
+    away = spheres.centers - goal  # (o, 3): the far side of the obstacle, seen from the goal
+    vertical = np.hypot(away[:, 0], away[:, 1]) <= 1e-9 * np.maximum(np.linalg.norm(away, axis=1), 1e-300)
+    # In-plane coordinates (i, j) with e_i x e_j = axis: (x, y) about z, or (z, x) about y.
+    i = np.where(vertical, 2, 0)
+    j = np.where(vertical, 0, 1)
+    cols = np.arange(spheres.count)
+    di, dj = d[:, cols, i], d[:, cols, j]
+    bearing = np.arctan2(dj, di) - np.arctan2(away[cols, j], away[cols, i])
     bearing = (bearing + np.pi) % (2.0 * np.pi) - np.pi
-    horizontal = np.hypot(d[..., 0], d[..., 1])
-    valid = (horizontal > 1e-9) & (np.linalg.norm(away, axis=1) > 1e-9)
+    valid = (np.hypot(di, dj) > 1e-9) & (np.linalg.norm(away, axis=1) > 1e-9)
     turn = np.where(valid & (np.abs(bearing) < TIE_BREAK_ANGLE), TIE_BREAK_ANGLE - bearing, 0.0)
     c, s = np.cos(turn), np.sin(turn)
     out = d.copy()
-    out[..., 0] = c * d[..., 0] - s * d[..., 1]
-    out[..., 1] = s * d[..., 0] + c * d[..., 1]
+    out[:, cols, i] = c * di - s * dj
+    out[:, cols, j] = s * di + c * dj
     return out + spheres.centers
 
 
