@@ -3,19 +3,17 @@
 Problem (eqs. cost, 42-2 .. 46), for the sample ``delta`` and horizon ``N``::
 
     min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
-          + rho * (sum of slacks)
     s.t.  z_{k+1} = A_d z_k + B_d v_k,            z_0 = Phi(xbar) measured
           v_min <= v_k <= v_max
-          zlo - s <= z_k[i] <= zhi + s            for i in (z1, z5, z9, z13)
-          safety margin_k + s_k >= 0              (cbf or ed, see :mod:`vtol_mj.safety`)
-          s >= 0
+          z_lo <= z_k[i] <= z_hi                  for i in (z1, z5, z9, z13)
+          safety margin_k >= 0                    (cbf or ed, see :mod:`vtol_mj.safety`)
 
 ``Qbar`` is the DARE solution for ``(A_d, B_d, Q, R)``. The safety constraint is
 non-convex; :class:`OsqpMpc` solves it by sequential convexification: linearize
 ``H`` about the previous (shifted) plan, solve the QP with OSQP, re-linearize
-about the new plan, until the plan moves less than ``scp_tol``. Slacks under the
-exact (L1) penalty ``rho`` keep every QP feasible. The exact constraints are
-evaluated on the returned plan.
+about the new plan, until the plan moves less than ``scp_tol``. When a QP with
+hard safety rows is infeasible it is solved again with one slack per row under
+``slack_penalty / 2 |s|^2``. The exact constraints are evaluated on the returned plan.
 """
 
 from __future__ import annotations
@@ -75,7 +73,7 @@ class MpcProblem:
         Obstacles as constrained: radii already inflated by the vehicle's bounding radius
         when ``inflate`` is on.
     slack_penalty : float
-        Exact-penalty weight ``rho`` on every slack.
+        Weight of the slack on a safety row when the constraints cannot be met.
     """
 
     A: np.ndarray
