@@ -2,7 +2,16 @@
 
 __version__ = "0.1.0"
 
-from .runner import RunResult, run  # noqa: E402
-from .scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
-
 __all__ = ["RunResult", "Scenario", "ScenarioError", "load_scenario", "run", "__version__"]
+
+_LAZY = {"RunResult": "runner", "run": "runner", "Scenario": "scenario", "ScenarioError": "scenario",
+         "load_scenario": "scenario"}
+
+
+def __getattr__(name):
+    """Import the heavy modules (MuJoCo, CasADi, OSQP) only when the API is used."""
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,4 +1,4 @@
-"""Command line: ``vtol-mj run SCENARIO [overrides]``.
+"""Command line: ``vtol-mj run SCENARIO [overrides]`` and ``vtol-mj replay RUN.mcap``.
 
 A thin layer over :func:`vtol_mj.run`. Exit codes: 0 the run completed with the
 goal reached and no contact; 1 it completed otherwise (collided, timeout,
@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import signal
 import sys
 import tempfile
 from datetime import datetime
@@ -54,7 +56,12 @@ def _print_summary(s: dict, out: Path) -> None:
     print("\n".join(lines))
 
 
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def _cmd_run(args) -> int:
+    from .recording import McapRecorder
     from .runner import run
     from .scenario import ScenarioError, load_scenario, with_overrides
 
@@ -71,23 +78,31 @@ def _cmd_run(args) -> int:
     if out.exists() and not out.is_dir():
         print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
         return 2
-
-    from tqdm import tqdm
-
-    try:
-        with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
-                  file=sys.stderr, disable=None, leave=False) as bar:
-            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n))
-    except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
-        print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
-        return 2
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
+
+    from tqdm import tqdm
+
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C: logs finalized
+    recorder = McapRecorder(out, rrd=not args.no_rrd)
+    try:
+        with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
+                  file=sys.stderr, disable=None, leave=False) as bar:
+            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder)
+    except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
+        recorder.close()
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
+        return 2
     summary = result.summary
     _write_json(out / "summary.json", summary)
+    if recorder.error:
+        print(f"vtol-mj: warning: {out / 'run.rrd'} not written: {recorder.error}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -95,11 +110,33 @@ def _cmd_run(args) -> int:
     return 0 if summary["outcome"] == "reached" else 1
 
 
+def _cmd_replay(args) -> int:
+    from .recording import LogError, read_log, summary_from_log, write_rrd
+
+    try:
+        log = read_log(args.log)
+    except (LogError, ValueError) as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    if args.summary:
+        print(json.dumps(summary_from_log(log), indent=2))
+        if not args.output:
+            return 0
+    target = Path(args.output) if args.output else Path(args.log).with_suffix(".rrd")
+    if not target.parent.is_dir():
+        print(f"vtol-mj: -o: folder {target.parent} does not exist", file=sys.stderr)
+        return 2
+    write_rrd(log.begin, log.trace, target)
+    if not args.summary:
+        print(f"wrote {target} ({len(log.trace.t)} samples, {len(log.trace.t_physics)} physics steps)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
     parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    r = sub.add_parser("run", help="run one scenario in MuJoCo and write DIR/summary.json")
+    r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
     r.add_argument("scenario", help="scenario TOML file")
     r.add_argument("--safety", help="cbf or ed")
     r.add_argument("--solver", help="MPC backend (osqp)")
@@ -110,7 +147,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, help="simulated seconds")
     r.add_argument("--out", help="output folder (default: a new folder under logs/)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    r.add_argument("--no-rrd", action="store_true", dest="no_rrd", help="write run.mcap only, no Rerun recording")
     r.set_defaults(func=_cmd_run)
+    p = sub.add_parser("replay", help="rebuild a run's Rerun recording (or its summary) from its run.mcap")
+    p.add_argument("log", help="a run.mcap written by vtol-mj run")
+    p.add_argument("-o", "--output", help="the .rrd to write (default: beside the log)")
+    p.add_argument("--summary", action="store_true", help="print the summary re-derived from the log as JSON")
+    p.set_defaults(func=_cmd_replay)
     return parser
 
 

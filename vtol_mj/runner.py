@@ -1,21 +1,23 @@
-"""The closed loop: scenario -> scene, plant, cascade -> time series and a summary.
+"""The closed loop: scenario -> scene, plant, cascade -> a trace and its summary.
 
 The loop owns the timing: ``substeps = dt / timestep`` physics steps per MPC
-sample. Safety is measured after **every physics step**: centre clearance
-``||p - c|| - r`` with the real radii, geometric clearance from
-``mj_geomDistance`` between every vehicle collision geom and each obstacle, and
-MuJoCo's vehicle-obstacle contacts.
+sample. Safety is measured at **every physics step**: every pose is kept, and
+centre clearance ``||p - c|| - r`` (real radii) and geometric clearance (MuJoCo's
+``mj_geomDistance`` between the vehicle's collision geoms and each obstacle) are
+evaluated on all of them by :func:`summarize`; MuJoCo's vehicle-obstacle contacts
+are counted live after each step. :func:`summarize` is also what ``vtol-mj replay
+--summary`` runs on a trace read back from a log, so both give the same numbers.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable
 
-import mujoco
 import numpy as np
 
 from . import __version__
@@ -25,16 +27,43 @@ from .mpc import OsqpMpc, build_problem
 from .plant import Plant
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
-from .scene import compose
+from .scene import Scene, compose
+from .trace import Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
 OUTCOMES = ("reached", "collided", "timeout", "aborted")
+log = logging.getLogger(__name__)
 
 
 @lru_cache(maxsize=8)
 def dfl_for(vehicle: VehiclePreset) -> DFL:
     """The compiled DFL of a vehicle (derivation and C build take about a second)."""
     return DFL(vehicle)
+
+
+def scene_for(sc: Scenario) -> Scene:
+    """The MuJoCo scene of a scenario: its vehicle preset and real obstacles."""
+    return compose(PRESETS[sc.vehicle.preset], sc.spheres, timestep=sc.physics.timestep,
+                   floor_height=sc.physics.floor_height)
+
+
+@dataclass
+class RunResult:
+    """A run's summary, its scenario and its :class:`Trace` (whose arrays are also attributes)."""
+
+    summary: dict[str, Any]
+    scenario: Scenario
+    trace: Trace
+
+    def __getattr__(self, name):
+        trace = self.__dict__.get("trace")
+        if trace is None or name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(trace, name)
+
+
+class _Abort(Exception):
+    pass
 
 
 def _stats_ms(seconds: np.ndarray) -> dict[str, float | None]:
@@ -44,150 +73,24 @@ def _stats_ms(seconds: np.ndarray) -> dict[str, float | None]:
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
 
 
-@dataclass
-class RunResult:
-    """A run's summary and its time series.
-
-    Control-rate series (one row per MPC sample, ``n``): ``t``, ``xbar`` (n, 14),
-    ``z`` (n, 14, what the MPC read), ``v`` (n, 4), ``u`` (n, 4: first physics step
-    of the sample), ``center_clearance`` and ``geometric_clearance`` (n, n_obs),
-    ``margin`` (n, n_obs: exact first-stage safety margin of the plan), ``slack``
-    (n, n_obs: largest over the horizon), ``solve_time``, ``step_time`` [s],
-    ``plan_z`` (n, N+1, 14).
-    Physics-rate series (one row per physics step, ``m``): ``t_physics``,
-    ``position`` (m, 3), ``quaternion`` (m, 4: w, x, y, z), ``ctrl`` (m, 4).
-    """
-
-    summary: dict[str, Any]
-    scenario: Scenario
-    series: dict[str, np.ndarray] = field(default_factory=dict)
-
-    def __getattr__(self, name):
-        try:
-            return self.__dict__["series"][name]
-        except KeyError:
-            raise AttributeError(name) from None
-
-
-class _Abort(Exception):
-    pass
-
-
-def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None, **overrides) -> RunResult:
-    """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.scenario.OVERRIDES`."""
-    sc = with_overrides(scenario, **overrides) if overrides else scenario
-    setup_start = time.perf_counter()
-    vehicle = PRESETS[sc.vehicle.preset]
-    real = sc.spheres
-    scene = compose(vehicle, real, timestep=sc.physics.timestep, floor_height=sc.physics.floor_height)
-    plant = Plant(scene)
-    c = sc.controller
-    inflation = scene.bounding_radius if c.inflate else 0.0
-    problem = build_problem(
-        delta=c.dt, horizon=c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r, v_max=(c.snap_max, c.yaw_acc_max),
-        z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
-        spheres=Spheres(real.centers, real.radii + inflation), slack_penalty=c.slack_penalty,
-    )
-    cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
-    plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
-    start_pose = plant.pose().copy()
-    for j in range(real.count):
-        if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
-            raise ScenarioError(f"start.position: the vehicle's collision geometry intersects obstacles.{j} "
-                                f"(clearance {g:.3f} m)")
-    setup_time = time.perf_counter() - setup_start
-
-    h, sub = plant.timestep, sc.substeps
-    n = int(round(sc.duration / c.dt))
-    o, N = real.count, c.horizon
-    rng = np.random.default_rng(sc.noise.seed)
-    sigma = math.sqrt(sc.noise.variance)
-    S = {  # control-rate series
-        "t": np.full(n, np.nan), "xbar": np.full((n, 14), np.nan), "z": np.full((n, 14), np.nan),
-        "v": np.full((n, 4), np.nan), "margin": np.full((n, o), np.nan), "slack": np.full((n, o), np.nan),
-        "solve_time": np.full(n, np.nan), "step_time": np.full(n, np.nan), "plan_z": np.full((n, N + 1, 14), np.nan),
-    }
-    P = {  # physics-rate series, one row per step, after the step
-        "t_physics": np.full(n * sub, np.nan), "pose": np.full((n * sub, 7), np.nan), "ctrl": np.full((n * sub, 4), np.nan),
-    }
-    contact_steps = failed_solves = 0
-    max_pred = max_viol = max_slack = 0.0
-    z_pred = None
-    reason = None
-    k = i = 0  # samples and physics steps completed
-
-    wall_start = time.perf_counter()
-    try:
-        for k in range(n):
-            x = plant.state()
-            if not np.all(np.isfinite(x)):
-                raise _Abort("non-finite state read from MuJoCo")
-            if bad := plant.warnings():
-                raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
-            t_step = time.perf_counter()
-            xb_true = cascade.read(x)
-            if z_pred is not None:
-                max_pred = max(max_pred, float(np.max(np.abs(cascade.dfl.Phi(xb_true) - z_pred))))
-            result = cascade.sample(x + sigma * rng.standard_normal(12) if sigma > 0 else x)
-            plan = result.plan
-            z_pred = plan.z[1]
-            failed_solves += not plan.ok
-            mpc_time = time.perf_counter() - t_step
-            S["t"][k], S["xbar"][k], S["z"][k], S["v"][k] = plant.time, xb_true, result.z, cascade.v
-            S["margin"][k], S["slack"][k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
-            S["solve_time"][k], S["plan_z"][k] = plan.solve_time, plan.z
-            max_viol = max(max_viol, plan.violation)
-            max_slack = max(max_slack, float(plan.slack.max(initial=0.0)))
-            dfl_time = 0.0
-            for j in range(sub):
-                t0 = time.perf_counter()
-                u = cascade.actuation(x if j == 0 else plant.state(), h)
-                dfl_time += time.perf_counter() - t0
-                plant.actuate(u)
-                plant.step()
-                P["t_physics"][i], P["pose"][i], P["ctrl"][i] = plant.time, plant.pose(), u
-                if plant.d.ncon and plant.obstacle_contacts():
-                    contact_steps += 1
-                i += 1
-            S["step_time"][k] = mpc_time + dfl_time
-            if progress is not None:
-                progress(k + 1, n)
-        else:
-            k = n
-        if bad := plant.warnings():
-            raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
-    except (SingularDecouplingError, _Abort) as err:
-        reason = str(err)
-    except KeyboardInterrupt:
-        reason = "interrupted"
-    wall = time.perf_counter() - wall_start
-
-    series = {key: val[:k] for key, val in S.items()} | {key: val[:i] for key, val in P.items()}
-    pose = series["pose"]
-    positions, quaternions = pose[:, :3], pose[:, 3:]
-    series |= {"position": positions, "quaternion": quaternions}
-    if o and k:
-        samples = np.arange(1, k + 1) * sub - 1  # the physics step ending each sample
-        series["center_clearance"] = plant.center_clearance(positions[samples])
-        series["geometric_clearance"] = np.array(
-            [[plant.geometric_clearance(positions[s], quaternions[s], j) for j in range(o)] for s in samples]
-        )
-    else:
-        series["center_clearance"] = series["geometric_clearance"] = np.zeros((k, o))
-    all_pos = np.vstack([start_pose[:3], positions])
-    all_quat = np.vstack([start_pose[3:], quaternions])
-    min_center = float(plant.center_clearance(all_pos).min()) if o else None
-    min_geom = float(plant.min_geometric_clearance(all_pos, all_quat).min()) if o else None
+def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, inflation: float,
+              setup_time: float, wall_time: float) -> dict[str, Any]:
+    """The summary metrics of a (possibly truncated) trace; see the README for each key."""
+    c, o = sc.controller, sc.spheres.count
+    poses = np.vstack([trace.start_pose, trace.pose])
+    positions, quaternions = poses[:, :3], poses[:, 3:]
+    times = np.concatenate([[0.0], trace.t_physics])
     goal = np.array(sc.goal.position)
-    final_error = float(np.linalg.norm(all_pos[-1] - goal))
-    outside = np.flatnonzero(np.linalg.norm(all_pos - goal, axis=1) > sc.goal.tolerance)
-    all_t = np.concatenate([[0.0], series["t_physics"]])
+    final_error = float(np.linalg.norm(positions[-1] - goal))
+    outside = np.flatnonzero(np.linalg.norm(positions - goal, axis=1) > sc.goal.tolerance)
     time_to_goal = None  # first time within tolerance and staying there until the end
-    if reason is None and i and final_error <= sc.goal.tolerance:
-        time_to_goal = float(all_t[outside[-1] + 1]) if len(outside) else 0.0
+    if reason is None and len(trace.t_physics) and final_error <= sc.goal.tolerance:
+        time_to_goal = float(times[outside[-1] + 1]) if len(outside) else 0.0
+    min_center = float(plant.center_clearance(positions).min()) if o else None
+    min_geom = float(plant.min_geometric_clearance(positions, quaternions).min()) if o else None
     lo, hi = plant.ctrl_range().T
-    ctrl = series["ctrl"]
-    saturated = int(np.count_nonzero(np.any((ctrl < lo) | (ctrl > hi), axis=1)))
+    saturated = int(np.count_nonzero(np.any((trace.ctrl < lo) | (trace.ctrl > hi), axis=1)))
+    contact_steps = int(np.count_nonzero(trace.contacts))
     if reason is not None:
         outcome = "aborted"
     elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
@@ -196,10 +99,15 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         outcome = "reached"
     else:
         outcome = "timeout"
-    sim_time = i * h
-    summary = {
+    sim_time = len(trace.t_physics) * sc.physics.timestep
+    pred = trace.prediction_error[np.isfinite(trace.prediction_error)]
+
+    def worst(a):
+        return float(np.max(a, initial=0.0))
+
+    return {
         "scenario": sc.name,
-        "vehicle": vehicle.name,
+        "vehicle": sc.vehicle.preset,
         "safety": c.safety,
         "solver": c.solver,
         "horizon": c.horizon,
@@ -213,23 +121,127 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         "reason": reason,
         "min_center_clearance": min_center,
         "min_geometric_clearance": min_geom,
-        "contacts": int(contact_steps),
+        "contacts": contact_steps,
         "final_position_error": final_error,
         "time_to_goal": time_to_goal,
-        "step_time_ms": _stats_ms(series["step_time"]),
-        "solve_time_ms": _stats_ms(series["solve_time"]),
-        "max_prediction_error": max_pred,
-        "max_constraint_violation": max_viol,
-        "max_slack": max_slack,
-        "failed_solves": int(failed_solves),
+        "step_time_ms": _stats_ms(trace.step_time),
+        "solve_time_ms": _stats_ms(trace.solve_time),
+        "max_prediction_error": worst(pred),
+        "max_constraint_violation": worst(trace.violation),
+        "max_slack": worst(trace.slack),
+        "failed_solves": int(np.count_nonzero(~trace.ok)),
         "saturated_steps": saturated,
-        "samples": k,
-        "physics_steps": i,
-        "physics_timestep": h,
+        "samples": len(trace.t),
+        "physics_steps": len(trace.t_physics),
+        "physics_timestep": sc.physics.timestep,
         "simulated_time_s": sim_time,
         "setup_time_s": setup_time,
-        "wall_time_s": wall,
-        "real_time_factor": sim_time / wall if wall > 0 else None,
+        "wall_time_s": wall_time,
+        "real_time_factor": sim_time / wall_time if wall_time > 0 else None,
         "vtol_mj_version": __version__,
     }
-    return RunResult(summary, sc, series)
+
+
+def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None,
+        recorder: Recorder | None = None, **overrides) -> RunResult:
+    """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.scenario.OVERRIDES`.
+
+    Raises :class:`~vtol_mj.scenario.ScenarioError` before anything runs if the scenario
+    cannot be flown (e.g. the airframe starts inside an obstacle). Once running, every
+    ending — including Ctrl-C and unexpected errors — gives a result with ``outcome``
+    ``aborted`` and a ``reason``, and the recorder is always ended.
+    """
+    sc = with_overrides(scenario, **overrides) if overrides else scenario
+    recorder = recorder or Recorder()
+    setup_start = time.perf_counter()
+    vehicle = PRESETS[sc.vehicle.preset]
+    real = sc.spheres
+    scene = scene_for(sc)
+    plant = Plant(scene)
+    c = sc.controller
+    inflation = scene.bounding_radius if c.inflate else 0.0
+    constrained = Spheres(real.centers, real.radii + inflation)
+    problem = build_problem(
+        delta=c.dt, horizon=c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r, v_max=(c.snap_max, c.yaw_acc_max),
+        z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
+        spheres=constrained, slack_penalty=c.slack_penalty,
+    )
+    cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
+    plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
+    start_pose = plant.pose().copy()
+    for j in range(real.count):
+        if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
+            raise ScenarioError(f"start.position: the vehicle's collision geometry intersects obstacles.{j} "
+                                f"(clearance {g:.3f} m)")
+    h, sub = plant.timestep, sc.substeps
+    n = int(round(sc.duration / c.dt))
+    o = real.count
+    tr = Trace.empty(n, n * sub, o, c.horizon, start_pose)
+    rng = np.random.default_rng(sc.noise.seed)
+    sigma = math.sqrt(sc.noise.variance)
+    recorder.begin({
+        "scenario": sc, "vehicle": vehicle, "scene": scene, "constrained": constrained, "inflation": inflation,
+        "start_pose": start_pose, "ctrl_range": plant.ctrl_range(), "samples": n, "substeps": sub,
+    })
+    setup_time = time.perf_counter() - setup_start
+
+    z_pred = None
+    reason = None
+    k = i = 0  # samples and physics steps completed
+    wall_start = time.perf_counter()
+    try:
+        for k in range(n):
+            x = plant.state()
+            if not np.all(np.isfinite(x)):
+                raise _Abort("non-finite state read from MuJoCo")
+            if bad := plant.warnings():
+                raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
+            t_step = time.perf_counter()
+            xb_true = cascade.read(x)
+            if z_pred is not None:
+                tr.prediction_error[k] = np.max(np.abs(cascade.dfl.Phi(xb_true) - z_pred))
+            result = cascade.sample(x + sigma * rng.standard_normal(12) if sigma > 0 else x)
+            plan = result.plan
+            z_pred = plan.z[1]
+            mpc_time = time.perf_counter() - t_step
+            pose = plant.pose()
+            tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, result.z, cascade.v
+            tr.center_clearance[k] = plant.center_clearance(pose[:3])
+            tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
+            tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
+            tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
+            tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
+            tr.solve_time[k], tr.plan_z[k] = plan.solve_time, plan.z
+            dfl_time = 0.0
+            i0 = i
+            for j in range(sub):
+                t0 = time.perf_counter()
+                u = cascade.actuation(x if j == 0 else plant.state(), h)
+                dfl_time += time.perf_counter() - t0
+                plant.actuate(u)
+                plant.step()
+                tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
+                if plant.d.ncon:
+                    tr.contacts[i] = plant.obstacle_contacts()
+                i += 1
+            tr.u[k] = tr.ctrl[i0]
+            tr.step_time[k] = mpc_time + dfl_time
+            recorder.sample(tr, k, slice(i0, i))
+            if progress is not None:
+                progress(k + 1, n)
+        else:
+            k = n
+        if bad := plant.warnings():
+            raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
+    except (SingularDecouplingError, _Abort) as err:
+        reason = str(err)
+    except KeyboardInterrupt as err:
+        reason = f"interrupted ({err})" if str(err) else "interrupted"
+    except Exception as err:  # noqa: BLE001 - a run always ends with a summary and a closed log
+        log.exception("run aborted by an unexpected error")
+        reason = f"{type(err).__name__}: {err}"
+    wall = time.perf_counter() - wall_start
+    trace = tr.truncated(k, i)
+    summary = summarize(sc, plant, trace, reason=reason, inflation=inflation, setup_time=setup_time, wall_time=wall)
+    recorder.end(summary)
+    return RunResult(summary, sc, trace)

@@ -1,0 +1,186 @@
+"""Run logs: MCAP channels decode with standard readers, the .rrd reads back, replay agrees,
+interrupted runs leave finalized logs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+import vtol_mj
+from vtol_mj.recording import CONTROL, OBSTACLES, PLAN, POSE, RUN, McapRecorder, read_log
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper.toml"
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], capture_output=True, text=True,
+                          timeout=600, **kw)
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """The mcap package decodes protobuf through mcap-protobuf-support; JSON needs only json.loads."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    r = _cli("run", str(PAPER), "--duration", "5", "--out", str(out))
+    assert r.returncode == 1, r.stderr  # 5 s: past the obstacle, not yet at the goal
+    return out
+
+
+@pytest.fixture(scope="module")
+def summary(run_dir):
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def test_run_writes_the_three_files(run_dir, summary):
+    assert {p.name for p in run_dir.iterdir()} == {"run.mcap", "run.rrd", "summary.json"}
+    assert summary["outcome"] == "timeout" and summary["samples"] == 100
+
+
+def test_every_channel_decodes_with_the_standard_reader(run_dir, summary):
+    counts, schemas, poses, obstacles = {}, {}, [], None
+    with open(run_dir / "run.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
+            if channel.topic == POSE:
+                poses.append([decoded.pose.position.x, decoded.pose.position.y, decoded.pose.position.z])
+                assert decoded.frame_id == "world"
+            elif channel.topic == OBSTACLES:
+                obstacles = decoded
+            elif channel.message_encoding == "json":
+                assert isinstance(decoded, dict)
+    assert schemas == {
+        POSE: ("foxglove.PoseInFrame", "protobuf", "protobuf"),
+        OBSTACLES: ("foxglove.SceneUpdate", "protobuf", "protobuf"),
+        PLAN: ("foxglove.SceneUpdate", "protobuf", "protobuf"),
+        CONTROL: ("vtol_mj.ControlSample", "jsonschema", "json"),
+        RUN: ("vtol_mj.RunEvent", "jsonschema", "json"),
+    }
+    assert counts == {POSE: summary["physics_steps"], CONTROL: summary["samples"], PLAN: summary["samples"],
+                      OBSTACLES: 1, RUN: 2}
+    # The minimum centre clearance from the logged poses and the logged sphere equals the summary's.
+    sphere = obstacles.entities[0].spheres[0]
+    c = np.array([sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z])
+    r = sphere.size.x / 2
+    start = np.array([7.0, 7.0, 0.0])
+    recomputed = min(np.linalg.norm(np.array(poses) - c, axis=1).min(), np.linalg.norm(start - c)) - r
+    assert recomputed == pytest.approx(summary["min_center_clearance"], abs=1e-12)
+
+
+def test_pose_channel_decodes_with_the_foxglove_schema_package(run_dir):
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+    with open(run_dir / "run.mcap", "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages(topics=[POSE]):
+            pose = PoseInFrame.FromString(message.data)
+            q = pose.pose.orientation
+            assert abs(q.w**2 + q.x**2 + q.y**2 + q.z**2 - 1) < 1e-9
+            assert pose.timestamp.seconds * 10**9 + pose.timestamp.nanos == message.log_time
+
+
+def test_metadata(run_dir):
+    log = read_log(run_dir / "run.mcap")
+    assert log.metadata["scenario"]["text"] == PAPER.read_text()
+    assert json.loads(log.metadata["config"]["json"])["controller"]["gamma"] == 0.1
+    assert log.metadata["versions"]["mujoco"] and log.metadata["run"]["seed"] == "0"
+    assert "git_commit" in log.metadata["run"] and log.metadata["run"]["recording_id"] == log.begin["recording_id"]
+
+
+def test_replay_summary_equals_the_runs(run_dir, summary):
+    r = _cli("replay", str(run_dir / "run.mcap"), "--summary")
+    assert r.returncode == 0, r.stderr
+    replayed = json.loads(r.stdout)
+    assert replayed.keys() == summary.keys()
+
+    def close(a, b):
+        if isinstance(a, dict):
+            return all(close(a[k], b[k]) for k in a)
+        if isinstance(a, float) and isinstance(b, float):
+            return abs(a - b) <= 1e-9
+        return a == b
+
+    assert close(summary, replayed)
+
+
+def _rrd_rows(path):
+    from rerun.chunk import RrdReader
+
+    rows = {}
+    for chunk in RrdReader(path).store().stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+@pytest.mark.parametrize("which", ["run", "replay"])
+def test_rrd_reads_back_and_verifies(run_dir, summary, tmp_path, which):
+    path = run_dir / "run.rrd"
+    if which == "replay":
+        path = tmp_path / "E.rrd"
+        r = _cli("replay", str(run_dir / "run.mcap"), "-o", str(path))
+        assert r.returncode == 0, r.stderr
+    rows = _rrd_rows(path)
+    n, m = summary["samples"], summary["physics_steps"]
+    assert rows["/world/vehicle"] == m + 1  # the start pose and every physics step
+    assert rows["/world/plan"] == rows["/world/trail"] == rows["/timing/solve_ms"] == n
+    assert rows["/clearance/center/obstacle_0"] == m and rows["/clearance/geometric/obstacle_0"] == n
+    for static in ("/world/obstacles", "/world/goal", "/world/vehicle/rotors"):
+        assert rows[static] == 1
+    v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert v.returncode == 0, v.stderr
+
+
+def test_replay_of_a_bad_file_is_one_line(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap")
+    r = _cli("replay", str(bad), "--summary")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_an_exception_mid_run_leaves_a_finalized_log(tmp_path):
+    def progress(k, n):
+        if k == 30:
+            raise RuntimeError("boom")
+
+    recorder = McapRecorder(tmp_path, rrd=False)
+    result = vtol_mj.run(vtol_mj.load_scenario(PAPER), progress=progress, recorder=recorder)
+    assert result.summary["outcome"] == "aborted" and "RuntimeError: boom" in result.summary["reason"]
+    assert recorder.error is None
+    log = read_log(tmp_path / "run.mcap")
+    assert len(log.trace.t) == 30 and log.end["reason"] == result.summary["reason"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
+    proc = subprocess.Popen([sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--duration", "300",
+                             "--out", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (tmp_path / "run.mcap").exists():
+        time.sleep(0.1)
+    time.sleep(2.0)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["outcome"] == "aborted"
+    assert summary["reason"] == ("interrupted (SIGTERM)" if sig == signal.SIGTERM else "interrupted")
+    log = read_log(tmp_path / "run.mcap")
+    assert log.end is not None and 0 < len(log.trace.t) == summary["samples"]
+    assert (tmp_path / "run.rrd").exists()

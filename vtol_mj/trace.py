@@ -1,0 +1,99 @@
+"""A run's trace (every array it produced) and the recorder interface it streams to.
+
+Kept free of MuJoCo, CasADi and solver imports so that log readers and the log-writer
+process stay light.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Trace:
+    """Everything a run produced, as arrays; rebuilt from an MCAP log by :mod:`vtol_mj.recording`.
+
+    Control rate, one row per MPC sample (``n``), at the sample's start: ``t``, ``xbar``
+    (n, 14) true extended state, ``z`` (n, 14) what the MPC read, ``v`` (n, 4), ``u`` (n, 4:
+    thrust and u2..u4 applied over the sample's first physics step), ``center_clearance`` and
+    ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact first-stage safety margin of
+    the plan), ``slack`` (n, n_obs: largest over the horizon), ``violation`` (n), ``prediction_error``
+    (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``status``, ``iterations``,
+    ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_z`` (n, N+1, 14).
+    Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7:
+    position, quaternion w x y z), ``ctrl`` (m, 4), ``contacts`` (m: vehicle-obstacle contacts).
+    ``start_pose`` (7,) is the pose before the first step.
+    """
+
+    t: np.ndarray
+    xbar: np.ndarray
+    z: np.ndarray
+    v: np.ndarray
+    u: np.ndarray
+    center_clearance: np.ndarray
+    geometric_clearance: np.ndarray
+    margin: np.ndarray
+    slack: np.ndarray
+    violation: np.ndarray
+    prediction_error: np.ndarray
+    ok: np.ndarray
+    status: list
+    iterations: np.ndarray
+    qp_iterations: np.ndarray
+    solve_time: np.ndarray
+    step_time: np.ndarray
+    plan_z: np.ndarray
+    t_physics: np.ndarray
+    pose: np.ndarray
+    ctrl: np.ndarray
+    contacts: np.ndarray
+    start_pose: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray) -> "Trace":
+        def f(*shape):
+            return np.full(shape, np.nan)
+
+        return cls(
+            t=f(n), xbar=f(n, 14), z=f(n, 14), v=f(n, 4), u=f(n, 4), center_clearance=f(n, n_obs),
+            geometric_clearance=f(n, n_obs), margin=f(n, n_obs), slack=f(n, n_obs), violation=f(n),
+            prediction_error=f(n), ok=np.zeros(n, bool), status=[""] * n, iterations=np.zeros(n, int),
+            qp_iterations=np.zeros(n, int), solve_time=f(n), step_time=f(n), plan_z=f(n, horizon + 1, 14),
+            t_physics=f(m), pose=f(m, 7), ctrl=f(m, 4), contacts=np.zeros(m, int), start_pose=np.asarray(start_pose),
+        )
+
+    def truncated(self, n: int, m: int) -> "Trace":
+        """The first ``n`` samples and ``m`` physics steps."""
+        out = {}
+        for name, val in vars(self).items():
+            if name == "start_pose":
+                out[name] = val
+            else:
+                out[name] = val[:m] if name in ("t_physics", "pose", "ctrl", "contacts") else val[:n]
+        return Trace(**out)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.pose[:, :3]
+
+    @property
+    def quaternion(self) -> np.ndarray:
+        return self.pose[:, 3:]
+
+
+class Recorder:
+    """Where a run streams its trace; this base records nothing (the API's default)."""
+
+    def begin(self, info: dict[str, Any]) -> None:
+        """Called once before the first sample with the run's description."""
+
+    def sample(self, trace: Trace, k: int, steps: slice) -> None:
+        """Called after sample ``k`` and its physics steps ``steps`` are filled in ``trace``."""
+
+    def end(self, summary: dict[str, Any]) -> None:
+        """Called once with the summary, however the run ended."""
+
+
