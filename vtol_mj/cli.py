@@ -78,7 +78,10 @@ def _cmd_run(args) -> int:
     if out.exists() and not out.is_dir():
         print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
         return 2
-    created = not out.exists()
+    created = out  # the top-most folder this run creates, removed again if the scenario is refused
+    while not created.parent.exists():
+        created = created.parent
+    created = created if not created.exists() else None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -95,8 +98,8 @@ def _cmd_run(args) -> int:
             result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder)
     except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
         recorder.close()
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
         print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
         return 2
     summary = result.summary
