@@ -8,7 +8,7 @@ import scipy.sparse as sp
 
 from vtol_mj.controller import goal_state
 from vtol_mj.dfl import Z_POSITION, linear_equivalent
-from vtol_mj.mpc import OsqpMpc, build_problem, discretize
+from vtol_mj.mpc import OsqpMpc, build_problem, discretize, terminal_cbf_holds, terminal_constraints
 from vtol_mj.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
 
 DT = 0.05
@@ -35,13 +35,51 @@ def test_zoh_discretization_closed_form():
     assert not np.allclose(np.eye(14) + DT * Az, A)
 
 
-def test_terminal_weight_solves_the_dare():
+def test_terminal_ingredients():
+    """Qbar solves eq. 56-1 for the stabilizing LQR gain K, and equals the DARE solution."""
+    import scipy.linalg
+
     pr = problem()
-    A, B, Q, R, P = pr.A, pr.B, pr.Q, pr.R, pr.Qbar
-    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-    np.testing.assert_allclose(A.T @ P @ A - A.T @ P @ B @ K + Q, P, rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(K, pr.K)
-    assert np.max(np.abs(np.linalg.eigvals(A - B @ K))) < 1.0
+    A, B, Q, R, Qbar, K = pr.A, pr.B, pr.Q, pr.R, pr.Qbar, pr.K
+    A_K = A - B @ K
+    assert np.max(np.abs(np.linalg.eigvals(A_K))) < 1.0
+    np.testing.assert_allclose(Qbar - A_K.T @ Qbar @ A_K, Q + K.T @ R @ K, rtol=1e-7, atol=1e-9)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    np.testing.assert_allclose(Qbar, P, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(K, np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), rtol=1e-9)
+
+
+def test_terminal_constraints_rows():
+    """lo <= T z_N <= hi holds exactly when the terminal law keeps inputs and outputs in bounds."""
+    pr = build_problem(delta=DT, horizon=10, q_chain=(1, 1, 0.2, 0.01), q_yaw=(1, 0.5), r=(0.01, 0.1),
+                       v_max=(40, 4), z_lo=[-50, -50, -50, -7], z_hi=[50, 50, 50, 7], safety="cbf", gamma=0.1,
+                       spheres=Spheres(np.zeros((0, 3)), np.zeros(0)), slack_penalty=1e4, terminal_horizon=5)
+    z_ref = goal_state([1.0, -2.0, 3.0], 0.5)
+    T, lo, hi = terminal_constraints(pr, z_ref)
+    assert T.shape == (8 * 6, 14)
+    rng = np.random.default_rng(3)
+    seen = set()
+    for trial in range(40):
+        zN = z_ref + rng.normal(0, (0.02, 2.0)[trial % 2], 14)
+        e, inside = zN - z_ref, True
+        for _ in range(6):
+            v = -pr.K @ e
+            y = (e + z_ref)[[0, 4, 8, 12]]
+            inside &= bool(np.all(v >= pr.v_min) and np.all(v <= pr.v_max) and np.all(y >= pr.z_lo) and np.all(y <= pr.z_hi))
+            e = pr.A_K @ e
+        assert inside == bool(np.all(T @ zN >= lo - 1e-9) and np.all(T @ zN <= hi + 1e-9))
+        seen.add(inside)
+    assert seen == {True, False}
+    assert terminal_constraints(problem(), z_ref)[0].shape == (0, 14)
+
+
+def test_terminal_cbf_condition():
+    pr = problem()
+    z_ref = goal_state([0, 0, 0], 0)
+    assert terminal_cbf_holds(pr, goal_state([7, 7, 0], 0), z_ref)  # far away, moving off slowly
+    toward = goal_state([3.5 + 1.5, 3.5, 0], 0)
+    toward[1] = -8.0  # 8 m/s straight at the sphere, 1.5 m from its centre
+    assert not terminal_cbf_holds(pr, toward, goal_state([-10, 3.5, 0], 0))
 
 
 def test_condensed_prediction_matches_recursion():

@@ -74,6 +74,9 @@ class MpcProblem:
         when ``inflate`` is on.
     slack_penalty : float
         Weight of the slack on a safety row when the constraints cannot be met.
+    terminal_horizon : int
+        Constraint-checking horizon ``N_c`` of the terminal constraints (eqs. 45-2, 47);
+        0 = none.
     """
 
     A: np.ndarray
@@ -91,6 +94,39 @@ class MpcProblem:
     gamma: float
     spheres: Spheres
     slack_penalty: float
+    terminal_horizon: int = 0
+
+    @property
+    def A_K(self) -> np.ndarray:
+        """Closed loop of the terminal law ``v = -K (z - z_ref)``: ``A_d - B_d K``."""
+        return self.A - self.B @ self.K
+
+
+def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Terminal constraints (eqs. 45-2, 47) as ``lo <= T z_N <= hi``.
+
+    Under the terminal law, ``e_i = A_K^i (z_N - z_ref)`` for i = 0..N_c; the inputs
+    ``-K e_i`` must stay in ``[v_min, v_max]`` and the bounded outputs ``z1, z5, z9, z13`` of
+    ``e_i + z_ref`` in ``[z_lo, z_hi]``. ``T`` has ``8 (N_c + 1)`` rows (none if N_c = 0).
+    """
+    n = problem.A.shape[0]
+    S = np.eye(n)[list(Z_OUTPUT)]
+    rows, lo, hi = [np.zeros((0, n))], [np.zeros(0)], [np.zeros(0)]
+    M = np.eye(n)
+    for _ in range(problem.terminal_horizon + 1 if problem.terminal_horizon > 0 else 0):
+        G_v, G_z = -problem.K @ M, S @ M  # on z_N: subtract their value at z_ref
+        rows += [G_v, G_z]
+        lo += [problem.v_min + G_v @ z_ref, problem.z_lo - S @ z_ref + G_z @ z_ref]
+        hi += [problem.v_max + G_v @ z_ref, problem.z_hi - S @ z_ref + G_z @ z_ref]
+        M = problem.A_K @ M
+    return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
+
+
+def terminal_cbf_holds(problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray) -> bool:
+    """Theorem 1's terminal condition ``H(A_K-step of z_N) >= (1 - gamma) H(z_N)`` for every obstacle."""
+    z_next = problem.A_K @ (z_N - z_ref) + z_ref
+    path = np.vstack([z_N, z_next])[:, list(Z_POSITION)]
+    return bool(np.all(constraint_margin(path, problem.spheres, "cbf", problem.gamma) >= -1e-9))
 
 
 def build_problem(
@@ -107,9 +143,14 @@ def build_problem(
     gamma: float,
     spheres: Spheres,
     slack_penalty: float,
+    terminal_horizon: int = 0,
 ) -> MpcProblem:
-    """Discretize, weight and solve the DARE once (``Qbar``, ``K``).
+    """Discretize and derive the terminal ingredients once (Theorem 1).
 
+    ``K`` is the LQR gain of ``(A_d, B_d, Q, R)`` (stabilizing: ``|eig(A_d - B_d K)| < 1``);
+    ``Qbar`` solves the discrete Lyapunov equation of eq. 56-1,
+    ``Qbar - A_K' Qbar A_K = Q + K' R K`` with ``A_K = A_d - B_d K``, so the terminal cost is
+    the infinite-horizon cost of the terminal law (eq. 55-1).
     ``q_chain`` weighs (position, velocity, acceleration, jerk) of each of x, y, z;
     ``q_yaw`` (psi, psi_dot); ``r`` = (snap weight, yaw-acceleration weight);
     ``v_max`` = (snap bound, yaw-acceleration bound), symmetric.
@@ -117,12 +158,14 @@ def build_problem(
     A, B = discretize(*linear_equivalent(), delta)
     Q = np.diag(np.concatenate([q_chain, q_chain, q_chain, q_yaw]))
     R = np.diag([r[0], r[0], r[0], r[1]])
-    Qbar = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    K = np.linalg.solve(R + B.T @ Qbar @ B, B.T @ Qbar @ A)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    A_K = A - B @ K
+    Qbar = scipy.linalg.solve_discrete_lyapunov(A_K.T, Q + K.T @ R @ K)
     vmax = np.array([v_max[0]] * 3 + [v_max[1]])
     return MpcProblem(
         A, B, Q, R, Qbar, K, int(horizon), -vmax, vmax, np.asarray(z_lo, float), np.asarray(z_hi, float),
-        safety, float(gamma), spheres, float(slack_penalty),
+        safety, float(gamma), spheres, float(slack_penalty), int(terminal_horizon),
     )
 
 
@@ -145,6 +188,12 @@ class Plan:
     qp_iterations: int
     solve_time: float
     ok: bool
+    terminal_slack: float = 0.0
+
+    @property
+    def used_slack(self) -> bool:
+        """Whether the constraints (safety or terminal) could only be met with slack."""
+        return bool(self.slack.max(initial=0.0) > 0.0 or self.terminal_slack > 0.0)
 
 
 def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -183,27 +232,32 @@ def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
 
 
 class _CondensedQP:
-    """One OSQP problem over ``V`` (N*4) and, if ``slack_weight`` is given, one slack per safety row.
+    """One OSQP problem over ``V`` (N*4) and, if ``slack_weight`` is given, slacks.
 
-    Rows: input box on V; bounds on z1, z5, z9, z13 (``Gamma_b V``); safety rows
-    ``c . V (+ s) >= lower``, whose pattern is the x, y, z inputs of stages 0..k.
-    A slack enters the cost as ``slack_weight / 2 * s^2`` and is otherwise free, so
+    Rows: the input box on V; dense linear rows ``lo <= L V <= hi`` (state bounds, then
+    terminal constraints); safety rows ``c . V (+ s) >= lower``, whose pattern is the x, y, z
+    inputs of stages 0..k. With ``slack_weight``, every safety row and the last ``soft_linear``
+    linear rows get a slack entering the cost as ``slack_weight / 2 * s^2``, otherwise free, so
     an inactive row keeps ``s = 0`` with a zero multiplier.
     """
 
-    def __init__(self, H: np.ndarray, Gamma_b: np.ndarray, N: int, o: int, *, slack_weight: float | None,
-                 eps: float, max_iter: int):
+    def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, soft_linear: int,
+                 slack_weight: float | None, eps: float, max_iter: int):
         m = N_V
         nv = N * m
-        ns = N * o if slack_weight is not None else 0
+        self.n_safe = N * o if slack_weight is not None else 0
+        n_soft_linear = soft_linear if slack_weight is not None else 0
+        ns = self.n_safe + n_soft_linear
         self.nv, self.ns = nv, ns
         rows, cols, vals = list(range(nv)), list(range(nv)), [1.0] * nv
         row = nv
-        for g in Gamma_b:
+        for r, g in enumerate(linear):
             nz = np.flatnonzero(g)
             rows += [row] * len(nz)
             cols += list(nz)
             vals += list(g[nz])
+            if r >= len(linear) - n_soft_linear:
+                rows.append(row), cols.append(nv + self.n_safe + r - (len(linear) - n_soft_linear)), vals.append(1.0)
             row += 1
         self.row_safe = row
         safe_coo = []
@@ -214,7 +268,7 @@ class _CondensedQP:
                 rows += [row] * len(vcols)
                 cols += vcols
                 vals += [1.0] * len(vcols)
-                if ns:
+                if self.n_safe:
                     rows.append(row), cols.append(nv + k * o + j), vals.append(1.0)
                 row += 1
         rows, cols, vals = np.array(rows), np.array(cols), np.array(vals)
@@ -236,12 +290,12 @@ class _CondensedQP:
                           verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                           warm_starting=True)
 
-    def solve(self, q_v, box_lo, box_hi, bound_lo, bound_hi, safe_coef, safe_lower, v_warm):
+    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
         nv, rs = self.nv, self.row_safe
         self.q[:nv] = q_v
         self.l[:nv], self.u[:nv] = box_lo, box_hi
-        self.l[nv:rs], self.u[nv:rs] = bound_lo, bound_hi
+        self.l[nv:rs], self.u[nv:rs] = linear_lo, linear_hi
         self.l[rs:] = safe_lower
         self.A_data[self.safe_idx] = safe_coef
         self.solver.update(q=self.q, l=self.l, u=self.u, Ax=self.A_data)
@@ -279,6 +333,9 @@ class OsqpMpc:
         self._Phi_b = np.array([self.Phi_N[k, i] for k, i in bounded])
         Gamma_b = np.array([Gamma[k, i].ravel() for k, i in bounded])
         self._lo_b, self._hi_b = np.tile(pr.z_lo, N), np.tile(pr.z_hi, N)
+        self._T = terminal_constraints(pr, np.zeros(N_Z))[0]  # the rows do not depend on z_ref
+        self.n_terminal = len(self._T)
+        linear = np.vstack([Gamma_b, self._T @ Gamma[-1].reshape(N_Z, N * m)])
         self._box = np.tile(pr.v_min, N), np.tile(pr.v_max, N)
         # Safety coefficients are gathered from the dense (N*o, N*4) block at these positions.
         r, c = [], []
@@ -288,9 +345,9 @@ class OsqpMpc:
                 r += [k * o + j] * len(vcols)
                 c += vcols
         self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
-        kw = dict(eps=eps, max_iter=max_qp_iter)
-        self.hard = _CondensedQP(H, Gamma_b, N, o, slack_weight=None, **kw)
-        self.soft = _CondensedQP(H, Gamma_b, N, o, slack_weight=pr.slack_penalty, **kw) if o else None
+        kw = dict(eps=eps, max_iter=max_qp_iter, soft_linear=self.n_terminal)
+        self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
+        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw) if o or self.n_terminal else None
         self.previous: Plan | None = None
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -330,8 +387,11 @@ class OsqpMpc:
         z_bar = self.predict(z0, v_bar)
         q_v = self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, N))
         zb = self._Phi_b @ z0
-        fixed = (q_v, *self._box, self._lo_b - zb, self._hi_b - zb)
+        _, t_lo, t_hi = terminal_constraints(pr, z_ref)
+        zt = self._T @ (self.Phi_N[-1] @ z0)
+        fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, t_lo - zt]), np.concatenate([self._hi_b - zb, t_hi - zt]))
         status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
+        terminal_slack = 0.0
         for it in range(1, self.scp_max_iter + 1):
             coef, lower = self._linearize(z0, z_bar, goal)
             res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel())
@@ -346,7 +406,11 @@ class OsqpMpc:
             if status not in ("solved", "solved inaccurate"):
                 break
             v = res.x[: N * m].reshape(N, m)
-            slack = np.maximum(res.x[N * m :].reshape(N, self.o), 0.0) if used_slack else np.zeros((N, self.o))
+            slack, terminal_slack = np.zeros((N, self.o)), 0.0
+            if used_slack:
+                s_all = np.abs(res.x[N * m :])
+                slack = s_all[: N * self.o].reshape(N, self.o)
+                terminal_slack = float(np.max(s_all[N * self.o :], initial=0.0))
             z_new = self.predict(z0, v)
             step = np.max(np.abs(z_new[:, list(Z_POSITION)] - z_bar[:, list(Z_POSITION)]))
             z_bar = z_new
@@ -357,6 +421,7 @@ class OsqpMpc:
             v = v_bar
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0, ok)
+        plan = Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0, ok,
+                    terminal_slack)
         self.previous = plan
         return plan

@@ -23,7 +23,7 @@ import numpy as np
 from . import __version__
 from .controller import Cascade
 from .dfl import DFL, SingularDecouplingError
-from .mpc import OsqpMpc, build_problem
+from .mpc import OsqpMpc, build_problem, terminal_cbf_holds
 from .plant import Plant
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
@@ -91,6 +91,8 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
     lo, hi = plant.ctrl_range().T
     saturated = int(np.count_nonzero(np.any((trace.ctrl < lo) | (trace.ctrl > hi), axis=1)))
     contact_steps = int(np.count_nonzero(trace.contacts))
+    d = PRESETS[sc.vehicle.preset].arm_length
+    torques = d * np.abs(trace.ctrl[:, 1:])
     if reason is not None:
         outcome = "aborted"
     elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
@@ -130,6 +132,11 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "max_constraint_violation": worst(trace.violation),
         "max_slack": worst(trace.slack),
         "failed_solves": int(np.count_nonzero(~trace.ok)),
+        "slack_steps": int(np.count_nonzero(trace.used_slack)),
+        "terminal_horizon": c.terminal_horizon,
+        "terminal_cbf_failures": int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
+        "max_thrust": float(trace.ctrl[:, 0].max()) if len(trace.ctrl) else None,
+        "max_torque": torques.max(axis=0).tolist() if len(trace.ctrl) else None,
         "saturated_steps": saturated,
         "samples": len(trace.t),
         "physics_steps": len(trace.t_physics),
@@ -164,7 +171,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     problem = build_problem(
         delta=c.dt, horizon=c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r, v_max=(c.snap_max, c.yaw_acc_max),
         z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
-        spheres=constrained, slack_penalty=c.slack_penalty,
+        spheres=constrained, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon,
     )
     cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
@@ -210,6 +217,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
+            tr.used_slack[k] = plan.used_slack
+            tr.terminal_cbf[k] = terminal_cbf_holds(problem, plan.z[-1], cascade.z_ref)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
             tr.solve_time[k], tr.plan_z[k] = plan.solve_time, plan.z
             dfl_time = 0.0

@@ -72,6 +72,8 @@ class Controller(_Section):
     yaw_min: FiniteFloat = -2 * math.pi
     yaw_max: FiniteFloat = 2 * math.pi
     slack_penalty: Positive = 1e4
+    #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
+    terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
 
     @model_validator(mode="after")
     def _bounds_ordered(self):
