@@ -177,7 +177,7 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
     time.sleep(2.0)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1, err
+    assert proc.returncode == 1, (proc.returncode, err)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "aborted"
     assert summary["reason"] == ("interrupted (SIGTERM)" if sig == signal.SIGTERM else "interrupted")

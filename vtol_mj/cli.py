@@ -96,6 +96,10 @@ def _cmd_run(args) -> int:
         with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
                   file=sys.stderr, disable=None, leave=False) as bar:
             result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder)
+    except KeyboardInterrupt as err:  # before the closed loop started: nothing ran
+        recorder.close()
+        print(f"vtol-mj: interrupted ({err or 'SIGINT'}) before the run started", file=sys.stderr)
+        return 130
     except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
         recorder.close()
         if created is not None:
@@ -135,6 +139,45 @@ def _cmd_replay(args) -> int:
     return 0
 
 
+def _cmd_report(args) -> int:
+    from tqdm import tqdm
+
+    from . import report
+    from .runner import scene_for
+    from .scenario import ScenarioError, load_scenario
+
+    solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
+    bad = [s for s in solvers if s not in report.SOLVERS]
+    if bad or not solvers:
+        print(f"vtol-mj: --solvers: {','.join(bad) or '(empty)'} not in {','.join(report.SOLVERS)}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print("vtol-mj: --workers: must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-report"
+    if out.exists() and not out.is_dir():
+        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
+        return 2
+    n = len(report.variants()) * len(solvers)
+    with tqdm(total=n, unit="run", desc="report", file=sys.stderr) as bar:
+        results = report.run_set(scenario, solvers=solvers, workers=args.workers, progress=bar.update)
+    inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
+    rep = report.write(results, scenario, inflation, out, solvers)
+    for solver, claims in rep["claims"].items():
+        for c in claims:
+            print(f"[{solver}] {'yes' if c['reproduced'] else 'NO '}  {c['claim']}")
+    if rep["backends_agree"]:
+        a = rep["backends_agree"]
+        print(f"backends agree within {a['tolerance']} m: {'yes' if a['ok'] else 'NO'} (max gap {a['max_gap']:.4f} m)")
+    print(f"wrote {out}/REPORT.md, report.json and fig1a..e.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
     parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
@@ -157,6 +200,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="the .rrd to write (default: beside the log)")
     p.add_argument("--summary", action="store_true", help="print the summary re-derived from the log as JSON")
     p.set_defaults(func=_cmd_replay)
+    default = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+    q = sub.add_parser("report", help="reproduce the paper's Fig. 1 in MuJoCo: figures, report.json, REPORT.md")
+    q.add_argument("--out", help="output folder (default: a new folder under logs/)")
+    q.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
+    q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
+    q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
+    q.set_defaults(func=_cmd_report)
     return parser
 
 

@@ -5,7 +5,7 @@ Problem (eqs. cost, 42-2 .. 46), for the sample ``delta`` and horizon ``N``::
     min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
     s.t.  z_{k+1} = A_d z_k + B_d v_k,            z_0 = Phi(xbar) measured
           v_min <= v_k <= v_max
-          z_lo <= z_k[i] <= z_hi                  for i in (z1, z5, z9, z13)
+          z_lo <= z_k[i] <= z_hi                  for i in (z1, z5, z9, z13) and (z3, z7, z11)
           safety margin_k >= 0                    (cbf or ed, see :mod:`vtol_mj.safety`)
 
 ``Qbar`` is the DARE solution for ``(A_d, B_d, Q, R)``. The safety constraint is
@@ -64,8 +64,13 @@ class MpcProblem:
         Prediction horizon N.
     v_min, v_max : ndarray (4,)
         Bounds on ``v`` (snap in x, y, z [m/s^4]; yaw acceleration [rad/s^2]).
-    z_lo, z_hi : ndarray (4,)
-        Bounds on ``z1, z5, z9, z13`` (x, y, z [m], psi [rad]).
+    z_lo, z_hi : ndarray
+        Bounds on ``z[bounded]``.
+    bounded : tuple of int
+        Indices of the bounded states: ``z1, z5, z9, z13`` (x, y, z [m], psi [rad]; eq. 43-2),
+        then, when an acceleration bound is given, ``z3, z7, z11`` (x, y, z acceleration
+        [m/s^2]) — Assumption 2 made a constraint: bounded acceleration keeps the tilt below
+        pi/2 and the thrust above 0, where ``Abar`` is regular.
     safety : {"cbf", "ed"}
     gamma : float
         CBF decay ``0 < gamma <= 1`` (eq. 46).
@@ -95,6 +100,7 @@ class MpcProblem:
     spheres: Spheres
     slack_penalty: float
     terminal_horizon: int = 0
+    bounded: tuple[int, ...] = Z_OUTPUT
 
     @property
     def A_K(self) -> np.ndarray:
@@ -107,10 +113,10 @@ def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.nda
 
     Under the terminal law, ``e_i = A_K^i (z_N - z_ref)`` for i = 0..N_c; the inputs
     ``-K e_i`` must stay in ``[v_min, v_max]`` and the bounded outputs ``z1, z5, z9, z13`` of
-    ``e_i + z_ref`` in ``[z_lo, z_hi]``. ``T`` has ``8 (N_c + 1)`` rows (none if N_c = 0).
+    ``e_i + z_ref`` in ``[z_lo, z_hi]``. ``T`` has ``(4 + n_bounded) (N_c + 1)`` rows (none if N_c = 0).
     """
     n = problem.A.shape[0]
-    S = np.eye(n)[list(Z_OUTPUT)]
+    S = np.eye(n)[list(problem.bounded)]
     rows, lo, hi = [np.zeros((0, n))], [np.zeros(0)], [np.zeros(0)]
     M = np.eye(n)
     for _ in range(problem.terminal_horizon + 1 if problem.terminal_horizon > 0 else 0):
@@ -144,6 +150,7 @@ def build_problem(
     spheres: Spheres,
     slack_penalty: float,
     terminal_horizon: int = 0,
+    acc_max: tuple[float, float, float] | None = None,
 ) -> MpcProblem:
     """Discretize and derive the terminal ingredients once (Theorem 1).
 
@@ -153,7 +160,8 @@ def build_problem(
     the infinite-horizon cost of the terminal law (eq. 55-1).
     ``q_chain`` weighs (position, velocity, acceleration, jerk) of each of x, y, z;
     ``q_yaw`` (psi, psi_dot); ``r`` = (snap weight, yaw-acceleration weight);
-    ``v_max`` = (snap bound, yaw-acceleration bound), symmetric.
+    ``v_max`` = (snap bound, yaw-acceleration bound), symmetric; ``acc_max`` bounds
+    ``|z3|, |z7|, |z11|`` (None: no acceleration bound, the paper's form).
     """
     A, B = discretize(*linear_equivalent(), delta)
     Q = np.diag(np.concatenate([q_chain, q_chain, q_chain, q_yaw]))
@@ -163,9 +171,13 @@ def build_problem(
     A_K = A - B @ K
     Qbar = scipy.linalg.solve_discrete_lyapunov(A_K.T, Q + K.T @ R @ K)
     vmax = np.array([v_max[0]] * 3 + [v_max[1]])
+    bounded, lo, hi = Z_OUTPUT, np.asarray(z_lo, float), np.asarray(z_hi, float)
+    if acc_max is not None:
+        bounded = Z_OUTPUT + tuple(i + 2 for i in Z_POSITION)
+        lo, hi = np.concatenate([lo, -np.asarray(acc_max, float)]), np.concatenate([hi, np.asarray(acc_max, float)])
     return MpcProblem(
-        A, B, Q, R, Qbar, K, int(horizon), -vmax, vmax, np.asarray(z_lo, float), np.asarray(z_hi, float),
-        safety, float(gamma), spheres, float(slack_penalty), int(terminal_horizon),
+        A, B, Q, R, Qbar, K, int(horizon), -vmax, vmax, lo, hi,
+        safety, float(gamma), spheres, float(slack_penalty), int(terminal_horizon), tuple(bounded),
     )
 
 
@@ -207,7 +219,7 @@ def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarra
 def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, float]:
     """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds."""
     margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
-    bounded = z[1:, list(Z_OUTPUT)]
+    bounded = z[1:, list(problem.bounded)]
     bound_violation = np.maximum(problem.z_lo - bounded, bounded - problem.z_hi)
     worst = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
     return margin, worst
@@ -329,7 +341,7 @@ class OsqpMpc:
         self._GtQ = self.Gamma.T @ Qb
         H = self._GtQ @ self.Gamma + np.kron(np.eye(N), pr.R)
         H[np.abs(H) < 1e-14 * np.abs(H).max()] = 0.0  # the axes are decoupled: keep H block-sparse
-        bounded = [(k, i) for k in range(N) for i in Z_OUTPUT]
+        bounded = [(k, i) for k in range(N) for i in pr.bounded]
         self._Phi_b = np.array([self.Phi_N[k, i] for k, i in bounded])
         Gamma_b = np.array([Gamma[k, i].ravel() for k, i in bounded])
         self._lo_b, self._hi_b = np.tile(pr.z_lo, N), np.tile(pr.z_hi, N)

@@ -171,7 +171,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     problem = build_problem(
         delta=c.dt, horizon=c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r, v_max=(c.snap_max, c.yaw_acc_max),
         z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
-        spheres=constrained, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon,
+        spheres=constrained, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon, acc_max=c.acc_max,
     )
     cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))

@@ -69,9 +69,12 @@ class Controller(_Section):
     yaw_acc_max: Positive = 4.0
     position_min: Vec3 = (-50.0, -50.0, -50.0)
     position_max: Vec3 = (50.0, 50.0, 50.0)
+    #: Bound on |x, y, z acceleration| [m/s^2] (z3, z7, z11): keeps the tilt below pi/2 and the
+    #: thrust positive (Assumption 2). A very large value gives the paper's formulation.
+    acc_max: tuple[Positive, Positive, Positive] = (6.0, 6.0, 6.0)
     yaw_min: FiniteFloat = -2 * math.pi
     yaw_max: FiniteFloat = 2 * math.pi
-    slack_penalty: Positive = 1e4
+    slack_penalty: Positive = 1e6
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
     terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
 

@@ -1,0 +1,351 @@
+"""``vtol-mj report``: the paper's Fig. 1 (a)-(e) reproduced in MuJoCo, with its claims checked.
+
+Runs a set of variants of one base scenario (default ``scenarios/paper.toml``) on both MPC
+backends, in parallel processes, and writes ``fig1a.png`` .. ``fig1e.png``, ``report.json`` (one
+entry per run) and ``REPORT.md`` (each claim of the paper, the numbers, and whether physics
+reproduced it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Distance from the straight start-goal line that counts as "deviating" [m].
+DEVIATION = 0.1
+#: Largest allowed gap between the backends' minimum centre clearances [m].
+BACKEND_TOLERANCE = 0.02
+SOLVERS = ("osqp", "ipopt")
+NOISE_VARIANCE = 0.05
+NOISE_SEEDS = (0, 1, 2)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One run of the report: a name, the figure(s) it belongs to, and scenario overrides."""
+
+    name: str
+    figures: tuple[str, ...]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    terminal_horizon: int | None = None
+
+
+def variants() -> list[Variant]:
+    """The Fig. 1 set: (N, gamma) pairs, CBF vs ED, noise, errors, distances, and Theorem 1."""
+    out = []
+    for N in (10, 20):
+        for gamma in (0.05, 0.1, 0.3):
+            out.append(Variant(f"cbf-N{N}-g{gamma}", ("a", "b", "d", "e") if (N, gamma) == (20, 0.1) else ("a",),
+                               {"safety": "cbf", "horizon": N, "gamma": gamma}))
+        out.append(Variant(f"ed-N{N}", ("b", "e") if N == 20 else ("b",), {"safety": "ed", "horizon": N}))
+    for seed in NOISE_SEEDS:
+        out.append(Variant(f"cbf-N20-g0.1-noise-s{seed}", ("c", "d"),
+                           {"safety": "cbf", "horizon": 20, "gamma": 0.1, "noise_var": NOISE_VARIANCE, "seed": seed}))
+    out.append(Variant("cbf-N20-g0.1-terminal10", ("theorem",), {"safety": "cbf", "horizon": 20, "gamma": 0.1},
+                       terminal_horizon=10))
+    return out
+
+
+def _line_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points ``p`` (m, 3) from the segment a-b."""
+    ab = b - a
+    s = np.clip((p - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
+
+
+def _run_one(args: tuple) -> dict[str, Any]:
+    """Worker: one run; returns the report entry and the series the figures need."""
+    from .runner import run
+    from .scenario import from_dict, with_overrides
+
+    scenario, variant, solver = args
+    sc = with_overrides(scenario, solver=solver, **variant.overrides)
+    if variant.terminal_horizon is not None:
+        data = sc.model_dump()
+        data["controller"]["terminal_horizon"] = variant.terminal_horizon
+        sc = from_dict(data, "report", sc.source_text)
+    result = run(sc)
+    s, tr = result.summary, result.trace
+    start, goal = np.array(sc.start.position), np.array(sc.goal.position)
+    off = _line_distance(tr.position, start, goal)
+    onset = np.flatnonzero(off > DEVIATION)
+    late = tr.t_physics >= max(0.0, tr.t_physics[-1] - 5.0) if len(tr.t_physics) else np.zeros(0, bool)
+    entry = {
+        "name": f"{variant.name}-{solver}", "variant": variant.name, "figures": list(variant.figures),
+        "safety": s["safety"], "solver": s["solver"], "horizon": s["horizon"], "gamma": s["gamma"],
+        "noise_variance": s["noise_variance"], "seed": s["seed"], "terminal_horizon": s["terminal_horizon"],
+        "outcome": s["outcome"], "min_center_clearance": s["min_center_clearance"],
+        "min_geometric_clearance": s["min_geometric_clearance"], "contacts": s["contacts"],
+        "deviation_onset_s": float(tr.t_physics[onset[0]]) if len(onset) else None,
+        "max_deviation": float(off.max()) if len(off) else None,
+        "time_to_goal": s["time_to_goal"], "final_position_error": s["final_position_error"],
+        "rms_error_last_5s": float(np.sqrt(np.mean(np.sum((tr.position[late] - goal) ** 2, axis=1))))
+        if late.any() else None,
+        "solve_time_ms": s["solve_time_ms"], "step_time_ms": s["step_time_ms"],
+        "slack_steps": s["slack_steps"], "failed_solves": s["failed_solves"],
+        "terminal_cbf_failures": s["terminal_cbf_failures"], "max_prediction_error": s["max_prediction_error"],
+        "max_thrust": s["max_thrust"], "max_torque": s["max_torque"], "saturated_steps": s["saturated_steps"],
+    }
+    decimate = slice(None, None, max(1, sc.substeps // 5))
+    series = {"t": tr.t_physics[decimate].tolist(), "p": tr.position[decimate].tolist(),
+              "clearance": (np.linalg.norm(tr.position[decimate][:, None] - sc.spheres.centers, axis=2)
+                            - sc.spheres.radii).min(axis=1).tolist() if sc.spheres.count else []}
+    return {"entry": entry, "series": series}
+
+
+def run_set(scenario, *, solvers=SOLVERS, workers: int | None = None, progress=None) -> list[dict[str, Any]]:
+    """Run every variant on every solver, ``workers`` processes at a time (default: all cores)."""
+    jobs = [(scenario, v, solver) for v in variants() for solver in solvers]
+    workers = workers or os.cpu_count() or 1
+    results: list[dict[str, Any] | None] = [None] * len(jobs)
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = {pool.submit(_run_one, job): i for i, job in enumerate(jobs)}
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(futures):
+            results[futures[fut]] = fut.result()
+            if progress is not None:
+                progress()
+    return results  # type: ignore[return-value]
+
+
+# -- figures ------------------------------------------------------------------------------------
+def _obstacles(ax, scenario, inflation: float | None) -> None:
+    import matplotlib.patches as mpatches
+
+    for c, r in zip(scenario.spheres.centers, scenario.spheres.radii):
+        ax.add_patch(mpatches.Circle(c[:2], r, color="tab:red", alpha=0.35, lw=0, label="obstacle"))
+        if inflation:
+            ax.add_patch(mpatches.Circle(c[:2], r + inflation, fill=False, ls=":", color="tab:red",
+                                         label="obstacle + vehicle radius"))
+
+
+def _xy_axes(ax, scenario, inflation):
+    _obstacles(ax, scenario, inflation)
+    ax.plot(*scenario.start.position[:2], "o", color="tab:blue", ms=6, label="start")
+    ax.plot(*scenario.goal.position[:2], "*", color="tab:green", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+
+
+def _dedup_legend(ax, **kw):
+    handles, labels = ax.get_legend_handles_labels()
+    seen = {}
+    for h, l in zip(handles, labels):
+        seen.setdefault(l, h)
+    ax.legend(seen.values(), seen.keys(), **kw)
+
+
+def figures(results: list[dict[str, Any]], scenario, inflation: float, out: Path, solver: str = "osqp") -> list[Path]:
+    """Write fig1a.png .. fig1e.png (matplotlib, Agg) from the runs of one solver."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by = {r["entry"]["variant"]: r for r in results if r["entry"]["solver"] == solver}
+    paths = []
+
+    def save(fig, name):
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+        paths.append(path)
+
+    # (a) (N, gamma) pairs
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    _xy_axes(ax, scenario, inflation)
+    styles = {10: "--", 20: "-"}
+    colors = {0.05: "tab:purple", 0.1: "tab:blue", 0.3: "tab:orange"}
+    for name, r in by.items():
+        e = r["entry"]
+        if "a" in e["figures"]:
+            p = np.array(r["series"]["p"])
+            ax.plot(p[:, 0], p[:, 1], styles[e["horizon"]], color=colors[e["gamma"]],
+                    label=f"N = {e['horizon']}, gamma = {e['gamma']} (clearance {e['min_center_clearance']:.2f} m)")
+    ax.set_title("(a) MPC-CBF-DFL for (N, gamma) pairs")
+    _dedup_legend(ax, fontsize=7, loc="lower right")
+    save(fig, "fig1a.png")
+
+    # (b) CBF vs ED at the same N
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.5))
+    for ax, N in zip(axes, (10, 20)):
+        _xy_axes(ax, scenario, inflation)
+        for name, color in ((f"cbf-N{N}-g0.1", "tab:blue"), (f"ed-N{N}", "tab:gray")):
+            e, p = by[name]["entry"], np.array(by[name]["series"]["p"])
+            onset = e["deviation_onset_s"]
+            ax.plot(p[:, 0], p[:, 1], color=color,
+                    label=f"MPC-{e['safety'].upper()} (deviates at {onset:.2f} s)" if onset is not None
+                    else f"MPC-{e['safety'].upper()}")
+        ax.set_title(f"(b) MPC-CBF vs MPC-ED, N = {N}")
+        _dedup_legend(ax, fontsize=7, loc="lower right")
+    save(fig, "fig1b.png")
+
+    # (c) noise
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    _xy_axes(ax, scenario, inflation)
+    p = np.array(by["cbf-N20-g0.1"]["series"]["p"])
+    ax.plot(p[:, 0], p[:, 1], color="k", lw=2, label="noise-free")
+    for seed in NOISE_SEEDS:
+        p = np.array(by[f"cbf-N20-g0.1-noise-s{seed}"]["series"]["p"])
+        ax.plot(p[:, 0], p[:, 1], lw=0.8, alpha=0.8, label=f"noise variance {NOISE_VARIANCE}, seed {seed}")
+    ax.set_title("(c) MPC-CBF-DFL with Gaussian feedback noise")
+    _dedup_legend(ax, fontsize=7, loc="lower right")
+    save(fig, "fig1c.png")
+
+    # (d) x and y errors over time
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    goal = np.array(scenario.goal.position)
+    for name, color, label in (("cbf-N20-g0.1", "k", "noise-free"),
+                               (f"cbf-N20-g0.1-noise-s{NOISE_SEEDS[0]}", "tab:orange", f"noise {NOISE_VARIANCE}")):
+        t, p = np.array(by[name]["series"]["t"]), np.array(by[name]["series"]["p"])
+        ax.plot(t, p[:, 0] - goal[0], "--", color=color, label=f"x error, {label}")
+        ax.plot(t, p[:, 1] - goal[1], "-", color=color, label=f"y error, {label}")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("error [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title("(d) position errors (dashed: x, solid: y)")
+    ax.legend(fontsize=8)
+    save(fig, "fig1d.png")
+
+    # (e) distance to the obstacle over time
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, color in (("cbf-N20-g0.1", "tab:blue"), ("ed-N20", "tab:gray")):
+        r = by[name]
+        ax.plot(r["series"]["t"], r["series"]["clearance"], color=color,
+                label=f"MPC-{r['entry']['safety'].upper()}, N = 20 (min {r['entry']['min_center_clearance']:.3f} m)")
+    ax.axhline(0.0, color="tab:red", lw=1, label="obstacle surface")
+    ax.axhline(inflation, color="tab:red", lw=1, ls=":", label="vehicle bounding radius")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("centre clearance |p - c| - r [m]")
+    ax.grid(alpha=0.3)
+    ax.set_title("(e) distance to the obstacle, MPC-CBF vs MPC-ED")
+    ax.legend(fontsize=8)
+    save(fig, "fig1e.png")
+    return paths
+
+
+# -- claims -------------------------------------------------------------------------------------
+def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool, str]]:
+    """(claim, reproduced, evidence) for each claim of the paper, on one solver's runs."""
+    by = {e["variant"]: e for e in entries if e["solver"] == solver}
+    out = []
+
+    def cc(name):
+        return by[name]["min_center_clearance"]
+
+    def onset(name):
+        v = by[name]["deviation_onset_s"]
+        return math.inf if v is None else v
+
+    for N in (10, 20):
+        names = [f"cbf-N{N}-g{g}" for g in (0.05, 0.1, 0.3)]
+        margins = [cc(n) for n in names]
+        onsets = [onset(n) for n in names]
+        ok = all(a >= b - 1e-9 for a, b in zip(margins, margins[1:])) and all(
+            a <= b + 1e-9 for a, b in zip(onsets, onsets[1:]))
+        out.append((f"Smaller gamma gives earlier avoidance and a larger margin (N = {N})", ok,
+                    "gamma 0.05 / 0.1 / 0.3: clearance " + " / ".join(f"{m:.3f} m" for m in margins)
+                    + "; deviation onset " + " / ".join(f"{o:.2f} s" for o in onsets)))
+    short, long_ = cc("cbf-N10-g0.05"), cc("cbf-N20-g0.3")
+    out.append(("Smaller gamma allows a shorter horizon", short >= long_,
+                f"N = 10 with gamma = 0.05 keeps {short:.3f} m; N = 20 with gamma = 0.3 keeps {long_:.3f} m"))
+    for N in (10, 20):
+        c, e = f"cbf-N{N}-g0.1", f"ed-N{N}"
+        ok = onset(c) < onset(e) and cc(c) > cc(e)
+        out.append((f"MPC-CBF deviates earlier than MPC-ED at the same N (N = {N})", ok,
+                    f"onset CBF {onset(c):.2f} s vs ED {onset(e):.2f} s; clearance CBF {cc(c):.3f} m vs ED "
+                    f"{cc(e):.3f} m; ED outcome {by[e]['outcome']}"))
+    noisy = [by[f"cbf-N20-g0.1-noise-s{s}"] for s in NOISE_SEEDS]
+    ok = all(e["contacts"] == 0 and e["min_geometric_clearance"] > 0 for e in noisy)
+    out.append((f"Robust to Gaussian feedback noise of variance {NOISE_VARIANCE}", ok,
+                f"{len(noisy)} seeds: contacts {[e['contacts'] for e in noisy]}, min centre clearance "
+                f"{min(e['min_center_clearance'] for e in noisy):.3f} m, min geometric clearance "
+                f"{min(e['min_geometric_clearance'] for e in noisy):.3f} m"))
+    free = by["cbf-N20-g0.1"]
+    rms = [e["rms_error_last_5s"] for e in noisy]
+    ok = free["final_position_error"] < 0.05 and free["time_to_goal"] is not None
+    out.append(("Asymptotic convergence (noise-free), to a neighbourhood with noise", ok,
+                f"noise-free: final error {free['final_position_error']:.1e} m, within 0.05 m from "
+                f"{free['time_to_goal']} s; noisy: RMS error over the last 5 s "
+                + ", ".join(f"{v:.3f} m" for v in rms)))
+    t = by["cbf-N20-g0.1-terminal10"]
+    ok = t["failed_solves"] == 0 and t["slack_steps"] == 0
+    out.append(("Recursive feasibility (Theorem 1, terminal constraints over N_c = 10)", ok,
+                f"samples needing slack: {t['slack_steps']} (without terminal constraints: "
+                f"{free['slack_steps']}); failed solves {t['failed_solves']}; terminal CBF condition failed at "
+                f"{t['terminal_cbf_failures']} samples"))
+    return out
+
+
+def _backend_rows(entries):
+    by = {}
+    for e in entries:
+        by.setdefault(e["variant"], {})[e["solver"]] = e
+    return by
+
+
+def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, solvers=SOLVERS) -> dict[str, Any]:
+    """Figures, report.json and REPORT.md from the runs."""
+    out.mkdir(parents=True, exist_ok=True)
+    entries = [r["entry"] for r in results]
+    figures(results, scenario, inflation, out, solver=solvers[0])
+    claims = {solver: _claims(entries, solver) for solver in solvers}
+    rows = _backend_rows(entries)
+    agree = None
+    if len(solvers) > 1:
+        gaps = {v: abs(r[solvers[0]]["min_center_clearance"] - r[solvers[1]]["min_center_clearance"])
+                for v, r in rows.items() if all(s in r for s in solvers)}
+        agree = {"tolerance": BACKEND_TOLERANCE, "max_gap": max(gaps.values()), "gaps": gaps,
+                 "ok": all(g <= BACKEND_TOLERANCE for g in gaps.values())}
+    report = {"scenario": scenario.name, "solvers": list(solvers), "entries": entries,
+              "claims": {s: [{"claim": c, "reproduced": ok, "evidence": ev} for c, ok, ev in cl]
+                         for s, cl in claims.items()},
+              "backends_agree": agree}
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "REPORT.md").write_text(_markdown(report, rows, solvers, inflation))
+    return report
+
+
+def _markdown(report, rows, solvers, inflation) -> str:
+    lines = [f"# MPC-CBF-DFL in MuJoCo: the paper's Fig. 1 claims, checked ({report['scenario']})", "",
+             "Each run flies the base scenario in MuJoCo (RK4, 2 ms) with the DFL law at the physics rate; "
+             f"obstacles are constrained with the vehicle's bounding radius ({inflation:.2f} m) added. "
+             "Clearances are measured at every physics step against the real radius. "
+             f"Deviation onset: first time the vehicle is {DEVIATION} m from the straight start-goal line.", ""]
+    for solver in solvers:
+        lines += [f"## Claims ({solver})", "", "| claim | reproduced | evidence |", "| --- | --- | --- |"]
+        for c in report["claims"][solver]:
+            lines.append(f"| {c['claim']} | {'yes' if c['reproduced'] else '**no**'} | {c['evidence']} |")
+        lines.append("")
+    agree = report["backends_agree"]
+    if agree:
+        lines += ["## Backends agree", "",
+                  f"Largest gap between the minimum centre clearances of {solvers[0]} and {solvers[1]}: "
+                  f"{agree['max_gap']:.4f} m (tolerance {agree['tolerance']} m): "
+                  f"{'within' if agree['ok'] else '**outside**'} tolerance.", ""]
+    header = ["variant"] + [f"{s} {k}" for s in solvers for k in ("clearance [m]", "onset [s]", "solve median [ms]")]
+    lines += ["## Runs", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    for v, r in rows.items():
+        cells = [v]
+        for s in solvers:
+            e = r.get(s)
+            if e is None:
+                cells += ["-"] * 3
+                continue
+            onset = "-" if e["deviation_onset_s"] is None else f"{e['deviation_onset_s']:.2f}"
+            cells += [f"{e['min_center_clearance']:.3f}", onset, f"{e['solve_time_ms']['median']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Figures: fig1a.png (N, gamma pairs), fig1b.png (CBF vs ED), fig1c.png (noise), "
+              "fig1d.png (x, y errors), fig1e.png (distance to the obstacle).", ""]
+    return "\n".join(lines)
