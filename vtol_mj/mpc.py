@@ -186,8 +186,9 @@ class Plan:
     """One MPC solution.
 
     ``z`` (N+1, 14) starts at the measured ``z_0``; ``v`` (N, 4); ``slack`` (N, n_obs)
-    on the safety rows; ``margin`` (N, n_obs) exact safety margins of the plan;
-    ``violation`` = worst exact violation of safety and state bounds (>= 0).
+    on the safety rows; ``terminal_slack`` the largest on the bound and terminal rows;
+    ``margin`` (N, n_obs) exact safety margins of the plan; ``violation`` = worst exact
+    violation of safety and state bounds (>= 0).
     """
 
     z: np.ndarray
@@ -204,7 +205,7 @@ class Plan:
 
     @property
     def used_slack(self) -> bool:
-        """Whether the constraints (safety or terminal) could only be met with slack."""
+        """Whether the constraints (safety, bounds or terminal) could only be met with slack."""
         return bool(self.slack.max(initial=0.0) > 0.0 or self.terminal_slack > 0.0)
 
 
@@ -321,10 +322,10 @@ class OsqpMpc:
     The states are eliminated (``Z = Phi_N z_0 + Gamma V``): the decision is the
     input sequence ``V``, and the Hessian ``Gamma' Qb Gamma + R`` is well
     conditioned (the sparse form, with ``B_d`` entries of ``delta^4 / 24``, is not).
-    Each SCP iteration first solves the QP with the linearized safety constraints
-    as hard constraints; only when that QP is infeasible is it solved again with a
-    slack per safety row under the penalty ``slack_penalty / 2 * |s|^2``, so slack
-    is used exactly when the constraints cannot be met. Two OSQP problems with
+    Each SCP iteration first solves the QP with every constraint hard; only when that QP
+    is infeasible is it solved again with a slack on every safety, state-bound and
+    terminal row under the penalty ``slack_penalty / 2 * |s|^2`` (the input box stays hard),
+    so slack is used exactly when the constraints cannot be met. Two OSQP problems with
     fixed sparsity patterns are set up once; iterations update values only.
     """
 
@@ -357,9 +358,9 @@ class OsqpMpc:
                 r += [k * o + j] * len(vcols)
                 c += vcols
         self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
-        kw = dict(eps=eps, max_iter=max_qp_iter, soft_linear=self.n_terminal)
+        kw = dict(eps=eps, max_iter=max_qp_iter, soft_linear=len(linear))
         self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
-        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw) if o or self.n_terminal else None
+        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw)
         self.previous: Plan | None = None
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -422,7 +423,7 @@ class OsqpMpc:
             if used_slack:
                 s_all = np.abs(res.x[N * m :])
                 slack = s_all[: N * self.o].reshape(N, self.o)
-                terminal_slack = float(np.max(s_all[N * self.o :], initial=0.0))
+                terminal_slack = float(np.max(s_all[N * self.o :], initial=0.0))  # bounds and terminal rows
             z_new = self.predict(z0, v)
             step = np.max(np.abs(z_new[:, list(Z_POSITION)] - z_bar[:, list(Z_POSITION)]))
             z_bar = z_new

@@ -236,8 +236,8 @@ def figures(results: list[dict[str, Any]], scenario, inflation: float, out: Path
 
 
 # -- claims -------------------------------------------------------------------------------------
-def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool, str]]:
-    """(claim, reproduced, evidence) for each claim of the paper, on one solver's runs."""
+def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool, str, str]]:
+    """(claim, reproduced, evidence, why not) for each claim of the paper, on one solver's runs."""
     by = {e["variant"]: e for e in entries if e["solver"] == solver}
     out = []
 
@@ -248,43 +248,76 @@ def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool,
         v = by[name]["deviation_onset_s"]
         return math.inf if v is None else v
 
+    def fate(name):
+        e = by[name]
+        return f"{name}: {e['outcome']}, slack at {e['slack_steps']} samples, {e['contacts']} contact steps"
+
     for N in (10, 20):
         names = [f"cbf-N{N}-g{g}" for g in (0.05, 0.1, 0.3)]
-        margins = [cc(n) for n in names]
-        onsets = [onset(n) for n in names]
-        ok = all(a >= b - 1e-9 for a, b in zip(margins, margins[1:])) and all(
-            a <= b + 1e-9 for a, b in zip(onsets, onsets[1:]))
-        out.append((f"Smaller gamma gives earlier avoidance and a larger margin (N = {N})", ok,
+        margins, onsets = [cc(n) for n in names], [onset(n) for n in names]
+        margin_ok = all(a >= b - 1e-9 for a, b in zip(margins, margins[1:]))
+        onset_ok = all(a <= b + 1e-9 for a, b in zip(onsets, onsets[1:]))
+        why = ""
+        if not (margin_ok and onset_ok):
+            why = ("the margin " + ("does" if margin_ok else "does not") + " grow as gamma shrinks, the onset "
+                   + ("does" if onset_ok else "does not") + " come earlier. "
+                   + ("At N = 10 the horizon (0.5 s) is shorter than the time the snap- and acceleration-bounded "
+                      "position chain needs to turn away, so the linearized constraints become infeasible and the "
+                      "slack, not gamma, shapes the path (" + "; ".join(fate(n) for n in names) + ")."
+                      if N == 10 else "; ".join(fate(n) for n in names)))
+        out.append((f"Smaller gamma gives earlier avoidance and a larger margin (N = {N})", margin_ok and onset_ok,
                     "gamma 0.05 / 0.1 / 0.3: clearance " + " / ".join(f"{m:.3f} m" for m in margins)
-                    + "; deviation onset " + " / ".join(f"{o:.2f} s" for o in onsets)))
+                    + "; deviation onset " + " / ".join(f"{o:.2f} s" for o in onsets), why))
     short, long_ = cc("cbf-N10-g0.05"), cc("cbf-N20-g0.3")
-    out.append(("Smaller gamma allows a shorter horizon", short >= long_,
-                f"N = 10 with gamma = 0.05 keeps {short:.3f} m; N = 20 with gamma = 0.3 keeps {long_:.3f} m"))
+    ok = short >= long_ and by["cbf-N10-g0.05"]["contacts"] == 0
+    out.append(("Smaller gamma allows a shorter horizon", ok,
+                f"N = 10 with gamma = 0.05 keeps {short:.3f} m ({by['cbf-N10-g0.05']['outcome']}); N = 20 with "
+                f"gamma = 0.3 keeps {long_:.3f} m; N = 10 with gamma = 0.3: {by['cbf-N10-g0.3']['outcome']}",
+                "" if ok else fate("cbf-N10-g0.05")))
     for N in (10, 20):
         c, e = f"cbf-N{N}-g0.1", f"ed-N{N}"
         ok = onset(c) < onset(e) and cc(c) > cc(e)
+        why = "" if ok else (
+            f"CBF keeps the larger margin ({cc(c):.3f} vs {cc(e):.3f} m) but leaves the straight line later "
+            f"({onset(c):.2f} vs {onset(e):.2f} s). Its constraints needed slack at {by[c]['slack_steps']} samples: "
+            "the 0.5 s horizon cannot hold the avoidance manoeuvre of the snap-driven position chain, so the early, "
+            f"gradual deviation the paper describes does not form; {fate(e)}" if cc(c) > cc(e)
+            else "; ".join(fate(n) for n in (c, e)))
         out.append((f"MPC-CBF deviates earlier than MPC-ED at the same N (N = {N})", ok,
                     f"onset CBF {onset(c):.2f} s vs ED {onset(e):.2f} s; clearance CBF {cc(c):.3f} m vs ED "
-                    f"{cc(e):.3f} m; ED outcome {by[e]['outcome']}"))
+                    f"{cc(e):.3f} m; ED outcome {by[e]['outcome']}", why))
     noisy = [by[f"cbf-N20-g0.1-noise-s{s}"] for s in NOISE_SEEDS]
     ok = all(e["contacts"] == 0 and e["min_geometric_clearance"] > 0 for e in noisy)
     out.append((f"Robust to Gaussian feedback noise of variance {NOISE_VARIANCE}", ok,
                 f"{len(noisy)} seeds: contacts {[e['contacts'] for e in noisy]}, min centre clearance "
                 f"{min(e['min_center_clearance'] for e in noisy):.3f} m, min geometric clearance "
-                f"{min(e['min_geometric_clearance'] for e in noisy):.3f} m"))
+                f"{min(e['min_geometric_clearance'] for e in noisy):.3f} m",
+                "" if ok else "; ".join(fate(f"cbf-N20-g0.1-noise-s{s}") for s in NOISE_SEEDS)))
     free = by["cbf-N20-g0.1"]
-    rms = [e["rms_error_last_5s"] for e in noisy]
     ok = free["final_position_error"] < 0.05 and free["time_to_goal"] is not None
-    out.append(("Asymptotic convergence (noise-free), to a neighbourhood with noise", ok,
-                f"noise-free: final error {free['final_position_error']:.1e} m, within 0.05 m from "
-                f"{free['time_to_goal']} s; noisy: RMS error over the last 5 s "
-                + ", ".join(f"{v:.3f} m" for v in rms)))
+    out.append(("Asymptotic convergence (noise-free)", ok,
+                f"final error {free['final_position_error']:.1e} m; within 0.05 m of the goal from "
+                f"{free['time_to_goal']:.2f} s on" if ok else f"final error {free['final_position_error']:.3f} m",
+                "" if ok else fate("cbf-N20-g0.1")))
+    sigma = math.sqrt(NOISE_VARIANCE)
+    rms = [e["rms_error_last_5s"] for e in noisy]
+    ok = all(v is not None and v <= 10 * sigma for v in rms)
+    out.append(("With noise, convergence to a neighbourhood of the goal (RMS error over the last 5 s "
+                f"within 10 noise standard deviations, {10 * sigma:.2f} m)", ok,
+                "RMS error over the last 5 s: " + ", ".join(f"{v:.3f} m" for v in rms)
+                + f" (noise standard deviation {sigma:.3f} per state)",
+                "" if ok else "; ".join(fate(f"cbf-N20-g0.1-noise-s{s}") for s in NOISE_SEEDS)))
     t = by["cbf-N20-g0.1-terminal10"]
     ok = t["failed_solves"] == 0 and t["slack_steps"] == 0
     out.append(("Recursive feasibility (Theorem 1, terminal constraints over N_c = 10)", ok,
                 f"samples needing slack: {t['slack_steps']} (without terminal constraints: "
                 f"{free['slack_steps']}); failed solves {t['failed_solves']}; terminal CBF condition failed at "
-                f"{t['terminal_cbf_failures']} samples"))
+                f"{t['terminal_cbf_failures']} samples",
+                "" if ok else "Theorem 1 assumes the terminal set is safe-invariant (H((A_d + B_d K) z) >= "
+                "(1 - gamma) H(z) on Z_f), but neither the paper's problem nor this one constrains the terminal "
+                f"state to it: the condition failed at {t['terminal_cbf_failures']} terminal states. And the "
+                "first-order expansion of the concave term -(1 - gamma) H(p_k) is not conservative, so a plan "
+                "can violate the exact constraint slightly and the next linearized problem can be infeasible."))
     return out
 
 
@@ -309,7 +342,7 @@ def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, 
         agree = {"tolerance": BACKEND_TOLERANCE, "max_gap": max(gaps.values()), "gaps": gaps,
                  "ok": all(g <= BACKEND_TOLERANCE for g in gaps.values())}
     report = {"scenario": scenario.name, "solvers": list(solvers), "entries": entries,
-              "claims": {s: [{"claim": c, "reproduced": ok, "evidence": ev} for c, ok, ev in cl]
+              "claims": {s: [{"claim": c, "reproduced": ok, "evidence": ev, "why_not": why} for c, ok, ev, why in cl]
                          for s, cl in claims.items()},
               "backends_agree": agree}
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
@@ -328,6 +361,11 @@ def _markdown(report, rows, solvers, inflation) -> str:
         for c in report["claims"][solver]:
             lines.append(f"| {c['claim']} | {'yes' if c['reproduced'] else '**no**'} | {c['evidence']} |")
         lines.append("")
+        misses = [c for c in report["claims"][solver] if not c["reproduced"]]
+        if misses:
+            lines += [f"Where physics disagrees ({solver}):", ""]
+            lines += [f"- *{c['claim']}*: {c['why_not']}" for c in misses]
+            lines.append("")
     agree = report["backends_agree"]
     if agree:
         lines += ["## Backends agree", "",
