@@ -18,7 +18,7 @@ def problem(safety="cbf", horizon=20, spheres=None, gamma=0.1):
     spheres = spheres or Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42]))
     return build_problem(delta=DT, horizon=horizon, q_chain=(1, 1, 0.2, 0.01), q_yaw=(1, 0.5), r=(0.01, 0.1),
                          v_max=(40, 4), z_lo=[-50, -50, -50, -7], z_hi=[50, 50, 50, 7], safety=safety, gamma=gamma,
-                         spheres=spheres, slack_penalty=1e4)
+                         spheres=spheres, slack_penalty=1e6)
 
 
 def test_zoh_discretization_closed_form():
@@ -153,7 +153,8 @@ def test_mpc_from_rest_is_feasible_without_slack():
     assert plan.ok and plan.status == "solved"
     assert plan.slack.max() == 0.0
     assert plan.violation < 1e-3
-    assert np.all(plan.v <= pr.v_max + 1e-6) and np.all(plan.v >= pr.v_min - 1e-6)
+    # OSQP's primal tolerance: eps_abs + eps_rel * |v| = 1e-6 + 1e-6 * 40
+    assert np.all(plan.v <= pr.v_max + 4.1e-5) and np.all(plan.v >= pr.v_min - 4.1e-5)
 
 
 def test_tie_break_for_a_goal_straight_above():

@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
     r.add_argument("scenario", help="scenario TOML file")
     r.add_argument("--safety", help="cbf or ed")
-    r.add_argument("--solver", help="MPC backend (osqp)")
+    r.add_argument("--solver", help="MPC backend: osqp (fast, sequential convexification) or ipopt (exact QCQP)")
     r.add_argument("--horizon", type=int, help="prediction horizon N")
     r.add_argument("--gamma", type=float, help="CBF decay, 0 < gamma <= 1")
     r.add_argument("--noise-var", type=float, dest="noise_var", help="feedback noise variance")

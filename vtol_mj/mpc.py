@@ -330,7 +330,7 @@ class OsqpMpc:
     """
 
     def __init__(self, problem: MpcProblem, *, scp_tol: float = 1e-4, scp_max_iter: int = 10,
-                 eps: float = 1e-6, max_qp_iter: int = 2000):
+                 eps: float = 1e-6, max_qp_iter: int = 4000):
         self.problem = pr = problem
         self.scp_tol, self.scp_max_iter = scp_tol, scp_max_iter
         N, m, o = pr.horizon, N_V, pr.spheres.count
@@ -376,8 +376,11 @@ class OsqpMpc:
         pr, N = self.problem, self.N
         if self.o == 0:
             return np.zeros(0), np.zeros(0)
-        pts = tie_broken_points(z_bar[:, list(Z_POSITION)], pr.spheres, goal)  # (N+1, o, 3)
-        g, h0 = linearize_barrier(pts, pr.spheres)
+        p_bar = z_bar[:, list(Z_POSITION)]
+        # H(p_{k+1}) is expanded about the tie-broken points: conservative for any point. The
+        # concave -(1 - gamma) H(p_k) is expanded about the plan itself, so that the rows are exact
+        # at a fixed point of the iteration.
+        g, h0 = linearize_barrier(tie_broken_points(p_bar, pr.spheres, goal), pr.spheres)  # (N+1, o, 3), (N+1, o)
         p_free = np.vstack([z0[list(Z_POSITION)], (self.Phi_N[:, list(Z_POSITION)] @ z0)])  # (N+1, 3)
         a = g[1:]  # (N, o, 3) on p_{k+1}
         lower = -h0[1:] - np.einsum("koi,ki->ko", a, p_free[1:])
@@ -385,8 +388,9 @@ class OsqpMpc:
         if pr.safety == "cbf":
             decay = 1.0 - pr.gamma
             lower[0] += decay * barrier(p_free[0], pr.spheres)  # p_0 is measured: H(p_0) is exact
-            b = -decay * g[1:N]  # on p_k, k = 1..N-1
-            lower[1:] -= -decay * h0[1:N] + np.einsum("koi,ki->ko", b, p_free[1:N])
+            g_k, h0_k = linearize_barrier(np.repeat(p_bar[1:N, None, :], self.o, axis=1), pr.spheres)
+            b = -decay * g_k  # on p_k, k = 1..N-1
+            lower[1:] -= -decay * h0_k + np.einsum("koi,ki->ko", b, p_free[1:N])
             coef[1:] += np.einsum("koi,kiv->kov", b, self._Gamma_p[:-1])
         scale = 1.0 / np.maximum(np.linalg.norm(a, axis=2), 1e-6)
         flat = (coef * scale[..., None]).reshape(N * self.o, -1)

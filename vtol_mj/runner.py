@@ -25,6 +25,7 @@ from .controller import Cascade
 from .dfl import DFL, SingularDecouplingError
 from .mpc import OsqpMpc, build_problem, terminal_cbf_holds
 from .plant import Plant
+from .qcqp import IpoptMpc
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
 from .scene import Scene, compose
@@ -32,6 +33,8 @@ from .trace import Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
 OUTCOMES = ("reached", "collided", "timeout", "aborted")
+#: MPC backends by ``controller.solver``: both consume the same :class:`~vtol_mj.mpc.MpcProblem`.
+BACKENDS = {"osqp": OsqpMpc, "ipopt": IpoptMpc}
 log = logging.getLogger(__name__)
 
 
@@ -173,7 +176,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
         spheres=constrained, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon, acc_max=c.acc_max,
     )
-    cascade = Cascade(dfl_for(vehicle), OsqpMpc(problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
+    cascade = Cascade(dfl_for(vehicle), BACKENDS[c.solver](problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
     start_pose = plant.pose().copy()
     for j in range(real.count):

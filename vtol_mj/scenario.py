@@ -57,7 +57,7 @@ class Controller(_Section):
     """MPC settings; see ``vtol_mj.mpc.build_problem`` for the weights' meaning."""
 
     safety: Literal["cbf", "ed"] = "cbf"
-    solver: Literal["osqp"] = "osqp"
+    solver: Literal["osqp", "ipopt"] = "osqp"
     horizon: Annotated[int, Field(ge=1, le=500)] = 20
     gamma: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
     dt: Positive = 0.05

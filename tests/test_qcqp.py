@@ -1,0 +1,155 @@
+"""IpoptMpc: the exact QCQP on IPOPT, against the unconstrained optimum and against OsqpMpc."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.linalg
+from test_mpc import problem
+
+from vtol_mj.controller import goal_state
+from vtol_mj.dfl import Z_POSITION
+from vtol_mj.mpc import OsqpMpc, prediction_matrices
+from vtol_mj.qcqp import IpoptMpc
+from vtol_mj.safety import Spheres, tie_broken_points
+
+P = list(Z_POSITION)
+START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)
+CENTER, REAL_RADIUS, RADIUS = np.array([3.5, 3.5, 0.0]), 1.0, 1.42
+
+
+def cost(pr, z, v, z_ref):
+    """``sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_k |v_k|_R^2``."""
+    e = z[1:] - z_ref
+    return (np.einsum("ki,ij,kj->", e[:-1], pr.Q, e[:-1]) + e[-1] @ pr.Qbar @ e[-1]
+            + np.einsum("ki,ij,kj->", v, pr.R, v))
+
+
+def osqp_sequence(pr, n, start=START):
+    """States ``z_0..z_{n-1}`` and plans of OsqpMpc fed back through the model from ``start``."""
+    mpc, z, states, plans = OsqpMpc(pr), start, [], []
+    for _ in range(n):
+        plan = mpc.solve(z, ORIGIN, ORIGIN[P])
+        states.append(z), plans.append(plan)
+        z = plan.z[1]
+    return states, plans
+
+
+@pytest.mark.parametrize("safety", ["cbf", "ed"])
+@pytest.mark.parametrize("spheres", [Spheres(np.array([[90.0, 90.0, 90.0]]), np.array([1.0])),
+                                     Spheres(np.zeros((0, 3)), np.zeros(0))], ids=["far", "none"])
+def test_unconstrained_plan_is_the_condensed_optimum(safety, spheres):
+    """Inactive safety: the plan solves ``(Gamma' Qb Gamma + Rb) V = -Gamma' Qb (Phi_N z_0 - z_ref)``.
+
+    IPOPT stops at a KKT residual of ``tol = 1e-8`` on a cost whose Hessian in V has smallest
+    eigenvalue ``2 * 0.01`` (``2 R``, condition ~135), so V (entries up to 16) is off by at most
+    ~5e-7: asserted 1e-6, and 1e-7 on the states (measured 7e-8 and 8e-9 with a far obstacle,
+    whose rows IPOPT's final barrier term still sees; 1e-9 with none).
+    """
+    pr = problem(safety, spheres=spheres)
+    N = pr.horizon
+    z0 = goal_state([1.0, -0.5, 0.3], 0.4)
+    z0[[1, 6, 13]] = [0.5, -0.3, 0.2]
+    z_ref = goal_state([0.2, 0.1, 0.0], 0.0)
+    Phi_N, Gamma = prediction_matrices(pr)
+    Gamma = Gamma.reshape(N * 14, N * 4)
+    Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
+    H = Gamma.T @ Qb @ Gamma + np.kron(np.eye(N), pr.R)
+    V = np.linalg.solve(H, -Gamma.T @ Qb @ ((Phi_N @ z0).ravel() - np.tile(z_ref, N))).reshape(N, 4)
+    assert np.all(np.abs(V) < pr.v_max)  # the box is inactive too
+    mpc = IpoptMpc(pr)
+    plan = mpc.solve(z0, z_ref, z_ref[P])
+    assert plan.ok and plan.iterations == 1 and plan.qp_iterations > 0 and mpc.previous is plan
+    assert plan.z.shape == (N + 1, 14) and plan.v.shape == (N, 4)
+    assert plan.slack.shape == plan.margin.shape == (N, spheres.count)
+    np.testing.assert_allclose(plan.v, V, atol=1e-6)
+    np.testing.assert_allclose(plan.z, mpc.predict(z0, V), atol=1e-7)
+    assert plan.violation == 0.0 and np.all(plan.slack < 1e-8)
+
+
+def _head_on(pr, path):
+    return not np.array_equal(tie_broken_points(path, pr.spheres, ORIGIN[P])[:, 0], path)
+
+
+@pytest.mark.parametrize("safety", ["cbf", "ed"])
+def test_exact_constraints_and_agreement_with_osqp(safety):
+    """IPOPT (cold) from the states of OsqpMpc's sequence from (7, 6, 0), every other sample to 60.
+
+    Compared where neither backend's head-on tie-break is engaged (OSQP's plan and IPOPT's
+    cold guess both off the obstacle-goal line), so both solve the exact problem. Where OSQP's
+    plan is exactly feasible (violation < 1e-6, no slack), so is IPOPT's, without slack, and
+    its cost is not above OSQP's beyond what such a violation buys (multiplier ~1e3 per m^2,
+    so ~1e-3 on costs ~2e3: relative 1e-6). OSQP's SCP fixed point is then a KKT point of the
+    same exact problem: the positions agree to what its stopping rule leaves (the plan moved
+    < 1e-4 m in the last iteration; the distance to the fixed point, largest at the horizon's end,
+    measured up to 1.1e-3 m: asserted 2e-3 m).
+    """
+    pr = problem(safety)
+    states, plans = osqp_sequence(pr, 61, goal_state([7.0, 6.0, 0.0], 0.0))  # off the head-on line
+    compared = active = 0
+    for k in range(0, 61, 2):
+        mpc = IpoptMpc(pr)
+        plan, ref = mpc.solve(states[k], ORIGIN, ORIGIN[P]), plans[k]
+        assert plan.ok, k
+        cold_guess = mpc.predict(states[k], np.zeros((pr.horizon, 4)))[1:, P]
+        if ref.violation < 1e-6 and ref.slack.max() == 0.0 and not _head_on(pr, ref.z[1:, P]) \
+                and not _head_on(pr, cold_guess):
+            assert plan.violation < 1e-6 and np.all(plan.slack < 1e-8), k
+            assert cost(pr, plan.z, plan.v, ORIGIN) <= cost(pr, ref.z, ref.v, ORIGIN) * (1 + 1e-6), k
+            np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=2e-3)
+            compared += 1
+            active += plan.margin.min() < 1e-6
+    assert compared >= 3 and active >= 3  # the comparison covers active safety constraints
+
+
+def test_head_on_optimum_is_symmetric_without_the_tie_break():
+    """On the obstacle-goal line the exact optimum brakes straight in front of the obstacle.
+
+    At rest at (5.5, 5.5, 0) the CBF rows are active; from an initial guess pushed sideways the
+    exact plan (tie-break off: ``goal`` given off the line) comes back to ``x_k = y_k``. With the
+    tie-break (the real goal) the plan leaves the line counterclockwise, as OsqpMpc's does.
+    """
+    pr, z0 = problem("cbf"), goal_state([5.5, 5.5, 0.0], 0.0)
+    off_line = np.array([100.0, -100.0, 0.0])
+    mpc = IpoptMpc(pr)
+    plan = mpc.solve(z0, ORIGIN, off_line)
+    assert plan.ok and plan.violation < 1e-6 and plan.margin.min() < 1e-6
+    v = plan.v + np.array([0.0, 10.0, 0.0, 0.0])
+    mpc.previous = dataclasses.replace(plan, v=v, z=mpc.predict(z0, v))
+    again = mpc.solve(z0, ORIGIN, off_line)
+    assert again.ok
+    np.testing.assert_allclose(again.z[:, 0], again.z[:, 4], atol=1e-9)
+    np.testing.assert_allclose(again.z, plan.z, atol=1e-6)
+    broken = IpoptMpc(pr).solve(z0, ORIGIN, ORIGIN[P])
+    assert broken.ok and broken.violation < 1e-6
+    assert np.all(broken.z[-1, 4] - broken.z[-1, 0] > 0.01)  # counterclockwise: y > x seen from the goal
+
+
+@pytest.mark.parametrize("safety", ["cbf", "ed"])
+def test_closed_loop_clearance_matches_osqp(safety):
+    """The paper's sequence (150 samples fed back through the model), OSQP against IPOPT.
+
+    Both backends apply the same head-on tie-break, so IPOPT runs from (7, 7, 0) too. Every
+    IPOPT sample meets the exact constraint, so every fed-back position stays outside the
+    constrained radius 1.42, and the two minimum clearances |p - c| - 1 agree within 0.02 m.
+    """
+    pr = problem(safety)
+    states, _ = osqp_sequence(pr, 150)
+    clearance = np.linalg.norm(np.array(states)[:, P] - CENTER, axis=1) - REAL_RADIUS
+    mpc, z, ours = IpoptMpc(pr), START, []
+    for _ in range(150):
+        ours.append(np.linalg.norm(z[P] - CENTER) - REAL_RADIUS)
+        plan = mpc.solve(z, ORIGIN, ORIGIN[P])
+        assert plan.ok and plan.violation < 1e-6 and np.all(plan.slack < 1e-8)
+        z = plan.z[1]
+    assert np.linalg.norm(z[P]) < 0.1  # past the obstacle, at the goal
+    assert min(ours) >= RADIUS - REAL_RADIUS - 1e-6
+    print(f"min clearance OSQP {clearance.min():.4f} m, IPOPT {min(ours):.4f} m")
+    assert abs(min(ours) - clearance.min()) < 0.02
+
+
+def test_failure_keeps_the_iterate():
+    """An iteration limit is a failure (ok False) that still returns IPOPT's finite iterate."""
+    plan = IpoptMpc(problem(), max_iter=1).solve(START, ORIGIN, ORIGIN[P])
+    assert not plan.ok and plan.status == "Maximum_Iterations_Exceeded"
+    assert np.all(np.isfinite(plan.z)) and np.all(plan.slack >= 0.0)

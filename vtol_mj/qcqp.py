@@ -1,0 +1,182 @@
+"""The exact MPC of :class:`~vtol_mj.mpc.MpcProblem` as a QCQP on IPOPT (through CasADi).
+
+Unlike :class:`~vtol_mj.mpc.OsqpMpc`, ``H`` is not linearized: the safety rows are the
+exact quadratic margins of :func:`~vtol_mj.safety.constraint_margin`, with one slack per row
+under an L1 exact penalty, so the NLP is never infeasible::
+
+    min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
+          + slack_penalty sum_{k,j} s_kj
+    s.t.  z_{k+1} = A_d z_k + B_d v_k,  z_0 measured       (k = 0..N-1)
+          v_min <= v_k <= v_max,  z_lo <= z_k[Z_OUTPUT] <= z_hi,  s_kj >= 0
+          margin_kj / (2 r_j) + s_kj >= 0                  (cbf: H(p_{k+1}) - (1 - gamma) H(p_k); ed: H(p_{k+1}))
+
+Sparse formulation: the states ``z_1..z_N`` are decisions next to ``v`` and ``s``, with
+the dynamics as equality constraints. Against the condensed one (``Z = Phi_N z_0 + Gamma V``,
+decisions ``V, s``), measured at N = 20 on the paper's sequence, it costs about 1 ms per
+IPOPT iteration instead of 1.5 (the Hessian and Jacobians stay sparse: a safety row touches
+three states instead of up to 3(k+1) inputs, and the output bounds are simple bounds instead
+of 4N general rows), is faster cold (8.5 against 12 ms median) and as fast warm (4 ms), and
+builds in 0.1 s instead of 0.5 s. IPOPT is a Newton method: the ``delta^4 / 24`` entries of
+``B_d`` that make the sparse form hard for OSQP do not hurt it.
+
+The NLP is built once, with ``z_0`` and ``z_ref`` as parameters. Each solve is warm started
+from the previous solution shifted by one sample, primal and dual (IPOPT's
+``warm_start_init_point`` with ``mu_init = 1e-6``), the slacks at the guess's own violation:
+about half the iterations of a cold start (2-5 against 7-11 on the paper's sequence).
+
+On the obstacle-goal line (the paper's start (7, 7, 0), goal at the origin, obstacle at
+(3.5, 3.5, 0)) the exact problem is symmetric and its optimum is the symmetric plan that
+brakes in front of the obstacle: IPOPT returns it from every initial guess tried (OsqpMpc's
+plans, the plan turned by up to 45 deg, random input sequences), and the closed loop stalls
+until rounding breaks the symmetry. IPOPT solves that problem as posed; ``goal`` (which
+:class:`~vtol_mj.mpc.OsqpMpc` uses for its tie-break) is ignored.
+"""
+
+from __future__ import annotations
+
+import time
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from .dfl import N_Z, Z_POSITION
+from .mpc import N_V, MpcProblem, Plan, exact_violation, prediction_matrices, shift, terminal_constraints
+from .safety import barrier, linearize_barrier, tie_broken_points
+
+SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
+    """The NLP over ``w = (z_1..z_N, v_0..v_{N-1}, s_safe, s_bound, s_terminal)``.
+
+    Parameters ``(z_0, z_ref, W, G, h0)``: ``W`` (N*o) selects, per safety row, the exact
+    ``H(p_{k+1})`` (0) or its expansion ``G . p_{k+1} + h0`` about the tie-broken point (1; see
+    :func:`~vtol_mj.safety.tie_broken_points`), a conservative row used only for head-on
+    encounters. Returns CasADi's NLP dict and the bounds ``lbx, ubx, lbg, ubg``. Rows of ``g``:
+    dynamics (= 0); scaled safety rows + slack (>= 0); bounded states +/- slack; terminal rows
+    +/- slack (eqs. 45-2, 47). Every slack is >= 0 under the L1 exact penalty ``slack_penalty``.
+    """
+    pr, N, o = problem, problem.horizon, problem.spheres.count
+    nb = len(pr.bounded)
+    T, t_lo, t_hi = terminal_constraints(pr, np.zeros(N_Z))
+    C = np.column_stack([terminal_constraints(pr, e)[1] - t_lo for e in np.eye(N_Z)]) if len(T) else np.zeros((0, N_Z))
+    nt = len(T)
+    z0, z_ref = ca.SX.sym("z0", N_Z), ca.SX.sym("z_ref", N_Z)
+    W, G, h0 = ca.SX.sym("W", N * o), ca.SX.sym("G", N * o * 3), ca.SX.sym("h0", N * o)
+    Z, V = ca.SX.sym("Z", N_Z, N), ca.SX.sym("V", N_V, N)
+    s_safe, s_bound, s_term = ca.SX.sym("s", N * o), ca.SX.sym("s_b", N * nb), ca.SX.sym("s_t", nt)
+    dynamics = Z - ca.mtimes(ca.DM(pr.A), ca.horzcat(z0, Z[:, :-1])) - ca.mtimes(ca.DM(pr.B), V)
+    e = ca.vec(Z - ca.repmat(z_ref, 1, N))
+    Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
+    slacks = ca.vertcat(s_safe, s_bound, s_term)
+    cost = (ca.bilin(ca.DM(Qb), e, e) + ca.bilin(ca.DM(np.kron(np.eye(N), pr.R)), ca.vec(V), ca.vec(V))
+            + pr.slack_penalty * ca.sum1(slacks))
+    path = np.array([[z0[i] for i in Z_POSITION]] + [[Z[i, k] for i in Z_POSITION] for k in range(N)], dtype=object)
+    rows = []
+    if o:
+        H = barrier(path, pr.spheres)  # (N+1, o) of SX
+        for k in range(N):
+            for j in range(o):
+                r = k * o + j
+                lin = sum(G[3 * r + i] * path[k + 1, i] for i in range(3)) + h0[r]
+                row = W[r] * lin + (1 - W[r]) * H[k + 1, j]
+                if pr.safety == "cbf":
+                    row = row - (1.0 - pr.gamma) * H[k, j]
+                rows.append(row / (2.0 * pr.spheres.radii[j]) + s_safe[r])
+    bounded = ca.vertcat(*[Z[i, k] for k in range(N) for i in pr.bounded])
+    g_term = ca.mtimes(ca.DM(T), Z[:, -1]) - ca.mtimes(ca.DM(C), z_ref) if nt else ca.SX(0, 1)
+    g = ca.vertcat(ca.vec(dynamics), *rows, bounded + s_bound, bounded - s_bound, g_term + s_term, g_term - s_term)
+    lo_b, hi_b = np.tile(pr.z_lo, N), np.tile(pr.z_hi, N)
+    inf = np.inf
+    bounds = dict(
+        lbx=np.concatenate([np.full(N * N_Z, -inf), np.tile(pr.v_min, N), np.zeros(N * (o + nb) + nt)]),
+        ubx=np.concatenate([np.full(N * N_Z, inf), np.tile(pr.v_max, N), np.full(N * (o + nb) + nt, inf)]),
+        lbg=np.concatenate([np.zeros(N * N_Z), np.zeros(N * o), lo_b, np.full(N * nb, -inf), t_lo, np.full(nt, -inf)]),
+        ubg=np.concatenate([np.zeros(N * N_Z), np.full(N * o, inf), np.full(N * nb, inf), hi_b, np.full(nt, inf), t_hi]),
+    )
+    nlp = {"x": ca.vertcat(ca.vec(Z), ca.vec(V), slacks), "p": ca.vertcat(z0, z_ref, W, G, h0), "f": cost, "g": g}
+    return nlp, bounds
+
+
+def _shift_stages(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
+    """Shift stage-major blocks of ``N * width`` entries by one stage, repeating the last stage."""
+    blocks = np.split(x, np.cumsum([N * w for w in widths])[:-1])
+    return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in (b.reshape(N, -1) for b in blocks)])
+
+
+class IpoptMpc:
+    """The exact MPC QCQP of :class:`MpcProblem` on IPOPT; same interface as :class:`OsqpMpc`.
+
+    Parameters
+    ----------
+    problem : MpcProblem
+    tol : float
+        IPOPT's ``tol``.
+    max_iter : int
+        IPOPT's ``max_iter``.
+    ipopt_options : dict, optional
+        Further IPOPT options (without the ``ipopt.`` prefix), overriding the defaults.
+
+    """
+
+    def __init__(self, problem: MpcProblem, *, tol: float = 1e-10, max_iter: int = 500,
+                 ipopt_options: dict | None = None):
+        self.problem = problem
+        self.N, self.o = problem.horizon, problem.spheres.count
+        self._n_extra = self.N * len(problem.bounded) + len(terminal_constraints(problem, np.zeros(N_Z))[0])
+        self.Phi_N, Gamma = prediction_matrices(problem)
+        self.Gamma = Gamma.reshape(self.N * N_Z, self.N * N_V)
+        nlp, self._bounds = exact_nlp(problem)
+        ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
+                 "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
+                 "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "mu_init": 1e-6}
+        ipopt.update(ipopt_options or {})
+        self._solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        self._multipliers: dict[str, np.ndarray] = {}
+        self.previous: Plan | None = None
+
+    def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4): ``Phi_N z_0 + Gamma V``."""
+        return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,); ``goal`` sets the
+        head-on tie-break, as in :class:`~vtol_mj.mpc.OsqpMpc`."""
+        t0 = time.perf_counter()
+        pr, N, o = self.problem, self.N, self.o
+        v_guess = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, N_V))
+        z_guess = self.predict(z0, v_guess)
+        s_guess = np.maximum(-exact_violation(pr, z_guess)[0] / (2.0 * pr.spheres.radii), 0.0)
+        p_guess = z_guess[1:, list(Z_POSITION)]
+        pts = tie_broken_points(p_guess, pr.spheres, goal)  # (N, o, 3)
+        turned = np.any(pts != p_guess[:, None, :], axis=2).astype(float)
+        G, h0 = linearize_barrier(pts, pr.spheres)
+        x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), s_guess.ravel(), np.zeros(self._n_extra)])
+        params = np.concatenate([z0, z_ref, turned.ravel(), G.ravel(), h0.ravel()])
+        sol = self._solver(x0=x0, p=params, **self._bounds, **self._multipliers)
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        ok = stats["return_status"] in SUCCESS
+        if np.all(np.isfinite(w)):
+            v = w[N * N_Z : N * (N_Z + N_V)].reshape(N, N_V)
+            extra = w[N * (N_Z + N_V + o) :]
+            slack = np.maximum(w[N * (N_Z + N_V) : N * (N_Z + N_V + o)].reshape(N, o), 0.0)
+            terminal_slack = float(np.max(extra, initial=0.0))
+            nb = len(pr.bounded)
+            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            n_stage = N * (N_Z + N_V + o + nb)
+            n_rows = N * (N_Z + o + 2 * nb)
+            self._multipliers = {  # stage-major blocks shifted by one stage; terminal rows kept
+                "lam_x0": np.concatenate([_shift_stages(lam_x[:n_stage], (N_Z, N_V, o, nb), N), lam_x[n_stage:]]),
+                "lam_g0": np.concatenate([_shift_stages(lam_g[:n_rows], (N_Z, o, nb, nb), N), lam_g[n_rows:]]),
+            }
+        else:
+            v, slack, ok, self._multipliers = v_guess, np.zeros((N, o)), False, {}
+            terminal_slack = 0.0
+        z = self.predict(z0, v)
+        margin, violation = exact_violation(pr, z)
+        plan = Plan(z, v, slack, margin, violation, stats["return_status"], 1, int(stats["iter_count"]),
+                    time.perf_counter() - t0, ok, terminal_slack)
+        self.previous = plan
+        return plan
