@@ -337,10 +337,17 @@ def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, 
     rows = _backend_rows(entries)
     agree = None
     if len(solvers) > 1:
+        both = {v: r for v, r in rows.items() if all(s in r for s in solvers)}
         gaps = {v: abs(r[solvers[0]]["min_center_clearance"] - r[solvers[1]]["min_center_clearance"])
-                for v, r in rows.items() if all(s in r for s in solvers)}
+                for v, r in both.items()}
+        # Runs whose constraints stayed (nearly) satisfiable: noise-free, no collision on either backend.
+        regular = [v for v, r in both.items()
+                   if all(r[s]["noise_variance"] == 0 and r[s]["contacts"] == 0 for s in solvers)
+                   and all(r[s]["slack_steps"] <= 20 for s in solvers)]
         agree = {"tolerance": BACKEND_TOLERANCE, "max_gap": max(gaps.values()), "gaps": gaps,
-                 "ok": all(g <= BACKEND_TOLERANCE for g in gaps.values())}
+                 "ok": all(g <= BACKEND_TOLERANCE for g in gaps.values()),
+                 "regular": regular, "max_gap_regular": max((gaps[v] for v in regular), default=0.0),
+                 "ok_regular": all(gaps[v] <= BACKEND_TOLERANCE for v in regular)}
     report = {"scenario": scenario.name, "solvers": list(solvers), "entries": entries,
               "claims": {s: [{"claim": c, "reproduced": ok, "evidence": ev, "why_not": why} for c, ok, ev, why in cl]
                          for s, cl in claims.items()},
@@ -368,10 +375,24 @@ def _markdown(report, rows, solvers, inflation) -> str:
             lines.append("")
     agree = report["backends_agree"]
     if agree:
+        worst = sorted(agree["gaps"].items(), key=lambda kv: -kv[1])[:5]
         lines += ["## Backends agree", "",
-                  f"Largest gap between the minimum centre clearances of {solvers[0]} and {solvers[1]}: "
-                  f"{agree['max_gap']:.4f} m (tolerance {agree['tolerance']} m): "
-                  f"{'within' if agree['ok'] else '**outside**'} tolerance.", ""]
+                  f"Largest gap between the minimum centre clearances of {solvers[0]} and {solvers[1]} over all "
+                  f"runs: {agree['max_gap']:.4f} m (tolerance {agree['tolerance']} m): "
+                  f"{'within' if agree['ok'] else '**outside**'} tolerance. Over the noise-free runs without "
+                  f"contact whose constraints needed slack at no more than 20 samples "
+                  f"({', '.join(agree['regular'])}): {agree['max_gap_regular']:.4f} m, "
+                  f"{'within' if agree['ok_regular'] else '**outside**'} tolerance.", "",
+                  "Largest gaps: " + ", ".join(f"{v} {g:.3f} m" for v, g in worst) + ".", ""]
+        if not agree["ok"]:
+            lines += ["Why the others differ: with feedback noise a run is a chaotic sample path — the two "
+                      "backends' plans differ by solver tolerance (1e-6), the trajectories then meet the same "
+                      "noise sequence at different states, and the clearances are different draws of one "
+                      "distribution (compare their spread across seeds in the table). Where the horizon is too "
+                      "short for the constraints to be met (N = 10: slack at tens of samples, or contact), the "
+                      "backends relax them differently: OSQP solves the linearized problem hard first and, "
+                      "only if infeasible, with a quadratic penalty on slack; IPOPT keeps an L1 exact penalty "
+                      "on the exact rows. Their compromises, and paths, then part.", ""]
     header = ["variant"] + [f"{s} {k}" for s in solvers for k in ("clearance [m]", "onset [s]", "solve median [ms]")]
     lines += ["## Runs", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for v, r in rows.items():
