@@ -62,7 +62,6 @@ def _raise_interrupt(signum, frame):
 
 def _cmd_run(args) -> int:
     from .recording import McapRecorder
-    from .runner import run
     from .scenario import ScenarioError, load_scenario, with_overrides
 
     try:
@@ -88,10 +87,13 @@ def _cmd_run(args) -> int:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
 
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C: logs finalized
+    # Start the log writer before importing MuJoCo, CasADi and OSQP: its own imports overlap ours.
+    recorder = McapRecorder(out, rrd=not args.no_rrd)
     from tqdm import tqdm
 
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C: logs finalized
-    recorder = McapRecorder(out, rrd=not args.no_rrd)
+    from .runner import run
+
     try:
         with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
                   file=sys.stderr, disable=None, leave=False) as bar:

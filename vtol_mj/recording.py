@@ -45,7 +45,6 @@ from typing import Any
 
 import numpy as np
 
-from .scenario import Scenario, from_dict
 from .trace import Recorder, Trace
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
@@ -73,7 +72,6 @@ CONTROL_SCHEMA = {
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
         "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
         "solve_time": {"type": "number", "description": "[s]"}, "step_time": {"type": "number", "description": "[s]"},
-        "plan_z": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
         "physics_ctrl": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
         "physics_contacts": {"type": "array", "items": {"type": "integer"}},
     },
@@ -204,7 +202,7 @@ class _McapFile:
         line = plan.entities.add(id="plan", frame_id=FRAME).lines.add(type=0, thickness=0.03, scale_invariant=False)
         line.pose.orientation.w = 1.0
         line.color.r, line.color.g, line.color.b, line.color.a = 0.2, 0.6, 1.0, 1.0
-        for p in np.asarray(rec["plan_z"])[:, [0, 4, 8]]:
+        for p in rec.pop("plan"):
             line.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
         plan.entities[0].timestamp.seconds, plan.entities[0].timestamp.nanos = divmod(_ns(rec["t"]), 1_000_000_000)
         self._add(PLAN, rec["t"], plan.SerializeToString())
@@ -228,7 +226,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
         import rerun  # noqa: F401 - import (half a second) while the run is still going
 
     stream = sys.stdin.buffer
-    f, begin, end, records, t_phys, poses = None, None, None, [], [], []
+    f, begin, end, records, t_phys, poses, plans = None, None, None, [], [], [], []
     error = None
     try:
         while True:
@@ -242,6 +240,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
             elif kind == "sample":
                 t_phys.append(payload["physics_t"])
                 poses.append(payload["physics_pose"])
+                plans.append(payload["plan"])
                 records.append(f.sample(payload))
             elif kind == "end":
                 end = payload
@@ -255,7 +254,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
     if rrd_path is not None and f is not None and error is None:
         try:
             trace = _trace(begin["event"], records, np.concatenate(t_phys) if t_phys else np.zeros(0),
-                           np.concatenate(poses) if poses else np.zeros((0, 7)))
+                           np.concatenate(poses) if poses else np.zeros((0, 7)), np.array(plans))
             write_rrd(begin["event"], trace, rrd_path)
         except Exception as err:  # noqa: BLE001
             error = f"rerun recording: {type(err).__name__}: {err}"
@@ -301,7 +300,7 @@ class McapRecorder(Recorder):
             self._queue.put(pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL))
 
     def begin(self, info: dict[str, Any]) -> None:
-        sc: Scenario = info["scenario"]
+        sc = info["scenario"]
         vehicle = info["vehicle"]
         event = {
             "recording_id": self.recording_id,
@@ -327,7 +326,8 @@ class McapRecorder(Recorder):
             "prediction_error": trace.prediction_error[k], "ok": trace.ok[k], "used_slack": trace.used_slack[k],
             "terminal_cbf": trace.terminal_cbf[k], "status": trace.status[k],
             "iterations": trace.iterations[k], "qp_iterations": trace.qp_iterations[k],
-            "solve_time": trace.solve_time[k], "step_time": trace.step_time[k], "plan_z": trace.plan_z[k],
+            "solve_time": trace.solve_time[k], "step_time": trace.step_time[k],
+            "plan": trace.plan_position[k],
             "physics_t": trace.t_physics[steps], "physics_pose": trace.pose[steps],
             "physics_ctrl": trace.ctrl[steps], "physics_contacts": trace.contacts[steps],
         })
@@ -355,7 +355,7 @@ class McapRecorder(Recorder):
 class RunLog:
     """A run read back from its MCAP: the scenario, the begin and end records, the trace."""
 
-    scenario: Scenario
+    scenario: Any  # vtol_mj.scenario.Scenario
     begin: dict[str, Any]
     end: dict[str, Any] | None
     trace: Trace
@@ -374,7 +374,7 @@ def read_log(path: str | Path) -> RunLog:
     from mcap_protobuf.decoder import DecoderFactory
 
     path = Path(path)
-    begin, end, records, t_phys, poses = None, None, [], [], []
+    begin, end, records, t_phys, poses, plans = None, None, [], [], [], []
     counts: dict[str, int] = {}
     meta: dict[str, dict[str, str]] = {}
     try:
@@ -392,6 +392,8 @@ def read_log(path: str | Path) -> RunLog:
                     poses.append(pose)
                 elif channel.topic == CONTROL:
                     records.append(json.loads(message.data))
+                elif channel.topic == PLAN:
+                    plans.append(_decode_plan(message.data))
                 elif channel.topic == RUN:
                     ev = json.loads(message.data)
                     if ev["event"] == "begin":
@@ -402,9 +404,14 @@ def read_log(path: str | Path) -> RunLog:
         raise LogError(f"{path}: not a readable run log ({type(err).__name__}: {err})") from None
     if begin is None or "config" not in meta or "scenario" not in meta:
         raise LogError(f"{path}: not a vtol-mj run log (no begin record or configuration)")
+    from .scenario import from_dict
+
     sc = from_dict(json.loads(meta["config"]["json"]), f"{path}: config", meta["scenario"].get("text", ""))
-    return RunLog(sc, begin, end, _trace(begin, records, np.array(t_phys), np.array(poses).reshape(-1, 7)), meta,
-                  counts)
+    try:
+        trace = _trace(begin, records, np.array(t_phys), np.array(poses).reshape(-1, 7), np.array(plans))
+    except (KeyError, TypeError, ValueError) as err:
+        raise LogError(f"{path}: a control record lacks a field this version reads ({err})") from None
+    return RunLog(sc, begin, end, trace, meta, counts)
 
 
 def _decode_pose(data: bytes) -> np.ndarray:
@@ -415,9 +422,17 @@ def _decode_pose(data: bytes) -> np.ndarray:
     return np.array([p.x, p.y, p.z, q.w, q.x, q.y, q.z])
 
 
-def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray) -> Trace:
-    def col(name, shape=None, dtype=float):
-        vals = [np.nan if r[name] is None else r[name] for r in records]
+def _decode_plan(data: bytes) -> np.ndarray:
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    line = SceneUpdate.FromString(data).entities[0].lines[0]
+    return np.array([[p.x, p.y, p.z] for p in line.points])
+
+
+def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray) -> Trace:
+    """A :class:`Trace` from the logged records, poses and planned paths."""
+    def col(name, shape=None, dtype=float, default=None):
+        vals = [np.nan if r.get(name, default) is None else r.get(name, default) for r in records]
         a = np.array(vals, dtype=dtype)
         return a.reshape((len(records),) + shape) if shape is not None else a
 
@@ -425,15 +440,15 @@ def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarr
     ctrl = [row for r in records for row in r["physics_ctrl"]]
     contacts = [c for r in records for c in r["physics_contacts"]]
     m = len(ctrl)
-    horizon_rows = len(records[0]["plan_z"]) if records else 1
+    plan_position = plans[: len(records)] if plans.ndim == 3 else np.zeros((len(records), 1, 3))
     return Trace(
         t=col("t"), xbar=col("xbar", (14,)), z=col("z", (14,)), v=col("v", (4,)), u=col("u", (4,)),
         center_clearance=col("center_clearance", (o,)), geometric_clearance=col("geometric_clearance", (o,)),
         margin=col("margin", (o,)), slack=col("slack", (o,)), violation=col("violation"),
-        prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool),
-        terminal_cbf=col("terminal_cbf", dtype=bool), status=[r["status"] for r in records],
+        prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool, default=False),
+        terminal_cbf=col("terminal_cbf", dtype=bool, default=True), status=[r["status"] for r in records],
         iterations=col("iterations", dtype=int), qp_iterations=col("qp_iterations", dtype=int),
-        solve_time=col("solve_time"), step_time=col("step_time"), plan_z=col("plan_z", (horizon_rows, 14)),
+        solve_time=col("solve_time"), step_time=col("step_time"), plan_position=plan_position,
         t_physics=t_phys[:m], pose=poses[:m], ctrl=np.array(ctrl, dtype=float).reshape(m, 4),
         contacts=np.array(contacts, dtype=int), start_pose=np.array(begin["start_pose"], dtype=float),
     )
@@ -505,7 +520,7 @@ def write_rrd(begin: dict[str, Any], trace: Trace, path: str | Path) -> None:
     n = len(tr.t)
     if n:
         samples = [rr.TimeColumn("sim_time", duration=tr.t)]
-        plans = tr.plan_z[:, :, [0, 4, 8]]
+        plans = tr.plan_position
         rec.send_columns("world/plan", indexes=samples,
                          columns=rr.LineStrips3D.columns(strips=list(plans), colors=[[51, 153, 255]] * n,
                                                           radii=[0.02] * n).partition([1] * n))

@@ -19,10 +19,11 @@ from functools import lru_cache
 from typing import Any, Callable
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import __version__
 from .controller import Cascade
-from .dfl import DFL, SingularDecouplingError
+from .dfl import DFL, Z_POSITION, SingularDecouplingError
 from .mpc import OsqpMpc, build_problem, terminal_cbf_holds
 from .plant import Plant
 from .qcqp import IpoptMpc
@@ -198,6 +199,9 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     z_pred = None
     reason = None
     k = i = 0  # samples and physics steps completed
+    # The loop's matrices are small: BLAS threads only contend with the log writer and with
+    # parallel runs, never help (measured), so the loop runs single-threaded.
+    blas = threadpool_limits(limits=1, user_api="blas")
     wall_start = time.perf_counter()
     try:
         for k in range(n):
@@ -223,7 +227,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             tr.used_slack[k] = plan.used_slack
             tr.terminal_cbf[k] = terminal_cbf_holds(problem, plan.z[-1], cascade.z_ref)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
-            tr.solve_time[k], tr.plan_z[k] = plan.solve_time, plan.z
+            tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.z[:, list(Z_POSITION)]
             dfl_time = 0.0
             i0 = i
             for j in range(sub):
@@ -253,6 +257,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         log.exception("run aborted by an unexpected error")
         reason = f"{type(err).__name__}: {err}"
     wall = time.perf_counter() - wall_start
+    blas.restore_original_limits()
     trace = tr.truncated(k, i)
     summary = summarize(sc, plant, trace, reason=reason, inflation=inflation, setup_time=setup_time, wall_time=wall)
     recorder.end(summary)

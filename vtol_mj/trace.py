@@ -23,7 +23,8 @@ class Trace:
     the plan), ``slack`` (n, n_obs: largest over the horizon), ``violation`` (n), ``prediction_error``
     (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``used_slack``, ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
-    ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_z`` (n, N+1, 14).
+    ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
+    MPC's predicted path.
     Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7:
     position, quaternion w x y z), ``ctrl`` (m, 4), ``contacts`` (m: vehicle-obstacle contacts).
     ``start_pose`` (7,) is the pose before the first step.
@@ -48,7 +49,7 @@ class Trace:
     qp_iterations: np.ndarray
     solve_time: np.ndarray
     step_time: np.ndarray
-    plan_z: np.ndarray
+    plan_position: np.ndarray
     t_physics: np.ndarray
     pose: np.ndarray
     ctrl: np.ndarray
@@ -65,7 +66,7 @@ class Trace:
             geometric_clearance=f(n, n_obs), margin=f(n, n_obs), slack=f(n, n_obs), violation=f(n),
             prediction_error=f(n), ok=np.zeros(n, bool), used_slack=np.zeros(n, bool),
             terminal_cbf=np.zeros(n, bool), status=[""] * n, iterations=np.zeros(n, int),
-            qp_iterations=np.zeros(n, int), solve_time=f(n), step_time=f(n), plan_z=f(n, horizon + 1, 14),
+            qp_iterations=np.zeros(n, int), solve_time=f(n), step_time=f(n), plan_position=f(n, horizon + 1, 3),
             t_physics=f(m), pose=f(m, 7), ctrl=f(m, 4), contacts=np.zeros(m, int), start_pose=np.asarray(start_pose),
         )
 
