@@ -127,6 +127,27 @@ def _versions() -> dict[str, str]:
 
 
 # -- writing ---------------------------------------------------------------------------------------
+#: Control-rate float fields of a sample, in packing order, with their width (o: per obstacle).
+_FLOATS = (("t", 1), ("xbar", 14), ("z", 14), ("v", 4), ("u", 4), ("center_clearance", "o"),
+           ("geometric_clearance", "o"), ("margin", "o"), ("slack", "o"), ("violation", 1),
+           ("prediction_error", 1), ("solve_time", 1), ("step_time", 1))
+
+
+def _unpack(packed: tuple, o: int) -> dict[str, Any]:
+    """The record of one sample from :meth:`McapRecorder.sample`'s packed form."""
+    floats, physics, plan, (k, ok, used_slack, terminal_cbf, status, iterations, qp_iterations) = packed
+    rec: dict[str, Any] = {"k": k}
+    at = 0
+    for name, width in _FLOATS:
+        n = o if width == "o" else width
+        rec[name] = floats[at] if width == 1 else floats[at : at + n]
+        at += n
+    rec.update(ok=ok, used_slack=used_slack, terminal_cbf=terminal_cbf, status=status, iterations=iterations,
+               qp_iterations=qp_iterations, plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8],
+               physics_ctrl=physics[:, 8:12], physics_contacts=physics[:, 12].astype(int))
+    return rec
+
+
 class _McapFile:
     """The MCAP writer proper (runs in the writer process)."""
 
@@ -238,6 +259,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
                 begin = payload
                 f = _McapFile(Path(mcap_path), payload)
             elif kind == "sample":
+                payload = _unpack(payload, len(begin["event"]["obstacle_radii"]))
                 t_phys.append(payload["physics_t"])
                 poses.append(payload["physics_pose"])
                 plans.append(payload["plan"])
@@ -319,18 +341,12 @@ class McapRecorder(Recorder):
         self._send("begin", {"metadata": meta, "event": _plain(event)})
 
     def sample(self, trace: Trace, k: int, steps: slice) -> None:
-        self._send("sample", {
-            "k": k, "t": trace.t[k], "xbar": trace.xbar[k], "z": trace.z[k], "v": trace.v[k], "u": trace.u[k],
-            "center_clearance": trace.center_clearance[k], "geometric_clearance": trace.geometric_clearance[k],
-            "margin": trace.margin[k], "slack": trace.slack[k], "violation": trace.violation[k],
-            "prediction_error": trace.prediction_error[k], "ok": trace.ok[k], "used_slack": trace.used_slack[k],
-            "terminal_cbf": trace.terminal_cbf[k], "status": trace.status[k],
-            "iterations": trace.iterations[k], "qp_iterations": trace.qp_iterations[k],
-            "solve_time": trace.solve_time[k], "step_time": trace.step_time[k],
-            "plan": trace.plan_position[k],
-            "physics_t": trace.t_physics[steps], "physics_pose": trace.pose[steps],
-            "physics_ctrl": trace.ctrl[steps], "physics_contacts": trace.contacts[steps],
-        })
+        # Packed into three arrays and a tuple: pickling a few arrays costs far less than twenty.
+        floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in _FLOATS])
+        physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
+        flags = (k, bool(trace.ok[k]), bool(trace.used_slack[k]), bool(trace.terminal_cbf[k]), trace.status[k],
+                 int(trace.iterations[k]), int(trace.qp_iterations[k]))
+        self._send("sample", (floats, physics, trace.plan_position[k], flags))
 
     def end(self, summary: dict[str, Any]) -> None:
         self._send("end", {"reason": summary["reason"], "setup_time_s": summary["setup_time_s"],
