@@ -56,6 +56,15 @@ def _print_summary(s: dict, out: Path) -> None:
     print("\n".join(lines))
 
 
+def _out_dir(arg: str | None, name: str) -> Path | None:
+    """``--out`` (default: a new folder under ``logs/``), or None after a one-line error."""
+    out = Path(arg) if arg else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-{name}"
+    if out.exists() and not out.is_dir():
+        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
+        return None
+    return out
+
+
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
@@ -73,9 +82,7 @@ def _cmd_run(args) -> int:
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-{scenario.name}"
-    if out.exists() and not out.is_dir():
-        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
+    if (out := _out_dir(args.out, scenario.name)) is None:
         return 2
     created = out  # the top-most folder this run creates, removed again if the scenario is refused
     while not created.parent.exists():
@@ -161,9 +168,7 @@ def _cmd_report(args) -> int:
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    out = Path(args.out) if args.out else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-report"
-    if out.exists() and not out.is_dir():
-        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
+    if (out := _out_dir(args.out, "report")) is None:
         return 2
     n = len(report.variants()) * len(solvers)
     with tqdm(total=n, unit="run", desc="report", file=sys.stderr) as bar:

@@ -137,6 +137,14 @@ def _xy_axes(ax, scenario, inflation):
     ax.grid(alpha=0.3)
 
 
+def _time_axes(ax, ylabel: str, title: str) -> None:
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+
+
 def _dedup_legend(ax, **kw):
     handles, labels = ax.get_legend_handles_labels()
     seen = {}
@@ -211,11 +219,7 @@ def figures(results: list[dict[str, Any]], scenario, inflation: float, out: Path
         t, p = np.array(by[name]["series"]["t"]), np.array(by[name]["series"]["p"])
         ax.plot(t, p[:, 0] - goal[0], "--", color=color, label=f"x error, {label}")
         ax.plot(t, p[:, 1] - goal[1], "-", color=color, label=f"y error, {label}")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("error [m]")
-    ax.grid(alpha=0.3)
-    ax.set_title("(d) position errors (dashed: x, solid: y)")
-    ax.legend(fontsize=8)
+    _time_axes(ax, "error [m]", "(d) position errors (dashed: x, solid: y)")
     save(fig, "fig1d.png")
 
     # (e) distance to the obstacle over time
@@ -226,11 +230,7 @@ def figures(results: list[dict[str, Any]], scenario, inflation: float, out: Path
                 label=f"MPC-{r['entry']['safety'].upper()}, N = 20 (min {r['entry']['min_center_clearance']:.3f} m)")
     ax.axhline(0.0, color="tab:red", lw=1, label="obstacle surface")
     ax.axhline(inflation, color="tab:red", lw=1, ls=":", label="vehicle bounding radius")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("centre clearance |p - c| - r [m]")
-    ax.grid(alpha=0.3)
-    ax.set_title("(e) distance to the obstacle, MPC-CBF vs MPC-ED")
-    ax.legend(fontsize=8)
+    _time_axes(ax, "centre clearance |p - c| - r [m]", "(e) distance to the obstacle, MPC-CBF vs MPC-ED")
     save(fig, "fig1e.png")
     return paths
 
