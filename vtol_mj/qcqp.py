@@ -1,11 +1,14 @@
 """The exact MPC of :class:`~vtol_mj.mpc.MpcProblem` as a QCQP on IPOPT (through CasADi).
 
 Unlike :class:`~vtol_mj.mpc.OsqpMpc`, ``H`` is not linearized: the safety rows are the
-exact quadratic margins of :func:`~vtol_mj.safety.constraint_margin`, with one slack per row
-under an L1 exact penalty, so the NLP is never infeasible::
+exact quadratic margins of :func:`~vtol_mj.safety.constraint_margin`. As in OsqpMpc, the
+problem is first solved hard (every slack pinned at 0); only if that fails is it solved with
+one slack per safety, bound and terminal row under ``slack_penalty / 2 * s^2``, so both
+backends relax an infeasible problem the same way (an L1 penalty here made the two part by up
+to 1 m of clearance at N = 10, measured)::
 
     min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
-          + slack_penalty sum_{k,j} s_kj
+          + slack_penalty / 2 * sum s^2
     s.t.  z_{k+1} = A_d z_k + B_d v_k,  z_0 measured       (k = 0..N-1)
           v_min <= v_k <= v_max,  z_lo <= z_k[Z_OUTPUT] <= z_hi,  s_kj >= 0
           margin_kj / (2 r_j) + s_kj >= 0                  (cbf: H(p_{k+1}) - (1 - gamma) H(p_k); ed: H(p_{k+1}))
@@ -55,7 +58,7 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     :func:`~vtol_mj.safety.tie_broken_points`), a conservative row used only for head-on
     encounters. Returns CasADi's NLP dict and the bounds ``lbx, ubx, lbg, ubg``. Rows of ``g``:
     dynamics (= 0); scaled safety rows + slack (>= 0); bounded states +/- slack; terminal rows
-    +/- slack (eqs. 45-2, 47). Every slack is >= 0 under the L1 exact penalty ``slack_penalty``.
+    +/- slack (eqs. 45-2, 47). Every slack is >= 0, in the cost as ``slack_penalty / 2 * s^2``.
     """
     pr, N, o = problem, problem.horizon, problem.spheres.count
     nb = len(pr.bounded)
@@ -71,7 +74,7 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
     slacks = ca.vertcat(s_safe, s_bound, s_term)
     cost = (ca.bilin(ca.DM(Qb), e, e) + ca.bilin(ca.DM(np.kron(np.eye(N), pr.R)), ca.vec(V), ca.vec(V))
-            + pr.slack_penalty * ca.sum1(slacks))
+            + 0.5 * pr.slack_penalty * ca.sumsqr(slacks))
     path = np.array([[z0[i] for i in Z_POSITION]] + [[Z[i, k] for i in Z_POSITION] for k in range(N)], dtype=object)
     rows = []
     if o:
@@ -128,11 +131,17 @@ class IpoptMpc:
         self.Phi_N, Gamma = prediction_matrices(problem)
         self.Gamma = Gamma.reshape(self.N * N_Z, self.N * N_V)
         nlp, self._bounds = exact_nlp(problem)
+        n_slack = self.N * self.o + self._n_extra
+        self._hard = {**self._bounds, "ubx": np.concatenate([self._bounds["ubx"][:-n_slack], np.zeros(n_slack)])
+                      if n_slack else self._bounds["ubx"]}
         ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
                  "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
                  "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "mu_init": 1e-6}
         ipopt.update(ipopt_options or {})
         self._solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        # The hard attempt gives up early: an infeasible problem is handed to the softened one.
+        self._hard_solver = ca.nlpsol("ipopt_mpc_hard", "ipopt", nlp,
+                                      {"print_time": False, "ipopt": {**ipopt, "max_iter": min(max_iter, 60)}})
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -152,10 +161,18 @@ class IpoptMpc:
         pts = tie_broken_points(p_guess, pr.spheres, goal)  # (N, o, 3)
         turned = np.any(pts != p_guess[:, None, :], axis=2).astype(float)
         G, h0 = linearize_barrier(pts, pr.spheres)
-        x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), s_guess.ravel(), np.zeros(self._n_extra)])
         params = np.concatenate([z0, z_ref, turned.ravel(), G.ravel(), h0.ravel()])
-        sol = self._solver(x0=x0, p=params, **self._bounds, **self._multipliers)
-        stats = self._solver.stats()
+        # As OsqpMpc: the hard problem first (slacks pinned at 0); only if it is infeasible, the
+        # softened one, so slack is used exactly when the constraints cannot be met.
+        x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), np.zeros(N * o + self._n_extra)])
+        sol = self._hard_solver(x0=x0, p=params, **self._hard, **self._multipliers)
+        stats = self._hard_solver.stats()
+        iterations = int(stats["iter_count"])
+        if stats["return_status"] not in SUCCESS:
+            x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), s_guess.ravel(), np.zeros(self._n_extra)])
+            sol = self._solver(x0=x0, p=params, **self._bounds, **self._multipliers)
+            stats = self._solver.stats()
+            iterations += int(stats["iter_count"])
         w = np.asarray(sol["x"]).ravel()
         ok = stats["return_status"] in SUCCESS
         if np.all(np.isfinite(w)):
@@ -176,7 +193,7 @@ class IpoptMpc:
             terminal_slack = 0.0
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(z, v, slack, margin, violation, stats["return_status"], 1, int(stats["iter_count"]),
+        plan = Plan(z, v, slack, margin, violation, stats["return_status"], 1, iterations,
                     time.perf_counter() - t0, ok, terminal_slack)
         self.previous = plan
         return plan

@@ -386,13 +386,13 @@ def _markdown(report, rows, solvers, inflation) -> str:
                   "Largest gaps: " + ", ".join(f"{v} {g:.3f} m" for v, g in worst) + ".", ""]
         if not agree["ok"]:
             lines += ["Why the others differ: with feedback noise a run is a chaotic sample path — the two "
-                      "backends' plans differ by solver tolerance (1e-6), the trajectories then meet the same "
-                      "noise sequence at different states, and the clearances are different draws of one "
-                      "distribution (compare their spread across seeds in the table). Where the horizon is too "
-                      "short for the constraints to be met (N = 10: slack at tens of samples, or contact), the "
-                      "backends relax them differently: OSQP solves the linearized problem hard first and, "
-                      "only if infeasible, with a quadratic penalty on slack; IPOPT keeps an L1 exact penalty "
-                      "on the exact rows. Their compromises, and paths, then part.", ""]
+                      "backends' plans differ at solver tolerance, the trajectories then meet the same noise "
+                      "sequence at different states, and the clearances are different draws of one "
+                      "distribution (compare their spread across seeds in the table). Where the constraints "
+                      "cannot be met (slack at tens of samples, or contact) both backends relax them the same "
+                      "way (hard first, then slack under slack_penalty/2 |s|^2), but OSQP relaxes its "
+                      "linearized rows and IPOPT the exact ones, and after a contact MuJoCo's contact forces "
+                      "amplify any difference.", ""]
     header = ["variant"] + [f"{s} {k}" for s in solvers for k in ("clearance [m]", "onset [s]", "solve median [ms]")]
     lines += ["## Runs", "", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for v, r in rows.items():
