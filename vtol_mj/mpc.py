@@ -249,18 +249,18 @@ class _CondensedQP:
 
     Rows: the input box on V; dense linear rows ``lo <= L V <= hi`` (state bounds, then
     terminal constraints); safety rows ``c . V (+ s) >= lower``, whose pattern is the x, y, z
-    inputs of stages 0..k. With ``slack_weight``, every safety row and the last ``soft_linear``
-    linear rows get a slack entering the cost as ``slack_weight / 2 * s^2``, otherwise free, so
-    an inactive row keeps ``s = 0`` with a zero multiplier.
+    inputs of stages 0..k. With ``slack_weight``, every safety and linear row gets a slack
+    entering the cost as ``slack_weight / 2 * s^2``, otherwise free, so an inactive row keeps
+    ``s = 0`` with a zero multiplier.
     """
 
-    def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, soft_linear: int,
-                 slack_weight: float | None, eps: float, max_iter: int):
+    def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, slack_weight: float | None,
+                 eps: float, max_iter: int):
         m = N_V
         nv = N * m
-        self.n_safe = N * o if slack_weight is not None else 0
-        n_soft_linear = soft_linear if slack_weight is not None else 0
-        ns = self.n_safe + n_soft_linear
+        soft = slack_weight is not None
+        self.n_safe = N * o if soft else 0
+        ns = self.n_safe + (len(linear) if soft else 0)
         self.nv, self.ns = nv, ns
         rows, cols, vals = list(range(nv)), list(range(nv)), [1.0] * nv
         row = nv
@@ -269,8 +269,8 @@ class _CondensedQP:
             rows += [row] * len(nz)
             cols += list(nz)
             vals += list(g[nz])
-            if r >= len(linear) - n_soft_linear:
-                rows.append(row), cols.append(nv + self.n_safe + r - (len(linear) - n_soft_linear)), vals.append(1.0)
+            if soft:
+                rows.append(row), cols.append(nv + self.n_safe + r), vals.append(1.0)
             row += 1
         self.row_safe = row
         safe_coo = []
@@ -347,7 +347,6 @@ class OsqpMpc:
         Gamma_b = np.array([Gamma[k, i].ravel() for k, i in bounded])
         self._lo_b, self._hi_b = np.tile(pr.z_lo, N), np.tile(pr.z_hi, N)
         self._T = terminal_constraints(pr, np.zeros(N_Z))[0]  # the rows do not depend on z_ref
-        self.n_terminal = len(self._T)
         linear = np.vstack([Gamma_b, self._T @ Gamma[-1].reshape(N_Z, N * m)])
         self._box = np.tile(pr.v_min, N), np.tile(pr.v_max, N)
         # Safety coefficients are gathered from the dense (N*o, N*4) block at these positions.
@@ -358,7 +357,7 @@ class OsqpMpc:
                 r += [k * o + j] * len(vcols)
                 c += vcols
         self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
-        kw = dict(eps=eps, max_iter=max_qp_iter, soft_linear=len(linear))
+        kw = dict(eps=eps, max_iter=max_qp_iter)
         self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
         self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw)
         self.previous: Plan | None = None
