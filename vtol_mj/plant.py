@@ -119,6 +119,8 @@ class Plant:
     # -- safety measurements ---------------------------------------------------------------------
     def obstacle_contacts(self) -> int:
         """Number of active MuJoCo contacts between a vehicle geom and an obstacle."""
+        if not self.d.ncon:
+            return 0
         n = 0
         for i in range(self.d.ncon):
             g1, g2 = (int(g) for g in self.d.contact.geom[i])

@@ -237,8 +237,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
                 plant.actuate(u)
                 plant.step()
                 tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
-                if plant.d.ncon:
-                    tr.contacts[i] = plant.obstacle_contacts()
+                tr.contacts[i] = plant.obstacle_contacts()
                 i += 1
             tr.u[k] = tr.ctrl[i0]
             tr.step_time[k] = mpc_time + dfl_time
