@@ -180,7 +180,7 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
     assert proc.returncode == 1, (proc.returncode, err)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["outcome"] == "aborted"
-    assert summary["reason"] == ("interrupted (SIGTERM)" if sig == signal.SIGTERM else "interrupted")
+    assert summary["reason"] == f"interrupted ({sig.name})"
     log = read_log(tmp_path / "run.mcap")
     assert log.end is not None and 0 < len(log.trace.t) == summary["samples"]
     assert (tmp_path / "run.rrd").exists()

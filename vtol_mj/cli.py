@@ -94,7 +94,10 @@ def _cmd_run(args) -> int:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
 
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM ends the run like Ctrl-C: logs finalized
+    # SIGINT and SIGTERM end the run cleanly (logs finalized, outcome aborted), also where SIGINT
+    # was inherited as ignored (background jobs of non-interactive shells).
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    signal.signal(signal.SIGINT, _raise_interrupt)
     # Start the log writer before importing MuJoCo, CasADi and OSQP: its own imports overlap ours.
     recorder = McapRecorder(out, rrd=not args.no_rrd)
     from tqdm import tqdm
