@@ -65,8 +65,22 @@ def _out_dir(arg: str | None, name: str) -> Path | None:
     return out
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt(signal.Signals(signum).name)
+class _StopOnSignal:
+    """Records SIGINT/SIGTERM; the run polls it at every sample and stops cleanly.
+
+    (Raising from the handler is not safe: an exception that lands in a finalizer is lost.)
+    """
+
+    def __init__(self):
+        self.signal: str | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        self.signal = signal.Signals(signum).name
+
+    def __call__(self) -> str | None:
+        return f"interrupted ({self.signal})" if self.signal else None
 
 
 def _cmd_run(args) -> int:
@@ -96,8 +110,7 @@ def _cmd_run(args) -> int:
 
     # SIGINT and SIGTERM end the run cleanly (logs finalized, outcome aborted), also where SIGINT
     # was inherited as ignored (background jobs of non-interactive shells).
-    signal.signal(signal.SIGTERM, _raise_interrupt)
-    signal.signal(signal.SIGINT, _raise_interrupt)
+    stop = _StopOnSignal()
     # Start the log writer before importing MuJoCo, CasADi and OSQP: its own imports overlap ours.
     recorder = McapRecorder(out, rrd=not args.no_rrd)
     from tqdm import tqdm
@@ -107,11 +120,7 @@ def _cmd_run(args) -> int:
     try:
         with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
                   file=sys.stderr, disable=None, leave=False) as bar:
-            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder)
-    except KeyboardInterrupt as err:  # before the closed loop started: nothing ran
-        recorder.close()
-        print(f"vtol-mj: interrupted ({err or 'SIGINT'}) before the run started", file=sys.stderr)
-        return 130
+            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder, stop=stop)
     except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
         recorder.close()
         if created is not None:

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import osqp
+from osqp.interface import SolverStatus
 import scipy.linalg
 import scipy.sparse as sp
 
@@ -313,7 +314,11 @@ class _CondensedQP:
         self.A_data[self.safe_idx] = safe_coef
         self.solver.update(q=self.q, l=self.l, u=self.u, Ax=self.A_data)
         self.solver.warm_start(x=np.concatenate([v_warm, np.zeros(self.ns)]))
-        return self.solver.solve(raise_error=False)
+        res = self.solver.solve(raise_error=False)
+        if res.info.status_val == SolverStatus.OSQP_SIGINT:
+            # OSQP's own SIGINT listener took the signal during the solve: hand it back to Python.
+            raise KeyboardInterrupt("SIGINT")
+        return res
 
 
 class OsqpMpc:

@@ -173,6 +173,8 @@ class IpoptMpc:
             sol = self._solver(x0=x0, p=params, **self._bounds, **self._multipliers)
             stats = self._solver.stats()
             iterations += int(stats["iter_count"])
+        if stats["return_status"] == "User_Requested_Stop":  # CasADi stops IPOPT on SIGINT
+            raise KeyboardInterrupt("SIGINT")
         w = np.asarray(sol["x"]).ravel()
         ok = stats["return_status"] in SUCCESS
         if np.all(np.isfinite(w)):

@@ -154,12 +154,15 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
 
 
 def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None,
-        recorder: Recorder | None = None, **overrides) -> RunResult:
+        recorder: Recorder | None = None, stop: Callable[[], str | None] | None = None,
+        **overrides) -> RunResult:
     """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.scenario.OVERRIDES`.
 
     Raises :class:`~vtol_mj.scenario.ScenarioError` before anything runs if the scenario
     cannot be flown (e.g. the airframe starts inside an obstacle). Once running, every
-    ending — including Ctrl-C and unexpected errors — gives a result with ``outcome``
+    ending — including Ctrl-C, ``stop()`` returning a reason (checked at every sample; what
+    a signal handler should use, since an exception raised from a handler can land in a
+    finalizer and be lost) and unexpected errors — gives a result with ``outcome``
     ``aborted`` and a ``reason``, and the recorder is always ended.
     """
     sc = with_overrides(scenario, **overrides) if overrides else scenario
@@ -205,6 +208,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     wall_start = time.perf_counter()
     try:
         for k in range(n):
+            if stop is not None and (why := stop()):
+                raise _Abort(why)
             x = plant.state()
             if not np.all(np.isfinite(x)):
                 raise _Abort("non-finite state read from MuJoCo")
