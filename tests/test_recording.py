@@ -2,7 +2,6 @@
 interrupted runs leave finalized logs."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
