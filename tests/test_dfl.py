@@ -140,3 +140,19 @@ def test_lie_derivative_definition():
     f = ca.vertcat(x[1], -x[0])
     L = ca.Function("L", [x], [lie_derivative(lam, x, f)])
     assert float(L([2.0, 3.0])) == pytest.approx(2 * 2 * 3 * 3 + 4 * -2)
+
+
+def test_extension_reduces_to_the_rigid_body_model(vehicle):
+    """The 14-state extension with thrust state zeta moves p, eta, v, omega as the 12-state
+    rigid-body model does with u1 = zeta (the model the NMPC baseline will use)."""
+    rigid, ext = dynamics.rigid_body(vehicle), dynamics.extended(vehicle)
+    f12 = ca.Function("f12", [rigid.x, rigid.u], [rigid.rhs()])
+    f14 = ca.Function("f14", [ext.x, ext.u], [ext.rhs()])
+    rng = np.random.default_rng(8)
+    for xb in random_xbar(rng, vehicle, 10):
+        ubar = rng.normal(size=4)
+        x = np.concatenate([xb[:9], xb[11:14]])
+        d12 = np.asarray(f12(x, [xb[9], *ubar[1:]])).ravel()
+        d14 = np.asarray(f14(xb, ubar)).ravel()
+        np.testing.assert_allclose(np.concatenate([d14[:9], d14[11:14]]), d12, atol=1e-12)
+        assert d14[9] == pytest.approx(xb[10]) and d14[10] == pytest.approx(ubar[0])

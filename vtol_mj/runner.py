@@ -33,7 +33,6 @@ from .scene import Scene, compose
 from .trace import Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
-OUTCOMES = ("reached", "collided", "timeout", "aborted")
 #: MPC backends by ``controller.solver``: both consume the same :class:`~vtol_mj.mpc.MpcProblem`.
 BACKENDS = {"osqp": OsqpMpc, "ipopt": IpoptMpc}
 log = logging.getLogger(__name__)

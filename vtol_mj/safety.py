@@ -18,7 +18,6 @@ from typing import Literal
 import numpy as np
 
 Safety = Literal["cbf", "ed"]
-SAFETY_KINDS: tuple[str, ...] = ("cbf", "ed")
 
 #: Head-on tie-break: a linearization point whose bearing from an obstacle lies within this
 #: angle [rad] of the far side of the obstacle-goal line is turned onto that angle, so a vehicle
