@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,6 @@ class Variant:
     name: str
     figures: tuple[str, ...]
     overrides: dict[str, Any] = field(default_factory=dict)
-    terminal_horizon: int | None = None
 
 
 def variants() -> list[Variant]:
@@ -48,8 +47,8 @@ def variants() -> list[Variant]:
     for seed in NOISE_SEEDS:
         out.append(Variant(f"cbf-N20-g0.1-noise-s{seed}", ("c", "d"),
                            {"safety": "cbf", "horizon": 20, "gamma": 0.1, "noise_var": NOISE_VARIANCE, "seed": seed}))
-    out.append(Variant("cbf-N20-g0.1-terminal10", ("theorem",), {"safety": "cbf", "horizon": 20, "gamma": 0.1},
-                       terminal_horizon=10))
+    out.append(Variant("cbf-N20-g0.1-terminal10", ("theorem",),
+                       {"safety": "cbf", "horizon": 20, "gamma": 0.1, "terminal_horizon": 10}))
     return out
 
 
@@ -63,15 +62,11 @@ def _line_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _run_one(args: tuple) -> dict[str, Any]:
     """Worker: one run; returns the report entry and the series the figures need."""
     from .runner import run
-    from .scenario import from_dict, with_overrides
+    from .scenario import with_overrides
 
     scenario, variant, solver = args
-    sc = with_overrides(scenario, solver=solver, **variant.overrides)
-    if variant.terminal_horizon is not None:
-        data = sc.model_dump()
-        data["controller"]["terminal_horizon"] = variant.terminal_horizon
-        sc = from_dict(data, "report", sc.source_text)
-    result = run(sc)
+    result = run(with_overrides(scenario, solver=solver, **variant.overrides))
+    sc = result.scenario
     s, tr = result.summary, result.trace
     start, goal = np.array(sc.start.position), np.array(sc.goal.position)
     off = _line_distance(tr.position, start, goal)
@@ -107,8 +102,6 @@ def run_set(scenario, *, solvers=SOLVERS, workers: int | None = None, progress=N
     results: list[dict[str, Any] | None] = [None] * len(jobs)
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futures = {pool.submit(_run_one, job): i for i, job in enumerate(jobs)}
-        from concurrent.futures import as_completed
-
         for fut in as_completed(futures):
             results[futures[fut]] = fut.result()
             if progress is not None:

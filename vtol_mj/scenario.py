@@ -158,6 +158,7 @@ OVERRIDES = {
     "noise_var": ("noise", "variance"),
     "seed": ("noise", "seed"),
     "duration": (None, "duration"),
+    "terminal_horizon": ("controller", "terminal_horizon"),
 }
 
 
