@@ -34,6 +34,8 @@ CASES: dict[str, tuple[str, dict, bool]] = {
     "multi-cbf-osqp": ("multi.toml", {}, False),
     "multi-ed-osqp": ("multi.toml", {"safety": "ed"}, False),
     "realistic-cbf-osqp": ("realistic.toml", {}, False),
+    "paper-cbf-qp": ("paper.toml", {"solver": "cbf-qp"}, False),
+    "paper-cbf-nmpc": ("paper.toml", {"solver": "nmpc"}, False),
 }
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import vtol_mj
-from vtol_mj.scenario import from_dict
+from vtol_mj.scenario import from_dict, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -96,10 +96,12 @@ def test_yaw_is_tracked_across_pi():
 
 
 def test_singular_decoupling_aborts_with_a_reason():
-    """Commanding a drop faster than free fall drives the thrust to zero: a clear abort."""
+    """Commanding a drop faster than free fall drives the thrust to zero: a clear abort.
+
+    (An acceleration bound above g on z lets the MPC command it.)"""
     sc = from_dict({"name": "drop", "duration": 6.0, "start": {"position": [0, 0, 0]},
                     "goal": {"position": [0, 0, -40]},
-                    "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1],
+                    "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1], "acc_max": [6, 6, 30],
                                    "position_min": [-100, -100, -100]}})
     s = vtol_mj.run(sc).summary
     assert s["outcome"] == "aborted" and "thrust" in s["reason"]
@@ -141,3 +143,25 @@ def test_airframe_inside_an_obstacle_at_the_start_is_refused():
                     "goal": {"position": [0, 0, 0]}, "obstacles": [{"center": [6.0, 6.0, 0], "radius": 1.2}]})
     with pytest.raises(vtol_mj.ScenarioError, match="start.position: the vehicle's collision geometry intersects"):
         vtol_mj.run(sc)
+
+
+def test_compiled_inner_loop_flies_the_python_loop_exactly():
+    """The C inner loop (DFL law + thrust integrator + mj_step + records) and the Python one
+    give the same trajectory: same law, same libm, no FMA contraction (``-ffp-contract=off``)."""
+    sc = with_overrides(vtol_mj.load_scenario(ROOT / "scenarios" / "paper.toml"), duration=2.0)
+    fast, slow = vtol_mj.run(sc), vtol_mj.run(sc, compiled=False)
+    for name in ("pose", "ctrl", "t_physics", "xbar", "contacts"):
+        np.testing.assert_allclose(getattr(fast.trace, name), getattr(slow.trace, name), rtol=0, atol=1e-9,
+                                   err_msg=name)
+    assert fast.summary["min_center_clearance"] == pytest.approx(slow.summary["min_center_clearance"], abs=1e-9)
+
+
+def test_both_loops_stop_at_the_same_singular_step():
+    """The compiled and the Python loop stop at the same physics step, with the same reason."""
+    sc = from_dict({"name": "drop", "duration": 6.0, "start": {"position": [0, 0, 0]},
+                    "goal": {"position": [0, 0, -40]},
+                    "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1],
+                                   "acc_max": [6, 6, 30], "position_min": [-100, -100, -100]}})
+    fast, slow = (vtol_mj.run(sc, compiled=c).summary for c in (True, False))
+    assert fast["outcome"] == slow["outcome"] == "aborted" and "thrust" in fast["reason"]
+    assert fast["reason"] == slow["reason"] and fast["physics_steps"] == slow["physics_steps"] > 0

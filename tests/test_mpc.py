@@ -150,11 +150,11 @@ def test_qp_safety_rows_are_the_linearized_constraints(safety):
 def test_mpc_from_rest_is_feasible_without_slack():
     pr = problem()
     plan = OsqpMpc(pr).solve(goal_state([7, 7, 0], 0), goal_state([0, 0, 0], 0), np.zeros(3))
-    assert plan.ok and plan.status == "solved"
+    assert plan.ok and plan.status in ("solved", "solved (safety inactive)")
     assert plan.slack.max() == 0.0
     assert plan.violation < 1e-3
-    # OSQP's primal tolerance: eps_abs + eps_rel * |v| = 1e-6 + 1e-6 * 40
-    assert np.all(plan.v <= pr.v_max + 4.1e-5) and np.all(plan.v >= pr.v_min - 4.1e-5)
+    # OSQP's primal tolerance: eps_abs + eps_rel * |v| = 1e-5 + 1e-5 * 40
+    assert np.all(plan.v <= pr.v_max + 4.1e-4) and np.all(plan.v >= pr.v_min - 4.1e-4)
 
 
 def test_tie_break_for_a_goal_straight_above():

@@ -9,8 +9,8 @@ from test_mpc import problem
 
 from vtol_mj.controller import goal_state
 from vtol_mj.dfl import Z_POSITION
-from vtol_mj.mpc import OsqpMpc, prediction_matrices
-from vtol_mj.qcqp import IpoptMpc
+from vtol_mj.mpc import OsqpMpc, meets_constraints, prediction_matrices
+from vtol_mj.qcqp import CheckedMpc, IpoptMpc
 from vtol_mj.safety import Spheres, tie_broken_points
 
 P = list(Z_POSITION)
@@ -26,8 +26,12 @@ def cost(pr, z, v, z_ref):
 
 
 def osqp_sequence(pr, n, start=START):
-    """States ``z_0..z_{n-1}`` and plans of OsqpMpc fed back through the model from ``start``."""
-    mpc, z, states, plans = OsqpMpc(pr), start, [], []
+    """States ``z_0..z_{n-1}`` and plans of OsqpMpc fed back through the model from ``start``.
+
+    With tighter settings than the closed loop's (OSQP eps 1e-6, SCP tolerance 1e-4 m) so that
+    its plans are exact enough to compare with IPOPT's KKT points.
+    """
+    mpc, z, states, plans = OsqpMpc(pr, eps=1e-6, scp_tol=1e-4), start, [], []
     for _ in range(n):
         plan = mpc.solve(z, ORIGIN, ORIGIN[P])
         states.append(z), plans.append(plan)
@@ -73,7 +77,7 @@ def _head_on(pr, path):
 
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
 def test_exact_constraints_and_agreement_with_osqp(safety):
-    """IPOPT (cold) from the states of OsqpMpc's sequence from (7, 6, 0), every other sample to 60.
+    """IPOPT (cold) from the states of OsqpMpc's sequence from (7, 6, 0), every other sample to 80.
 
     Compared where neither backend's head-on tie-break is engaged (OSQP's plan and IPOPT's
     cold guess both off the obstacle-goal line), so both solve the exact problem. Where OSQP's
@@ -85,9 +89,9 @@ def test_exact_constraints_and_agreement_with_osqp(safety):
     measured up to 1.1e-3 m: asserted 2e-3 m).
     """
     pr = problem(safety)
-    states, plans = osqp_sequence(pr, 61, goal_state([7.0, 6.0, 0.0], 0.0))  # off the head-on line
+    states, plans = osqp_sequence(pr, 81, goal_state([7.0, 6.0, 0.0], 0.0))  # off the head-on line
     compared = active = 0
-    for k in range(0, 61, 2):
+    for k in range(0, 81, 2):
         mpc = IpoptMpc(pr)
         plan, ref = mpc.solve(states[k], ORIGIN, ORIGIN[P]), plans[k]
         assert plan.ok, k
@@ -99,7 +103,8 @@ def test_exact_constraints_and_agreement_with_osqp(safety):
             np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=2e-3)
             compared += 1
             active += plan.margin.min() < 1e-6
-    assert compared >= 3 and active >= 3  # the comparison covers active safety constraints
+    # The comparison covers active safety constraints (ED's are active only right at the obstacle).
+    assert compared >= 3 and active >= (3 if safety == "cbf" else 2)
 
 
 def test_head_on_optimum_is_symmetric_without_the_tie_break():
@@ -153,3 +158,38 @@ def test_failure_keeps_the_iterate():
     plan = IpoptMpc(problem(), max_iter=1).solve(START, ORIGIN, ORIGIN[P])
     assert not plan.ok and plan.status == "Maximum_Iterations_Exceeded"
     assert np.all(np.isfinite(plan.z)) and np.all(plan.slack >= 0.0)
+
+
+def test_relaxation_shortcut_is_the_scp_fixed_point():
+    """Far from a tie-break, a plan returned by the relaxation (no safety rows) is what the full
+    iteration returns when started at it: the shortcut changes no plan, only its cost."""
+    pr = dataclasses.replace(problem(), spheres=Spheres(np.array([[3.5, -3.5, 0.0]]), np.array([1.42])))
+    z0 = goal_state([7.0, 6.0, 0.0], 0.0)
+    fast = OsqpMpc(pr)
+    plan = fast.solve(z0, ORIGIN, ORIGIN[P])
+    assert plan.status == "solved (safety inactive)" and plan.iterations == 0
+    assert np.all(plan.margin >= 0) and plan.violation < 1e-5
+    full = OsqpMpc(pr)
+    full.free = None  # the iteration alone
+    ref = full.solve(z0, ORIGIN, ORIGIN[P])
+    assert ref.iterations >= 1
+    np.testing.assert_allclose(plan.v, ref.v, atol=1e-3)
+
+
+def test_checked_path_falls_back_to_the_exact_solve():
+    """A plan that misses the exact constraints is replaced by IPOPT's, counted as a fallback;
+    a tolerance no plan can meet forces it at every sample, and IPOPT's plan is exact."""
+    pr = problem()
+    checked = CheckedMpc(pr)
+    z, fallbacks = START, 0
+    for _ in range(30):
+        plan = checked.solve(z, ORIGIN, ORIGIN[P])
+        fallbacks += plan.fallback
+        assert plan.ok and (plan.fallback or meets_constraints(pr, plan.z, plan.margin))
+        z = plan.z[1]
+    strict = CheckedMpc(pr, verify_tol=-1.0)  # nothing passes: every sample goes to IPOPT
+    plan = strict.solve(START, ORIGIN, ORIGIN[P])
+    assert plan.fallback and plan.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert plan.violation < 1e-6 and strict.fast.previous is plan
+    ref = IpoptMpc(pr).solve(START, ORIGIN, ORIGIN[P])
+    np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=1e-5)

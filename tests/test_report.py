@@ -31,7 +31,7 @@ def test_outputs(osqp_report):
         assert (out / name).stat().st_size > 1000, name
     for entry in rep["entries"]:
         assert KEYS <= set(entry)
-        assert set(entry["solve_time_ms"]) == {"median", "p95", "max"}
+        assert set(entry["solve_time_ms"]) == {"median", "p95", "p99", "max"}
     md = (out / "REPORT.md").read_text()
     for claim in rep["claims"]["osqp"]:
         assert claim["claim"] in md

@@ -197,6 +197,29 @@ def _cmd_report(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from tqdm import tqdm
+
+    from . import bench
+    from .scenario import ScenarioError, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    rows = bench.rows_to_run(args.quick)
+    with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(rows) + 1, unit="run", desc="bench",
+                                                     file=sys.stderr, disable=None, leave=False) as bar:
+        def progress(label: str) -> None:
+            bar.update(1)
+            bar.set_postfix_str(label)
+
+        result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, progress=progress)
+    print(json.dumps(result, indent=2) if args.json else bench.table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
     parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
@@ -204,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
     r.add_argument("scenario", help="scenario TOML file")
     r.add_argument("--safety", help="cbf or ed")
-    r.add_argument("--solver", help="MPC backend: osqp (fast, sequential convexification) or ipopt (exact QCQP)")
+    r.add_argument("--solver", help="osqp (fast path, checked), ipopt (exact QCQP), or a baseline: cbf-qp, nmpc")
     r.add_argument("--horizon", type=int, help="prediction horizon N")
     r.add_argument("--gamma", type=float, help="CBF decay, 0 < gamma <= 1")
     r.add_argument("--noise-var", type=float, dest="noise_var", help="feedback noise variance")
@@ -226,6 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
     q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     q.set_defaults(func=_cmd_report)
+    b = sub.add_parser("bench", help="time osqp, ipopt, nmpc and cbf-qp side by side at N = 10, 20, 40 and 1, 4, 16 "
+                                     "obstacles; print the table and the ratios")
+    b.add_argument("--quick", action="store_true", help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, "
+                                                        "osqp at N = 40 and with 16 obstacles)")
+    b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
+    b.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
+    b.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -32,23 +32,32 @@ def cache_dir() -> Path:
     return Path(root)
 
 
-def _compile(fn: ca.Function, compiler: str) -> Path:
+def find_compiler() -> str | None:
+    """The C compiler (``$CC``, else ``cc``, else ``gcc``), or None."""
+    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+
+
+def casadi_source(fn: ca.Function) -> str:
+    """The C source CasADi generates for ``fn`` (entry point ``fn.name()``, ``casadi_int`` = long long)."""
     with tempfile.TemporaryDirectory() as tmp:
         cg = ca.CodeGenerator(f"{fn.name()}.c", {"with_header": False, "casadi_int": "long long"})
         cg.add(fn)
-        source_path = Path(tmp) / f"{fn.name()}.c"
         cg.generate(str(Path(tmp)) + os.sep)
-        source = source_path.read_bytes()
-        digest = hashlib.sha256(source + compiler.encode()).hexdigest()[:16]
-        target = cache_dir() / f"{fn.name()}_{digest}.so"
-        if not target.exists():
-            target.parent.mkdir(parents=True, exist_ok=True)
-            staging = Path(tmp) / target.name
-            subprocess.run(
-                [compiler, "-O2", "-shared", "-fPIC", "-o", str(staging), str(source_path), "-lm"],
-                check=True,
-                capture_output=True,
-            )
+        return (Path(tmp) / f"{fn.name()}.c").read_text()
+
+
+def build_library(name: str, source: str, compiler: str, flags: tuple[str, ...] = ()) -> Path:
+    """Compile ``source`` into a shared library in :func:`cache_dir`, keyed by the hash of the
+    source, compiler and flags (built once; concurrent builders race harmlessly)."""
+    digest = hashlib.sha256("\0".join([source, compiler, *flags]).encode()).hexdigest()[:16]
+    target = cache_dir() / f"{name}_{digest}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            source_path, staging = Path(tmp) / f"{name}.c", Path(tmp) / target.name
+            source_path.write_text(source)
+            subprocess.run([compiler, "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-o", str(staging),
+                            str(source_path), *flags, "-lm"], check=True, capture_output=True)
             os.replace(shutil.copy(staging, target.with_suffix(".tmp")), target)
     return target
 
@@ -58,7 +67,7 @@ def compile_function(fn: ca.Function) -> Callable[..., np.ndarray]:
 
     The returned array is a buffer reused on every call.
     """
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    compiler = find_compiler()
     if compiler is None:
         warnings.warn("no C compiler found: the DFL law runs as a CasADi Function (slower)", stacklevel=2)
 
@@ -67,7 +76,7 @@ def compile_function(fn: ca.Function) -> Callable[..., np.ndarray]:
 
         return call_casadi
 
-    lib = ctypes.CDLL(str(_compile(fn, compiler)))
+    lib = ctypes.CDLL(str(build_library(fn.name(), casadi_source(fn), compiler)))
     entry = getattr(lib, fn.name())
     entry.restype = ctypes.c_int
     inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]

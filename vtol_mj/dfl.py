@@ -84,12 +84,13 @@ def lie_terms(vehicle: VehiclePreset) -> LieTerms:
     return LieTerms(model, ca.vertcat(*chains), ca.vertcat(*rows_A), ca.vertcat(*rows_b))
 
 
-@dataclass
+@dataclass(eq=False)
 class DFL:
     """Numeric DFL for one vehicle: ``Phi``, ``Abar``, ``b`` and the law, compiled once.
 
-    ``held_law(xbar, v, h)`` is called at the physics rate; it runs as generated C
-    code (see :mod:`vtol_mj.codegen`), so a call costs a few microseconds.
+    ``held_law(xbar, v, h)`` is called at the physics rate and ``Phi`` a few times per
+    sample; both run as generated C code (see :mod:`vtol_mj.codegen`), so a call costs a
+    few microseconds instead of a CasADi call's 60-70.
     """
 
     vehicle: VehiclePreset
@@ -109,9 +110,10 @@ class DFL:
         model = self.terms.model
         xbar_mid = xbar + 0.5 * h * ca.substitute(model.rhs(), model.u, ubar)
         ubar_mid = ca.substitute(ubar, xbar, xbar_mid)
-        self._held_fn = ca.Function("dfl_held", [xbar, v, h], [ubar_mid])
-        self._held = compile_function(self._held_fn)
-        self._min_thrust = MIN_THRUST_FRACTION * self.vehicle.hover_thrust
+        self.held_fn = ca.Function("dfl_held", [xbar, v, h], [ubar_mid])
+        self._held = compile_function(self.held_fn)
+        self._phi_c = compile_function(self._phi)
+        self.min_thrust = MIN_THRUST_FRACTION * self.vehicle.hover_thrust
 
     @cached_property
     def z_dot_fn(self) -> ca.Function:
@@ -120,8 +122,8 @@ class DFL:
         return ca.Function("z_dot", [t.model.x, t.model.u], [lie_derivative(t.Phi, t.model.x, t.model.rhs())])
 
     def Phi(self, xbar: np.ndarray) -> np.ndarray:
-        """Linearizing coordinates ``z = Phi(xbar)`` (eq. 26-1), shape (14,)."""
-        return np.asarray(self._phi(xbar)).ravel()
+        """Linearizing coordinates ``z = Phi(xbar)`` (eq. 26-1), shape (14,); generated C."""
+        return self._phi_c(xbar).copy()
 
     def decoupling(self, xbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``Abar(xbar)`` (4, 4) and ``b(xbar) = L_f^r h`` (4,)."""
@@ -135,9 +137,9 @@ class DFL:
         ZYX Euler kinematics also need ``|phi| < pi/2`` (Assumption 2).
         """
         zeta, phi, theta = xbar[dynamics.ZETA], xbar[3], xbar[4]
-        if not zeta > self._min_thrust:
+        if not zeta > self.min_thrust:
             raise SingularDecouplingError(
-                f"decoupling matrix singular: thrust {zeta:.3g} N is below {self._min_thrust:.3g} N"
+                f"decoupling matrix singular: thrust {zeta:.3g} N is below {self.min_thrust:.3g} N"
             )
         if not (abs(np.cos(theta)) > MIN_COS and abs(np.cos(phi)) > MIN_COS):
             raise SingularDecouplingError(

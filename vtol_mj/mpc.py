@@ -31,6 +31,9 @@ from .dfl import N_Z, Z_OUTPUT, Z_POSITION, linear_equivalent
 from .safety import Safety, Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
 
 N_V = 4
+#: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
+#: bounds (ten times OSQP's eps of the fast path).
+VERIFY_TOL = 1e-4
 
 
 def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -189,7 +192,8 @@ class Plan:
     ``z`` (N+1, 14) starts at the measured ``z_0``; ``v`` (N, 4); ``slack`` (N, n_obs)
     on the safety rows; ``terminal_slack`` the largest on the bound and terminal rows;
     ``margin`` (N, n_obs) exact safety margins of the plan; ``violation`` = worst exact
-    violation of safety and state bounds (>= 0).
+    violation of safety and state bounds (>= 0); ``fallback``: the fast solve's plan failed
+    its exact check and this is the exact solve's (:class:`~vtol_mj.qcqp.CheckedMpc`).
     """
 
     z: np.ndarray
@@ -203,6 +207,7 @@ class Plan:
     solve_time: float
     ok: bool
     terminal_slack: float = 0.0
+    fallback: bool = False
 
     @property
     def used_slack(self) -> bool:
@@ -225,6 +230,20 @@ def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, flo
     bound_violation = np.maximum(problem.z_lo - bounded, bounded - problem.z_hi)
     worst = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
     return margin, worst
+
+
+def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, tol: float | None = None) -> bool:
+    """Whether a plan meets the QCQP's constraints within ``tol`` (:data:`VERIFY_TOL`).
+
+    Safety rows scaled as the solvers pose them, ``margin_kj / (2 r_j) >= -tol`` [m]; bounds
+    relative, ``violation <= tol * max(1, |bound|)`` (OSQP's own tolerance is relative too).
+    """
+    tol = VERIFY_TOL if tol is None else tol
+    if np.any(margin / (2.0 * problem.spheres.radii) < -tol):
+        return False
+    bounded = z[1:, list(problem.bounded)]
+    return bool(np.all(problem.z_lo - bounded <= tol * np.maximum(1.0, np.abs(problem.z_lo)))
+                and np.all(bounded - problem.z_hi <= tol * np.maximum(1.0, np.abs(problem.z_hi))))
 
 
 def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -300,9 +319,12 @@ class _CondensedQP:
         self.u = np.full(row, np.inf)
         blocks = [sp.csc_matrix(H)] + ([sp.identity(ns, format="csc") * slack_weight] if ns else [])
         self.solver = osqp.OSQP()
+        # Termination is checked every 5 iterations (OSQP's default is 25): a warm-started solve
+        # often converges in a few. No polishing: OSQP 1.0 prints on every polish without an
+        # active set (osqp/osqp#785) and the exact check of the plan catches an inaccurate one.
         self.solver.setup(sp.triu(sp.block_diag(blocks, format="csc"), format="csc"), self.q, A, self.l, self.u,
                           verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
-                          warm_starting=True)
+                          warm_starting=True, check_termination=5)
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
@@ -327,17 +349,22 @@ class OsqpMpc:
     The states are eliminated (``Z = Phi_N z_0 + Gamma V``): the decision is the
     input sequence ``V``, and the Hessian ``Gamma' Qb Gamma + R`` is well
     conditioned (the sparse form, with ``B_d`` entries of ``delta^4 / 24``, is not).
-    Each SCP iteration first solves the QP with every constraint hard; only when that QP
-    is infeasible is it solved again with a slack on every safety, state-bound and
-    terminal row under the penalty ``slack_penalty / 2 * |s|^2`` (the input box stays hard),
-    so slack is used exactly when the constraints cannot be met. Two OSQP problems with
-    fixed sparsity patterns are set up once; iterations update values only.
+    First the QP without safety rows is solved: a relaxation, so when its plan meets the exact
+    safety constraints (and the bounds within ``verify_tol``) with no head-on tie-break engaged,
+    it is the iteration's fixed point and is returned (status ``solved (safety inactive)``,
+    0 SCP iterations). Otherwise each SCP iteration first solves
+    the QP with every constraint hard; only when that QP fails (infeasible, or not converged
+    in ``max_qp_iter``) is it solved again with a slack on every safety, state-bound and
+    terminal row under the penalty ``slack_penalty / 2 * |s|^2`` (the input box stays hard).
+    The iteration stops when the planned positions move less than ``scp_tol`` [m]. Three OSQP
+    problems with fixed sparsity patterns are set up once; iterations update values only,
+    warm-started from the previous iterate (the shifted plan at the first).
     """
 
     def __init__(self, problem: MpcProblem, *, scp_tol: float = 1e-4, scp_max_iter: int = 10,
-                 eps: float = 1e-6, max_qp_iter: int = 4000):
+                 eps: float = 1e-6, max_qp_iter: int = 4000, verify_tol: float = VERIFY_TOL):
         self.problem = pr = problem
-        self.scp_tol, self.scp_max_iter = scp_tol, scp_max_iter
+        self.scp_tol, self.scp_max_iter, self.verify_tol = scp_tol, scp_max_iter, verify_tol
         N, m, o = pr.horizon, N_V, pr.spheres.count
         self.N, self.o = N, o
         self.Phi_N, Gamma = prediction_matrices(pr)
@@ -363,6 +390,7 @@ class OsqpMpc:
                 c += vcols
         self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
         kw = dict(eps=eps, max_iter=max_qp_iter)
+        self.free = _CondensedQP(H, linear, N, 0, slack_weight=None, **kw) if o else None
         self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
         self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw)
         self.previous: Plan | None = None
@@ -413,6 +441,22 @@ class OsqpMpc:
         fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, t_lo - zt]), np.concatenate([self._hi_b - zb, t_hi - zt]))
         status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
         terminal_slack = 0.0
+        if self.free is not None:
+            # The QP without safety rows is a relaxation: if its optimum meets the exact safety
+            # constraints away from any head-on tie-break, the rows linearized about it hold at it, so
+            # it is the fixed point the iteration below would reach, and no linearization is needed.
+            res = self.free.solve(*fixed, np.zeros(0), np.zeros(0), v_bar.ravel())
+            qp_iters = res.info.iter
+            if res.info.status == "solved":
+                v = res.x.reshape(N, m)
+                z = self.predict(z0, v)
+                margin, violation = exact_violation(pr, z)
+                p = z[1:, list(Z_POSITION)]
+                if (np.all(margin >= 0.0) and meets_constraints(pr, z, margin, self.verify_tol)
+                        and np.array_equal(tie_broken_points(p, pr.spheres, goal), np.repeat(p[:, None], self.o, 1))):
+                    return self._keep(Plan(z, v, slack, margin, violation, "solved (safety inactive)", 0,
+                                           int(qp_iters), time.perf_counter() - t0, True))
+            v = None
         for it in range(1, self.scp_max_iter + 1):
             coef, lower = self._linearize(z0, z_bar, goal)
             res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel())
@@ -442,7 +486,9 @@ class OsqpMpc:
             v = v_bar
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0, ok,
-                    terminal_slack)
+        return self._keep(Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0,
+                               ok, terminal_slack))
+
+    def _keep(self, plan: Plan) -> Plan:
         self.previous = plan
         return plan

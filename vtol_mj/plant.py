@@ -38,7 +38,7 @@ class Plant:
         free = [j for j in range(self.m.njnt) if self.m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
         if len(free) != 1:
             raise ValueError(f"scene must have exactly one free joint, found {len(free)}")
-        self._free = free[0]
+        self.free_joint = free[0]
         qa, va = self.m.jnt_qposadr[free[0]], self.m.jnt_dofadr[free[0]]
         self._scratch = mujoco.MjData(self.m)
         self._qpos = self.d.qpos[qa : qa + 7]  # views: stay valid for the MjData's lifetime
@@ -141,7 +141,7 @@ class Plant:
         Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
         any recorded physics step without touching the running simulation.
         """
-        qa = self.m.jnt_qposadr[self._free]
+        qa = self.m.jnt_qposadr[self.free_joint]
         self._scratch.qpos[qa : qa + 3] = position
         self._scratch.qpos[qa + 3 : qa + 7] = quaternion
         mujoco.mj_kinematics(self.m, self._scratch)

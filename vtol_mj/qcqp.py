@@ -44,7 +44,8 @@ import numpy as np
 import scipy.linalg
 
 from .dfl import N_Z, Z_POSITION
-from .mpc import N_V, MpcProblem, Plan, exact_violation, prediction_matrices, shift, terminal_constraints
+from .mpc import (N_V, MpcProblem, OsqpMpc, Plan, exact_violation, meets_constraints, prediction_matrices, shift,
+                  terminal_constraints)
 from .safety import barrier, linearize_barrier, tie_broken_points
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -145,6 +146,10 @@ class IpoptMpc:
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
+    def warm_start(self, plan: Plan | None) -> None:
+        """Start the next solve from ``plan`` shifted by one sample (primal only: its duals are unknown)."""
+        self.previous, self._multipliers = plan, {}
+
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4): ``Phi_N z_0 + Gamma V``."""
         return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
@@ -199,3 +204,40 @@ class IpoptMpc:
                     time.perf_counter() - t0, ok, terminal_slack)
         self.previous = plan
         return plan
+
+
+class CheckedMpc:
+    """The fast path, checked: :class:`~vtol_mj.mpc.OsqpMpc`, and the exact QCQP when its plan fails.
+
+    Every OSQP plan is checked against the exact constraints
+    (:func:`~vtol_mj.mpc.meets_constraints`); when no QP solved, or the plan misses them by more
+    than ``verify_tol`` (:data:`~vtol_mj.mpc.VERIFY_TOL` by default: a plan that needed slack, or an
+    inaccurate one), the sample is solved again by
+    :class:`IpoptMpc`, primal-warm-started from the same shifted plan, and its plan (marked
+    ``fallback``) is used and becomes both solvers' warm start. ``solve_time`` covers both solves.
+    """
+
+    def __init__(self, problem: MpcProblem, **osqp_options):
+        self.problem = problem
+        self.fast = OsqpMpc(problem, **osqp_options)
+        self.N = self.fast.N
+        # Its duals never fit (it solves only the odd sample): a cold interior-point start.
+        self.exact = IpoptMpc(problem, ipopt_options={"warm_start_init_point": "no", "mu_init": 0.1})
+
+    @property
+    def previous(self) -> Plan | None:
+        return self.fast.previous
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+        """OSQP's plan if it passes the exact check, else the exact solve's."""
+        t0 = time.perf_counter()
+        shifted_from = self.fast.previous
+        plan = self.fast.solve(z0, z_ref, goal)
+        if plan.ok and meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol):
+            return plan
+        self.exact.warm_start(shifted_from)
+        exact = self.exact.solve(z0, z_ref, goal)
+        exact.fallback, exact.solve_time = True, time.perf_counter() - t0
+        exact.qp_iterations += plan.qp_iterations
+        self.fast.previous = exact
+        return exact

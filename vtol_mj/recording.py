@@ -69,6 +69,7 @@ CONTROL_SCHEMA = {
         "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
         "violation": {"type": "number"}, "prediction_error": {"type": ["number", "null"]},
         "ok": {"type": "boolean"}, "used_slack": {"type": "boolean"}, "status": {"type": "string"},
+        "fallback": {"type": "boolean", "description": "the fast plan failed its exact check: the exact solve's plan"},
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
         "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
         "solve_time": {"type": "number", "description": "[s]"}, "step_time": {"type": "number", "description": "[s]"},
@@ -135,14 +136,15 @@ _FLOATS = (("t", 1), ("xbar", 14), ("z", 14), ("v", 4), ("u", 4), ("center_clear
 
 def _unpack(packed: tuple, o: int) -> dict[str, Any]:
     """The record of one sample from :meth:`McapRecorder.sample`'s packed form."""
-    floats, physics, plan, (k, ok, used_slack, terminal_cbf, status, iterations, qp_iterations) = packed
+    floats, physics, plan, (k, ok, used_slack, terminal_cbf, status, iterations, qp_iterations, fallback) = packed
     rec: dict[str, Any] = {"k": k}
     at = 0
     for name, width in _FLOATS:
         n = o if width == "o" else width
         rec[name] = floats[at] if width == 1 else floats[at : at + n]
         at += n
-    rec.update(ok=ok, used_slack=used_slack, terminal_cbf=terminal_cbf, status=status, iterations=iterations,
+    rec.update(ok=ok, used_slack=used_slack, fallback=fallback, terminal_cbf=terminal_cbf, status=status,
+               iterations=iterations,
                qp_iterations=qp_iterations, plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8],
                physics_ctrl=physics[:, 8:12], physics_contacts=physics[:, 12].astype(int))
     return rec
@@ -345,7 +347,7 @@ class McapRecorder(Recorder):
         floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in _FLOATS])
         physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
         flags = (k, bool(trace.ok[k]), bool(trace.used_slack[k]), bool(trace.terminal_cbf[k]), trace.status[k],
-                 int(trace.iterations[k]), int(trace.qp_iterations[k]))
+                 int(trace.iterations[k]), int(trace.qp_iterations[k]), bool(trace.fallback[k]))
         self._send("sample", (floats, physics, trace.plan_position[k], flags))
 
     def end(self, summary: dict[str, Any]) -> None:
@@ -462,6 +464,7 @@ def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarr
         center_clearance=col("center_clearance", (o,)), geometric_clearance=col("geometric_clearance", (o,)),
         margin=col("margin", (o,)), slack=col("slack", (o,)), violation=col("violation"),
         prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool, default=False),
+        fallback=col("fallback", dtype=bool, default=False),
         terminal_cbf=col("terminal_cbf", dtype=bool, default=True), status=[r["status"] for r in records],
         iterations=col("iterations", dtype=int), qp_iterations=col("qp_iterations", dtype=int),
         solve_time=col("solve_time"), step_time=col("step_time"), plan_position=plan_position,

@@ -22,19 +22,25 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from . import __version__
-from .controller import Cascade
-from .dfl import DFL, Z_POSITION, SingularDecouplingError
-from .mpc import OsqpMpc, build_problem, terminal_cbf_holds
+from .cbfqp import CbfQp
+from .controller import Cascade, Direct
+from .inner import substeps_for
+from .dfl import DFL, SingularDecouplingError
+from .mpc import build_problem
+from .nmpc import Nmpc
 from .plant import Plant
-from .qcqp import IpoptMpc
+from .qcqp import CheckedMpc, IpoptMpc
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
 from .scene import Scene, compose
 from .trace import Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
-#: MPC backends by ``controller.solver``: both consume the same :class:`~vtol_mj.mpc.MpcProblem`.
-BACKENDS = {"osqp": OsqpMpc, "ipopt": IpoptMpc}
+#: Controllers by ``controller.solver``: the cascade's MPC backends (``osqp``: the checked fast path,
+#: ``ipopt``: the exact QCQP) and the ``cbf-qp`` baseline give ``v`` to the DFL law; all consume the
+#: same :class:`~vtol_mj.mpc.MpcProblem`. The ``nmpc`` baseline drives the actuators itself.
+BACKENDS = {"osqp": CheckedMpc, "ipopt": IpoptMpc, "cbf-qp": CbfQp}
+BASELINES = {"nmpc": Nmpc}
 log = logging.getLogger(__name__)
 
 
@@ -71,9 +77,10 @@ class _Abort(Exception):
 
 def _stats_ms(seconds: np.ndarray) -> dict[str, float | None]:
     if len(seconds) == 0:
-        return {"median": None, "p95": None, "max": None}
+        return {"median": None, "p95": None, "p99": None, "max": None}
     ms = 1e3 * np.asarray(seconds)
-    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())}
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
+            "max": float(ms.max())}
 
 
 def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, inflation: float,
@@ -136,6 +143,7 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "max_slack": worst(trace.slack),
         "failed_solves": int(np.count_nonzero(~trace.ok)),
         "slack_steps": int(np.count_nonzero(trace.used_slack)),
+        "fallbacks": int(np.count_nonzero(trace.fallback)),
         "terminal_horizon": c.terminal_horizon,
         "terminal_cbf_failures": int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
         "max_thrust": float(trace.ctrl[:, 0].max()) if len(trace.ctrl) else None,
@@ -154,7 +162,7 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
 
 def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None,
         recorder: Recorder | None = None, stop: Callable[[], str | None] | None = None,
-        **overrides) -> RunResult:
+        compiled: bool = True, **overrides) -> RunResult:
     """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.scenario.OVERRIDES`.
 
     Raises :class:`~vtol_mj.scenario.ScenarioError` before anything runs if the scenario
@@ -162,7 +170,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     ending — including Ctrl-C, ``stop()`` returning a reason (checked at every sample; what
     a signal handler should use, since an exception raised from a handler can land in a
     finalizer and be lost) and unexpected errors — gives a result with ``outcome``
-    ``aborted`` and a ``reason``, and the recorder is always ended.
+    ``aborted`` and a ``reason``, and the recorder is always ended. ``compiled=False`` runs the
+    physics-rate loop in Python (:mod:`vtol_mj.inner`; the same trajectory, slower).
     """
     sc = with_overrides(scenario, **overrides) if overrides else scenario
     recorder = recorder or Recorder()
@@ -179,7 +188,11 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=c.safety, gamma=c.gamma,
         spheres=constrained, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon, acc_max=c.acc_max,
     )
-    cascade = Cascade(dfl_for(vehicle), BACKENDS[c.solver](problem), sc.goal.position, sc.goal.yaw, sc.start.yaw)
+    goal = (sc.goal.position, sc.goal.yaw, sc.start.yaw)
+    if c.solver in BASELINES:
+        controller = Direct(dfl_for(vehicle), BASELINES[c.solver](vehicle, problem, plant.ctrl_range()), *goal)
+    else:
+        controller = Cascade(dfl_for(vehicle), BACKENDS[c.solver](problem), *goal)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
     start_pose = plant.pose().copy()
     for j in range(real.count):
@@ -189,7 +202,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     h, sub = plant.timestep, sc.substeps
     n = int(round(sc.duration / c.dt))
     o = real.count
-    tr = Trace.empty(n, n * sub, o, c.horizon, start_pose)
+    tr = Trace.empty(n, n * sub, o, controller.mpc.N, start_pose)
+    substeps = substeps_for(plant, controller, tr, compiled=compiled)
     rng = np.random.default_rng(sc.noise.seed)
     sigma = math.sqrt(sc.noise.variance)
     recorder.begin({
@@ -198,7 +212,6 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     })
     setup_time = time.perf_counter() - setup_start
 
-    z_pred = None
     reason = None
     k = i = 0  # samples and physics steps completed
     # The loop's matrices are small: BLAS threads only contend with the log writer and with
@@ -215,34 +228,27 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             if bad := plant.warnings():
                 raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
             t_step = time.perf_counter()
-            xb_true = cascade.read(x)
-            if z_pred is not None:
-                tr.prediction_error[k] = np.max(np.abs(cascade.dfl.Phi(xb_true) - z_pred))
-            result = cascade.sample(x + sigma * rng.standard_normal(12) if sigma > 0 else x)
+            xb_true = controller.read(x)
+            if k > 0:
+                tr.prediction_error[k] = controller.prediction_error(xb_true)
+            result = controller.sample(x + sigma * rng.standard_normal(12) if sigma > 0 else x)
             plan = result.plan
-            z_pred = plan.z[1]
             mpc_time = time.perf_counter() - t_step
             pose = plant.pose()
-            tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, result.z, cascade.v
+            tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, result.z, controller.v
             tr.center_clearance[k] = plant.center_clearance(pose[:3])
             tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
-            tr.used_slack[k] = plan.used_slack
-            tr.terminal_cbf[k] = terminal_cbf_holds(problem, plan.z[-1], cascade.z_ref)
+            tr.used_slack[k], tr.fallback[k] = plan.used_slack, plan.fallback
+            tr.terminal_cbf[k] = controller.terminal_cbf(plan)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
-            tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.z[:, list(Z_POSITION)]
-            dfl_time = 0.0
+            tr.solve_time[k], tr.plan_position[k] = plan.solve_time, controller.plan_positions(plan)
             i0 = i
-            for j in range(sub):
-                t0 = time.perf_counter()
-                u = cascade.actuation(x if j == 0 else plant.state(), h)
-                dfl_time += time.perf_counter() - t0
-                plant.actuate(u)
-                plant.step()
-                tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
-                tr.contacts[i] = plant.obstacle_contacts()
-                i += 1
+            done, dfl_time, singular = substeps(i0, sub, h)
+            i += done
+            if singular is not None:
+                raise SingularDecouplingError(singular)
             tr.u[k] = tr.ctrl[i0]
             tr.step_time[k] = mpc_time + dfl_time
             recorder.sample(tr, k, slice(i0, i))

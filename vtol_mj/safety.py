@@ -24,7 +24,8 @@ Safety = Literal["cbf", "ed"]
 #: headed straight at an obstacle passes it instead of stalling on the symmetric saddle. The turn
 #: is about the obstacle's vertical axis (counterclockwise seen from above); when the goal lies
 #: straight above or below the obstacle, about the world y axis (positive sense). Any
-#: linearization point gives a valid lower bound of the convex H.
+#: linearization point gives a valid lower bound of the convex H. The map jumps at the
+#: angle's edge (any tie-break must).
 TIE_BREAK_ANGLE = np.deg2rad(5.0)
 
 
@@ -63,7 +64,7 @@ def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) ->
     In the plane normal to the turn axis (world z, or world y for a goal straight above or
     below the obstacle), a point within :data:`TIE_BREAK_ANGLE` of the ray from the obstacle
     away from the goal is rotated about the axis through the obstacle's centre onto that angle,
-    in the positive sense. Elsewhere the point is kept: the map is continuous.
+    in the positive sense. Elsewhere the point is kept exactly.
     """
     d = points[:, None, :] - spheres.centers  # (n, o, 3)
     away = spheres.centers - goal  # (o, 3): the far side of the obstacle, seen from the goal
@@ -81,7 +82,8 @@ def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) ->
     out = d.copy()
     out[:, cols, i] = c * di - s * dj
     out[:, cols, j] = s * di + c * dj
-    return out + spheres.centers
+    # Unturned points are returned bit for bit (not as (p - c) + c): callers test ``turned != p``.
+    return np.where((turn != 0.0)[..., None], out + spheres.centers, points[:, None, :])
 
 
 def linearize_barrier(points: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np.ndarray]:

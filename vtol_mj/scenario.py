@@ -57,7 +57,8 @@ class Controller(_Section):
     """MPC settings; see ``vtol_mj.mpc.build_problem`` for the weights' meaning."""
 
     safety: Literal["cbf", "ed"] = "cbf"
-    solver: Literal["osqp", "ipopt"] = "osqp"
+    #: osqp / ipopt: the cascade's MPC backends; cbf-qp, nmpc: the baselines (see vtol_mj.runner).
+    solver: Literal["osqp", "ipopt", "cbf-qp", "nmpc"] = "osqp"
     horizon: Annotated[int, Field(ge=1, le=500)] = 20
     gamma: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
     dt: Positive = 0.05

@@ -1,0 +1,223 @@
+"""The CBF-QP baseline: a nominal LQR minimally modified by a high-order CBF, one small QP per sample.
+
+On the linear-equivalent chains (``p, p', p'', p'''`` of x, y, z; snap ``s = v_xyz``) the
+barrier ``H = |d|^2 - r^2``, ``d = p - c``, has relative degree 4 in the snap. Its time
+derivatives along ``z_dot = A_z z + B_z v`` are::
+
+    H'    = 2 d.p'
+    H''   = 2 (p'.p' + d.p'')
+    H'''  = 2 (3 p'.p'' + d.p''')
+    H'''' = 2 (3 p''.p'' + 4 p'.p''' + d.s)              (affine in v)
+
+The high-order CBF with every class-K function linear with the pole ``a`` (Nguyen & Sreenath;
+Xiao & Belta) is ``psi_4 = (d/dt + a)^4 H = H'''' + 4a H''' + 6a^2 H'' + 4a^3 H' + a^4 H >= 0``.
+While ``psi_0 = H, psi_1, ..., psi_3`` (``psi_{i+1} = psi_i' + a psi_i``) are >= 0 at the start
+(from rest with ``H > 0`` they are ``a^i H``), ``psi_4 >= 0`` keeps them all >= 0 and in
+particular ``H(t + delta) >= e^{-a delta} H(t)``. With the default pole
+``e^{-a delta} = 1 - gamma`` this is the MPC's discrete CBF (eq. 46) sample to sample.
+
+Each sample solves, for the measured ``z`` held over the sample::
+
+    min_v |v - v_nom|^2   s.t.  psi_4(z, v) >= 0 per obstacle,   v_min <= v <= v_max
+    v_nom = clip(-K (z - z_ref), v_min, v_max)        (the MPC's LQR gain)
+
+and, only when that QP is infeasible, the same QP with one free slack per obstacle row under
+``slack_penalty / 2 * s^2`` (the box stays hard), as :class:`~vtol_mj.mpc.OsqpMpc` does. The
+state bounds of :class:`~vtol_mj.mpc.MpcProblem` are not constraints of the filter; the returned
+plan reports their violation. ``psi_4 >= 0`` is imposed at the sample instants with ``v`` held
+in between: the guarantee above is the continuous-time one.
+
+**Head-on tie-break.** With start, obstacle centre and goal collinear, ``v_nom`` and ``grad H``
+are parallel: the filter only brakes along the line, and the vehicle stalls on the barrier in
+front of the obstacle (a saddle; measured on the paper's task: stuck for good on the line, 21 s
+to the goal from 1 um off it). :func:`tie_broken_nominal` turns ``v_nom`` by at most
+:data:`~vtol_mj.safety.TIE_BREAK_ANGLE` where it points at an obstacle's centre, so the vehicle
+passes on the side the MPC's tie-break takes. Only the objective changes; the constraint stays exact.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from osqp.interface import SolverStatus
+
+from .dfl import Z_POSITION
+from .mpc import N_V, MpcProblem, Plan, exact_violation
+from .safety import TIE_BREAK_ANGLE, Spheres
+
+#: The chain states of x, y, z: position, velocity, acceleration, jerk, as (4, 3) indices into z.
+_CHAIN = np.array(Z_POSITION) + np.arange(4)[:, None]
+_SOLVED = ("solved", "solved inaccurate")
+#: OSQP's eps_abs = eps_rel.
+_EPS = 1e-8
+
+
+def default_pole(problem: MpcProblem) -> float:
+    """``a = -ln(1 - gamma) / delta``: the continuous rate of the MPC's decay, ``e^{-a delta} = 1 - gamma``.
+
+    ``delta`` is read from ``problem.A[0, 1]``: ``A_d = e^{A_z delta}`` has ``delta`` on its first
+    superdiagonal. The same pole serves ``safety = "ed"``, whose MPC has no decay of its own.
+    """
+    if problem.gamma >= 1.0:
+        raise ValueError("gamma = 1 gives an infinite pole: pass pole explicitly")
+    return -math.log(1.0 - problem.gamma) / float(problem.A[0, 1])
+
+
+def barrier_derivatives(z: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3)."""
+    p, p1, p2, p3 = z[_CHAIN]
+    d = p - spheres.centers  # (o, 3)
+    H = np.stack([
+        np.einsum("oi,oi->o", d, d) - spheres.radii**2,
+        2.0 * d @ p1,
+        2.0 * (p1 @ p1 + d @ p2),
+        2.0 * (3.0 * p1 @ p2 + d @ p3),
+    ])
+    drift = np.full(spheres.count, 2.0 * (3.0 * p2 @ p2 + 4.0 * p1 @ p3))
+    return H, drift, 2.0 * d
+
+
+def hocbf_row(z: np.ndarray, spheres: Spheres, pole: float) -> tuple[np.ndarray, np.ndarray]:
+    """``psi_4 = grad . s + offset`` at ``z`` (14,): grad (o, 3) = 2 d and offset (o,).
+
+    ``offset = 2 (3 p''.p'' + 4 p'.p''') + 4a H''' + 6a^2 H'' + 4a^3 H' + a^4 H``.
+    """
+    H, drift, grad = barrier_derivatives(z, spheres)
+    weights = np.array([1.0, 4.0, 6.0, 4.0]) * pole ** np.arange(4, 0, -1)  # a^4, 4a^3, 6a^2, 4a on H..H'''
+    return grad, drift + weights @ H
+
+
+def hocbf(z: np.ndarray, v: np.ndarray, spheres: Spheres, pole: float) -> np.ndarray:
+    """``psi_4 = (d/dt + a)^4 H`` (o,) at ``z`` (14,) under the input ``v`` (4,)."""
+    grad, offset = hocbf_row(z, spheres, pole)
+    return grad @ v[:3] + offset
+
+
+def tie_broken_nominal(v: np.ndarray, p: np.ndarray, spheres: Spheres, goal: np.ndarray,
+                       v_min: np.ndarray, v_max: np.ndarray) -> np.ndarray:
+    """The nominal input ``v`` (4,) at the position ``p`` (3,), turned off a head-on course.
+
+    Where the snap ``v_xyz`` points within :data:`~vtol_mj.safety.TIE_BREAK_ANGLE` of an obstacle's
+    centre (bearings in the plane of :func:`~vtol_mj.safety.tie_broken_points`: normal to world z,
+    or to world y when the goal lies straight above or below the obstacle), it is turned about that
+    axis onto the bearing ``-TIE_BREAK_ANGLE`` from the centre. That moves the vehicle round the
+    obstacle in the positive sense, the side the MPC's tie-break passes on. A turned snap that
+    leaves ``[v_min, v_max]`` (which contains 0) is shrunk back into it, its direction kept.
+    """
+    s = v[:3].copy()
+    for c, away in zip(spheres.centers, spheres.centers - goal):
+        i, j = (2, 0) if math.hypot(away[0], away[1]) <= 1e-9 * np.linalg.norm(away) else (0, 1)
+        w = c - p
+        if math.hypot(s[i], s[j]) <= 1e-12 or math.hypot(w[i], w[j]) <= 1e-12:
+            continue
+        bearing = (math.atan2(s[j], s[i]) - math.atan2(w[j], w[i]) + math.pi) % (2.0 * math.pi) - math.pi
+        if abs(bearing) < TIE_BREAK_ANGLE:
+            turn = -TIE_BREAK_ANGLE - bearing
+            cs, sn = math.cos(turn), math.sin(turn)
+            s[i], s[j] = cs * s[i] - sn * s[j], sn * s[i] + cs * s[j]
+    if np.array_equal(s, v[:3]):
+        return v
+    bound = np.where(s > 0, v_max[:3], v_min[:3])
+    reach = np.divide(bound, s, out=np.full(3, np.inf), where=s != 0)
+    out = v.copy()
+    out[:3] = s * min(1.0, float(reach.min()))
+    return out
+
+
+class _FilterQP:
+    """One OSQP problem over ``v`` (4) and, with ``slack_weight``, one slack per obstacle.
+
+    Cost ``|v - v_nom|^2 (+ slack_weight / 2 |s|^2)``; rows: the box on ``v``, then
+    ``n_j . v_xyz (+ s_j) >= lower_j`` per obstacle, whose 3 coefficients are updated in place.
+    """
+
+    def __init__(self, o: int, v_min: np.ndarray, v_max: np.ndarray, *, slack_weight: float | None,
+                 eps: float, max_iter: int):
+        ns = o if slack_weight is not None else 0
+        # CSC by hand: columns v_x, v_y, v_z hold (box row, o safety rows); v_psi its box row; each slack its row.
+        indices = [r for a in range(3) for r in (a, *range(N_V, N_V + o))] + [3] + list(range(N_V, N_V + ns))
+        indptr = np.concatenate([np.arange(3) * (1 + o), 3 * (1 + o) + np.arange(ns + 2)])
+        self.A_data = np.ones(len(indices))
+        self.safe_idx = np.arange(3)[None, :] * (1 + o) + 1 + np.arange(o)[:, None]  # (o, 3) into A_data
+        A = sp.csc_matrix((self.A_data, indices, indptr), shape=(N_V + o, N_V + ns))
+        P = sp.diags(np.concatenate([np.full(N_V, 2.0), np.full(ns, slack_weight or 0.0)]), format="csc")
+        self.q = np.zeros(N_V + ns)
+        self.l = np.concatenate([v_min, np.zeros(o)])
+        self.u = np.concatenate([v_max, np.full(o, np.inf)])
+        self.solver = osqp.OSQP()
+        # No polishing: OSQP 1.x prints "Polishing not needed" at every solve with an empty active
+        # set, whatever `verbose` says (osqp/osqp#785).
+        self.solver.setup(P, self.q, A, self.l, self.u, verbose=False, eps_abs=eps, eps_rel=eps,
+                          max_iter=max_iter, polishing=False, warm_starting=True)
+
+    def solve(self, v_nom: np.ndarray, coef: np.ndarray, lower: np.ndarray):
+        """Write the values (the pattern never changes) and solve; returns OSQP's result."""
+        self.q[:N_V] = -2.0 * v_nom
+        self.l[N_V:] = lower
+        self.A_data[self.safe_idx] = coef
+        self.solver.update(q=self.q, l=self.l, Ax=self.A_data)
+        res = self.solver.solve(raise_error=False)
+        if res.info.status_val == SolverStatus.OSQP_SIGINT:
+            # OSQP's own SIGINT listener took the signal during the solve: hand it back to Python.
+            raise KeyboardInterrupt("SIGINT")
+        return res
+
+
+class CbfQp:
+    """Nominal LQR on the linear-equivalent model, minimally modified by a QP with a high-order CBF.
+
+    ``v = argmin |v - v_nom|^2`` s.t. ``psi_4 = (d/dt + a)^4 H >= 0`` per obstacle and
+    ``v_min <= v <= v_max``, with ``v_nom = clip(-K (z - z_ref))`` turned off a head-on course
+    (:func:`tie_broken_nominal`) and ``a`` = ``pole`` or :func:`default_pole`. Each safety row is
+    divided by ``2 |d|`` to read ``d/|d| . s >= lower`` in m/s^4 (the unit of the slack), and
+    raised by ``backoff`` (OSQP's primal tolerance, below 1e-6 m/s^4), so that a solution within
+    OSQP's tolerance meets ``psi_4 >= 0`` exactly. Same interface as :class:`~vtol_mj.mpc.OsqpMpc`;
+    ``solve`` returns a one-step :class:`~vtol_mj.mpc.Plan` whose margins are the MPC's exact
+    discrete ones (``problem.safety``, ``gamma``) of ``z_0, A_d z_0 + B_d v``.
+    """
+
+    #: Stages of a plan (``OsqpMpc.N`` is the horizon): the filter ignores ``problem.horizon``.
+    N = 1
+
+    def __init__(self, problem: MpcProblem, *, pole: float | None = None):
+        self.problem = problem
+        self.pole = float(default_pole(problem) if pole is None else pole)
+        if not (math.isfinite(self.pole) and self.pole > 0):
+            raise ValueError(f"pole must be finite and > 0, got {self.pole}")
+        self.o = o = problem.spheres.count
+        # OSQP stops at |A x - z|_inf <= eps (1 + max(|A x|, |z|)), and |n . s| <= sqrt(3) |v|_inf.
+        self.backoff = _EPS * (1.0 + 2.0 * float(np.max(np.abs([problem.v_min, problem.v_max]))))
+        kw = {"eps": _EPS, "max_iter": 4000}
+        self.hard = _FilterQP(o, problem.v_min, problem.v_max, slack_weight=None, **kw)
+        self.soft = _FilterQP(o, problem.v_min, problem.v_max, slack_weight=problem.slack_penalty, **kw) if o else None
+
+    def nominal(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``v_nom = clip(-K (z0 - z_ref), v_min, v_max)``, turned off a head-on course."""
+        pr = self.problem
+        v = np.clip(-pr.K @ (z0 - z_ref), pr.v_min, pr.v_max)
+        return tie_broken_nominal(v, z0[list(Z_POSITION)], pr.spheres, goal, pr.v_min, pr.v_max)
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+        """Filter the nominal input at the measured ``z0`` (14,) towards ``z_ref``; ``goal`` sets the tie-break."""
+        t0 = time.perf_counter()
+        pr, o = self.problem, self.o
+        v_nom = self.nominal(z0, z_ref, goal)
+        grad, offset = hocbf_row(z0, pr.spheres, self.pole)
+        scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=1), 1e-9)
+        coef, lower = grad * scale[:, None], self.backoff - offset * scale
+        res = self.hard.solve(v_nom, coef, lower)
+        qp_iters, soft = res.info.iter, False
+        if res.info.status not in _SOLVED and self.soft is not None:
+            res = self.soft.solve(v_nom, coef, lower)
+            qp_iters, soft = qp_iters + res.info.iter, True
+        ok = res.info.status in _SOLVED
+        v = res.x[:N_V].copy() if ok else v_nom  # no QP solved: the nominal input, flagged not ok
+        slack = np.abs(res.x[N_V:]) if ok and soft else np.zeros(o)
+        z = np.vstack([z0, pr.A @ z0 + pr.B @ v])
+        margin, violation = exact_violation(pr, z)
+        return Plan(z, v[None, :], slack[None, :], margin, violation, res.info.status, 1, int(qp_iters),
+                    time.perf_counter() - t0, ok)

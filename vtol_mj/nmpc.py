@@ -1,0 +1,260 @@
+"""Baseline: nonlinear MPC with a discrete-time CBF on the full 12-state rigid-body model (NMPC-DCBF).
+
+The competitor of the DFL + linear MPC cascade: no linearization, the optimizer sees the
+rigid body of :func:`~vtol_mj.dynamics.rigid_body` itself. Multiple shooting with RK4, on
+IPOPT through CasADi (exact Hessian)::
+
+    min   sum_{k=1}^{N-1} |x_k - x_ref|_Qx^2 + |x_N - x_ref|_Qf^2 + sum_{k=0}^{N-1} |u_k - u_hover|_Ru^2
+          + slack_penalty / 2 * sum s^2
+    s.t.  x_{k+1} = RK4(x_k, u_k, delta),  x_0 measured                  (k = 0..N-1)
+          u_lo <= u_k <= u_hi                                            (ctrl_range: MuJoCo's actuators)
+          z_lo <= (x, y, z, psi)_k <= z_hi,  |phi_k|, |theta_k| <= 1.2   (k = 1..N)
+          margin_kj / (2 r_j) + s_kj >= 0,  s_kj >= 0                    (cbf: H(p_{k+1}) - (1 - gamma) H(p_k);
+                                                                          ed: H(p_{k+1}); k = 0..N-1)
+
+with ``x_ref = (p_goal, 0, 0, psi_goal, 0, ..., 0)``, ``u_hover = (m g, 0, 0, 0)`` and ``H`` of
+:func:`~vtol_mj.safety.barrier`. ``RK4`` takes ``rk4_steps`` classical RK4 sub-steps of
+``delta / rk4_steps``, the input held (zero-order hold, as MuJoCo applies ``ctrl``).
+
+Weights (:func:`weights`): the linear MPC's ``Q`` and ``R`` mapped through the hover linearization
+of its chains (at psi = 0: ``a_x = g theta``, ``a_y = -g phi``, jerk ``(g q, -g p)``, snap
+``(g d u3 / Iy, -g d u2 / Ix)``, ``a_z = (u1 - m g) / m``, ``psi_ddot = d u4 / Iz``), so both
+controllers price the same motion alike to first order. ``Qx``: the chains' position and velocity
+weights on ``p, v``, their acceleration weight ``* g^2`` on ``phi, theta`` and jerk weight ``* g^2`` on
+the body rates ``p, q``, ``q_yaw`` on ``psi`` and ``r``. ``Ru``: the z-acceleration weight ``/ m^2``
+on the thrust, the snap weight ``* (g d / I)^2`` on ``u2, u3``, the yaw-acceleration weight
+``* (d / Iz)^2`` on ``u4``. The z jerk (a thrust rate) has no counterpart. ``Qf`` solves the DARE
+of ``(A, B, Qx, Ru)``, the RK4 model linearized at hover with the goal's yaw: the infinite-horizon
+cost of the LQR there, as the linear MPC's ``Qbar`` is for its chains. Measured in closed loop on the
+model, the paper's task: within 0.1 m of the goal after 5.7 s (N = 20) and 5.8 s (N = 10); with
+``Qf = 10 Qx`` instead, 11.8 s (N = 20), and still 0.5 m away after 20 s (N = 10).
+
+The tilt bound 1.2 rad (69 deg) keeps the prediction away from the ZYX Euler singularity at
+``|theta| = pi/2`` (``W(eta)^-1`` has ``1 / cos(theta)``); it stands in for the linear MPC's
+acceleration bound, which has no state here (``problem.bounded`` beyond x, y, z, psi is ignored).
+
+As :class:`~vtol_mj.qcqp.IpoptMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
+parameters; each solve is first attempted hard (slacks pinned at 0), and only if that fails with
+the slacks free; it is warm started from the previous solution shifted by one sample (the last
+stage extended by one more RK4 step under the last input), primal and dual, with
+``mu_init = 1e-6``. The first solve starts from the hover input's roll-out from ``x_0``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.linalg
+
+from .dynamics import N_U, N_X, rigid_body
+from .mpc import MpcProblem
+from .safety import constraint_margin
+from .vehicle import GRAVITY, VehiclePreset
+
+SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: Bound on |roll| and |pitch| [rad] of every predicted state: away from the Euler singularity at pi/2.
+MAX_TILT = 1.2
+#: Indices in x of the bounded outputs x, y, z, psi (``problem.z_lo[:4]``, ``problem.z_hi[:4]``).
+X_OUTPUT = (0, 1, 2, 5)
+
+
+@dataclass
+class NmpcPlan:
+    """One NMPC solution.
+
+    ``x`` (N+1, 12) predicted states (``x[0] = x0``, then the RK4 roll-out of ``u``); ``u`` (N, 4)
+    inputs ``[thrust N, u2, u3, u4]`` (MuJoCo ctrl units; torques ``d * u_i``); ``slack`` (N, n_obs)
+    on the scaled safety rows (0 when the hard problem solved); ``margin`` (N, n_obs) exact safety
+    margins of the predicted positions; ``violation`` worst exact violation (>= 0) of the safety
+    margins and the x, y, z, psi bounds; ``used_slack`` whether the hard problem failed and the
+    softened one was solved instead.
+    """
+
+    x: np.ndarray
+    u: np.ndarray
+    slack: np.ndarray
+    margin: np.ndarray
+    violation: float
+    status: str
+    iterations: int
+    solve_time: float
+    ok: bool
+    used_slack: bool
+    #: As :class:`~vtol_mj.mpc.Plan`: no inner QP iterations and no fallback here.
+    qp_iterations: int = 0
+    fallback: bool = False
+
+
+def rk4(f: ca.Function, x: ca.SX, u: ca.SX, delta: float, steps: int) -> ca.SX:
+    """``steps`` classical RK4 steps of ``delta / steps`` for ``x_dot = f(x, u)``, ``u`` held."""
+    h = delta / steps
+    for _ in range(steps):
+        k1 = f(x, u)
+        k2 = f(x + h / 2 * k1, u)
+        k3 = f(x + h / 2 * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
+def weights(vehicle: VehiclePreset, problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal stage weights ``Qx`` (12,) and ``Ru`` (4,) from the linear MPC's ``Q``, ``R`` (module docstring)."""
+    q, r = np.diag(problem.Q), np.diag(problem.R)
+    g2, d, m = GRAVITY**2, vehicle.arm_length, vehicle.mass
+    Ix, Iy, Iz = vehicle.inertia
+    # Chains: x at z[0:4], y at z[4:8], z at z[8:12] (position, velocity, acceleration, jerk); psi at z[12:14].
+    Qx = np.array([q[0], q[4], q[8],                  # p
+                   q[6] * g2, q[2] * g2, q[12],       # phi (a_y), theta (a_x), psi
+                   q[1], q[5], q[9],                  # v
+                   q[7] * g2, q[3] * g2, q[13]])      # p (jerk y), q (jerk x), r (yaw rate)
+    Ru = np.array([q[10] / m**2, r[1] * (GRAVITY * d / Ix) ** 2, r[0] * (GRAVITY * d / Iy) ** 2, r[3] * (d / Iz) ** 2])
+    return Qx, Ru
+
+
+def _shift(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
+    """Shift stage-major blocks of ``N * width`` entries by one stage, repeating the last stage."""
+    blocks = [b.reshape(N, -1) for b in np.split(x, np.cumsum([N * w for w in widths])[:-1])]
+    return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in blocks])
+
+
+class Nmpc:
+    """NMPC-DCBF: multiple shooting, RK4, IPOPT through CasADi (see the module docstring).
+
+    Parameters
+    ----------
+    vehicle : VehiclePreset
+        Mass, inertia and arm length of the model; ``hover_thrust`` for the input reference.
+    problem : MpcProblem
+        Horizon, sample time (read from ``A_d``), weights, obstacles, safety form, gamma,
+        slack penalty and the x, y, z, psi bounds.
+    ctrl_range : ndarray (4, 2)
+        Input bounds: thrust, then u2, u3, u4 (MuJoCo's actuator ranges).
+    rk4_steps : int
+        RK4 sub-steps per sample.
+    tol, max_iter : float, int
+        IPOPT's ``tol`` and ``max_iter``.
+    ipopt_options : dict, optional
+        Further IPOPT options (without the ``ipopt.`` prefix), overriding the defaults.
+    """
+
+    def __init__(self, vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray, *, rk4_steps: int = 1,
+                 tol: float = 1e-6, max_iter: int = 100, ipopt_options: dict | None = None):
+        self.vehicle, self.problem = vehicle, problem
+        self.N, self.o = N, o = problem.horizon, problem.spheres.count
+        # MpcProblem carries no sample time: A_d has delta on its first superdiagonal (dp/dv of the x chain).
+        self.delta = float(problem.A[0, 1])
+        model = rigid_body(vehicle)
+        f = ca.Function("f", [model.x, model.u], [model.rhs()])
+        self.step = ca.Function("rk4", [model.x, model.u], [rk4(f, model.x, model.u, self.delta, rk4_steps)])
+        self._rollout = self.step.mapaccum("rollout", N)
+        self.u_hover = np.array([vehicle.hover_thrust, 0.0, 0.0, 0.0])
+        self.ctrl_range = np.asarray(ctrl_range, dtype=float).reshape(N_U, 2)
+
+        x_sym, u_sym = ca.SX.sym("x", N_X), ca.SX.sym("u", N_U)
+        x_next = self.step(x_sym, u_sym)
+        self._linearization = ca.Function("AB", [x_sym, u_sym],
+                                          [ca.jacobian(x_next, x_sym), ca.jacobian(x_next, u_sym)])
+        self.Qx, self.Ru = weights(vehicle, problem)
+        self._terminal: tuple[float, np.ndarray] | None = None  # (goal yaw, Qf) of the last goal
+
+        x0, p_goal, psi_goal = ca.SX.sym("x0", N_X), ca.SX.sym("p_goal", 3), ca.SX.sym("psi_goal")
+        P = ca.SX.sym("P", N_X, N_X)
+        X, U, s = ca.SX.sym("X", N_X, N), ca.SX.sym("U", N_U, N), ca.SX.sym("s", N * o)
+        x_ref = ca.vertcat(p_goal, 0, 0, psi_goal, ca.SX.zeros(6))
+        E, D = X - ca.repmat(x_ref, 1, N), U - ca.repmat(ca.DM(self.u_hover), 1, N)
+        cost = (ca.sum2(ca.mtimes(ca.DM(self.Qx).T, E[:, :-1] ** 2)) + ca.bilin(P, E[:, -1], E[:, -1])
+                + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2)) + 0.5 * problem.slack_penalty * ca.sumsqr(s))
+        dynamics = X - self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)
+        path = ca.horzcat(x0[:3], X[:3, :])  # p_0..p_N
+        rows = []
+        for k in range(N):
+            for j, (c, r) in enumerate(zip(problem.spheres.centers, problem.spheres.radii)):
+                H_next, H_now = ca.sumsqr(path[:, k + 1] - c) - r**2, ca.sumsqr(path[:, k] - c) - r**2
+                row = H_next - (1.0 - problem.gamma) * H_now if problem.safety == "cbf" else H_next
+                rows.append(row / (2.0 * r) + s[k * o + j])
+        nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U), s), "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)), "f": cost,
+               "g": ca.vertcat(ca.vec(dynamics), *rows)}
+
+        x_lo, x_hi = np.full(N_X, -np.inf), np.full(N_X, np.inf)
+        x_lo[list(X_OUTPUT)], x_hi[list(X_OUTPUT)] = problem.z_lo[:4], problem.z_hi[:4]
+        x_lo[3:5], x_hi[3:5] = -MAX_TILT, MAX_TILT
+        lbx = np.concatenate([np.tile(x_lo, N), np.tile(self.ctrl_range[:, 0], N), np.zeros(N * o)])
+        ubx = np.concatenate([np.tile(x_hi, N), np.tile(self.ctrl_range[:, 1], N), np.full(N * o, np.inf)])
+        g_bounds = {"lbg": np.zeros(N * (N_X + o)), "ubg": np.concatenate([np.zeros(N * N_X), np.full(N * o, np.inf)])}
+        self._soft = dict(lbx=lbx, ubx=ubx, **g_bounds)
+        self._hard = dict(lbx=lbx, ubx=np.concatenate([ubx[: N * (N_X + N_U)], np.zeros(N * o)]), **g_bounds)
+        ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
+                 "hessian_approximation": "exact", "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
+                 "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "mu_init": 1e-6}
+        ipopt.update(ipopt_options or {})
+        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        self._multipliers: dict[str, np.ndarray] = {}
+        self.previous: NmpcPlan | None = None
+
+    def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """States ``x_0..x_N`` (N+1, 12) under inputs ``u`` (N, 4), by the NLP's own RK4."""
+        return np.vstack([x0, np.asarray(self._rollout(x0, u.T)).T])
+
+    def terminal_weight(self, goal_yaw: float) -> np.ndarray:
+        """``Qf`` (12, 12): the DARE solution of the RK4 model linearized at hover with yaw ``goal_yaw``."""
+        if self._terminal is None or self._terminal[0] != goal_yaw:
+            x_ref = np.zeros(N_X)
+            x_ref[5] = goal_yaw
+            A, B = (np.asarray(M) for M in self._linearization(x_ref, self.u_hover))
+            self._terminal = float(goal_yaw), scipy.linalg.solve_discrete_are(A, B, np.diag(self.Qx), np.diag(self.Ru))
+        return self._terminal[1]
+
+    def _guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (N, 12) and inputs (N, 4) of the initial guess: the previous plan shifted, else the hover
+        input's roll-out from x0."""
+        if self.previous is None:
+            u = np.tile(self.u_hover, (self.N, 1))
+            return self.rollout(x0, u)[1:], u
+        x, u = self.previous.x, self.previous.u
+        last = np.asarray(self.step(x[-1], u[-1])).ravel()
+        return np.vstack([x[2:], last]), np.vstack([u[1:], u[-1:]])
+
+    def solve(self, x0: np.ndarray, goal_position: np.ndarray, goal_yaw: float) -> NmpcPlan:
+        """Solve from the measured state ``x0`` (12,) towards ``goal_position`` (3,), ``goal_yaw`` (continuous)."""
+        t0 = time.perf_counter()
+        pr, N, o = self.problem, self.N, self.o
+        x0 = np.asarray(x0, dtype=float)
+        x_guess, u_guess = self._guess(x0)
+        params = np.concatenate([x0, goal_position, [goal_yaw], self.terminal_weight(goal_yaw).ravel()])
+        w0 = np.concatenate([x_guess.ravel(), u_guess.ravel(), np.zeros(N * o)])
+        sol, stats = self._call(w0, params, self._hard)
+        iterations, used_slack = int(stats["iter_count"]), stats["return_status"] not in SUCCESS
+        if used_slack:
+            path = np.vstack([x0, x_guess])[:, :3]
+            s0 = np.maximum(-constraint_margin(path, pr.spheres, pr.safety, pr.gamma) / (2.0 * pr.spheres.radii), 0.0)
+            sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, self._soft)
+            iterations += int(stats["iter_count"])
+        w = np.asarray(sol["x"]).ravel()
+        ok = stats["return_status"] in SUCCESS and bool(np.all(np.isfinite(w)))
+        if ok:
+            # IPOPT relaxes bounds by 1e-8 relative (bound_relax_factor): clip to what the actuators apply.
+            u = np.clip(w[N * N_X : N * (N_X + N_U)].reshape(N, N_U), *self.ctrl_range.T)
+            slack = np.maximum(w[N * (N_X + N_U) :].reshape(N, o), 0.0) if used_slack else np.zeros((N, o))
+            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+            self._multipliers = {"lam_x0": _shift(lam_x, (N_X, N_U, o), N), "lam_g0": _shift(lam_g, (N_X, o), N)}
+        else:  # keep the shifted plan, clipped to the input bounds
+            u, slack, self._multipliers = np.clip(u_guess, *self.ctrl_range.T), np.zeros((N, o)), {}
+        x = self.rollout(x0, u)
+        margin = constraint_margin(x[:, :3], pr.spheres, pr.safety, pr.gamma)
+        out = x[1:, list(X_OUTPUT)]
+        bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
+        violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
+        plan = NmpcPlan(x, u, slack, margin, violation, stats["return_status"], iterations,
+                        time.perf_counter() - t0, ok, used_slack)
+        self.previous = plan
+        return plan
+
+    def _call(self, w0: np.ndarray, params: np.ndarray, bounds: dict) -> tuple[dict, dict]:
+        sol = self._solver(x0=w0, p=params, **bounds, **self._multipliers)
+        stats = self._solver.stats()
+        if stats["return_status"] == "User_Requested_Stop":  # CasADi stops IPOPT on SIGINT
+            raise KeyboardInterrupt("SIGINT")
+        return sol, stats
