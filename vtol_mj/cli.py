@@ -220,6 +220,87 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from tqdm import tqdm
+
+    from . import sweep
+    from .scenario import ScenarioError, load_scenario
+
+    try:
+        base = load_scenario(args.scenario)
+        grid = sweep.parse_grid(args.grid or [])
+        seeds = sweep.parse_seeds(args.seeds)
+        configs = sweep.configurations(base, grid)
+        if args.workers is not None and args.workers < 1:
+            raise ScenarioError("--workers: must be >= 1")
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    if args.resume and not args.out:
+        print("vtol-mj: --resume: needs --out DIR (the sweep to continue)", file=sys.stderr)
+        return 2
+    if (out := _out_dir(args.out, f"sweep-{base.name}")) is None:
+        return 2
+    definition = {"scenario": base.source_text, "grid": grid, "seeds": [seeds.start, seeds.stop]}
+    runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
+    if args.resume:
+        if not def_path.exists():
+            print(f"vtol-mj: --resume: {def_path} not found (not a sweep folder)", file=sys.stderr)
+            return 2
+        if json.loads(def_path.read_text()) != definition:
+            print(f"vtol-mj: --resume: {out} holds a different sweep (scenario, grid or seeds differ)", file=sys.stderr)
+            return 2
+    elif journal_path.exists():
+        print(f"vtol-mj: --out: {out} already holds a sweep (use --resume to continue it)", file=sys.stderr)
+        return 2
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
+        return 2
+    _write_json(def_path, definition)
+    wanted = {sweep.task_id(c, s) for c in configs for s in seeds}
+    rows = [r for r in sweep.Journal.read(journal_path) if r.get("task") in wanted]
+    finished = {r["task"] for r in rows}
+    tasks = [(c, s) for c in configs for s in seeds if sweep.task_id(c, s) not in finished]
+    total = len(wanted)
+    stop = _StopOnSignal()
+    runs = sweep.Journal(journal_path)
+    workers = args.workers or os.cpu_count() or 1
+    with tqdm(total=total, initial=total - len(tasks), unit="run", desc=f"sweep {base.name}", file=sys.stderr,
+              disable=None) as bar:
+        def on_row(row):
+            runs.append(row)
+            rows.append(row)
+            bar.update(1)
+
+        try:
+            complete = sweep.execute(tasks, base, workers=workers, dask=args.dask,
+                                     log_dir=str(out / "logs") if args.keep_logs else None,
+                                     on_row=on_row, stop=lambda: stop.signal is not None)
+        except OSError as err:
+            print(f"vtol-mj: --dask: cannot reach {args.dask}: {err}", file=sys.stderr)
+            complete = False
+        finally:
+            runs.close()
+    order = {sweep.task_id(c, s): i for i, (c, s) in enumerate((c, s) for c in configs for s in seeds)}
+    rows.sort(key=lambda r: order[r["task"]])
+    sweep.write_table(runs_path, rows)
+    table = sweep.aggregate(rows, configs)
+    sweep.write_aggregate(out, table)
+    for a in table:
+        label = ", ".join(f"{k}={a[k]}" for k in grid) or "base"
+        print(f"{label}: {a['runs']} runs, collided {a['collided']} (rate {a['collision_rate']:.3f}, 95% upper "
+              f"{a['collision_rate_upper95']:.3f}), reached {a['success_rate']:.0%}, min clearance "
+              f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})")
+    print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
+    if not complete:
+        print(f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
     parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
@@ -256,6 +337,18 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
     b.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
     b.set_defaults(func=_cmd_bench)
+    w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
+    w.add_argument("scenario", help="base scenario TOML file")
+    w.add_argument("--grid", action="append", metavar="KEY=V1,V2",
+                   help="gamma, horizon, safety, solver, noise (noise.variance) or a dotted scenario field "
+                        "(controller.gamma, obstacles.0.radius); repeat for more keys")
+    w.add_argument("--seeds", default="0:1", help="half-open range A:B of noise.seed (default 0:1)")
+    w.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
+    w.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")
+    w.add_argument("--out", help="output folder (default: a new folder under logs/)")
+    w.add_argument("--keep-logs", action="store_true", dest="keep_logs", help="also write each run's run.mcap")
+    w.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping finished runs")
+    w.set_defaults(func=_cmd_sweep)
     return parser
 
 

@@ -34,6 +34,9 @@ N_V = 4
 #: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
 #: bounds (ten times OSQP's eps of the fast path).
 VERIFY_TOL = 1e-4
+#: ADMM iterations one OsqpMpc solve may spend over all its QPs (the checked path hands a sample
+#: that needs more to the exact solve, which is then cheaper).
+QP_BUDGET = 2000
 
 
 def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -281,7 +284,7 @@ class _CondensedQP:
         soft = slack_weight is not None
         self.n_safe = N * o if soft else 0
         ns = self.n_safe + (len(linear) if soft else 0)
-        self.nv, self.ns = nv, ns
+        self.nv, self.ns, self.max_iter = nv, ns, max_iter
         rows, cols, vals = list(range(nv)), list(range(nv)), [1.0] * nv
         row = nv
         for r, g in enumerate(linear):
@@ -326,9 +329,12 @@ class _CondensedQP:
                           verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
                           warm_starting=True, check_termination=5)
 
-    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm):
+    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
         nv, rs = self.nv, self.row_safe
+        if max_iter is not None and max_iter != self.max_iter:
+            self.solver.update_settings(max_iter=max_iter)
+            self.max_iter = max_iter
         self.q[:nv] = q_v
         self.l[:nv], self.u[:nv] = box_lo, box_hi
         self.l[nv:rs], self.u[nv:rs] = linear_lo, linear_hi
@@ -362,9 +368,11 @@ class OsqpMpc:
     """
 
     def __init__(self, problem: MpcProblem, *, scp_tol: float = 1e-4, scp_max_iter: int = 10,
-                 eps: float = 1e-6, max_qp_iter: int = 4000, verify_tol: float = VERIFY_TOL):
+                 eps: float = 1e-6, max_qp_iter: int = 4000, qp_budget: int = QP_BUDGET,
+                 verify_tol: float = VERIFY_TOL):
         self.problem = pr = problem
         self.scp_tol, self.scp_max_iter, self.verify_tol = scp_tol, scp_max_iter, verify_tol
+        self.max_qp_iter, self.qp_budget = max_qp_iter, qp_budget
         N, m, o = pr.horizon, N_V, pr.spheres.count
         self.N, self.o = N, o
         self.Phi_N, Gamma = prediction_matrices(pr)
@@ -459,12 +467,13 @@ class OsqpMpc:
             v = None
         for it in range(1, self.scp_max_iter + 1):
             coef, lower = self._linearize(z0, z_bar, goal)
-            res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel())
+            left = min(self.max_qp_iter, self.qp_budget - qp_iters)
+            res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel(), left)
             qp_iters += res.info.iter
             status = res.info.status
             used_slack = False
-            if status not in ("solved", "solved inaccurate") and self.soft is not None:
-                res = self.soft.solve(*fixed, coef, lower, z_bar_v)
+            if status not in ("solved", "solved inaccurate") and qp_iters < self.qp_budget:
+                res = self.soft.solve(*fixed, coef, lower, z_bar_v, min(self.max_qp_iter, self.qp_budget - qp_iters))
                 qp_iters += res.info.iter
                 status = res.info.status
                 used_slack = True
@@ -479,7 +488,7 @@ class OsqpMpc:
             z_new = self.predict(z0, v)
             step = np.max(np.abs(z_new[:, list(Z_POSITION)] - z_bar[:, list(Z_POSITION)]))
             z_bar = z_new
-            if step < self.scp_tol:
+            if step < self.scp_tol or qp_iters >= self.qp_budget:
                 break
         ok = v is not None
         if v is None:  # no QP solved: keep the shifted plan

@@ -1,0 +1,322 @@
+"""Validation campaigns: every combination of a parameter grid times a range of seeds.
+
+A *configuration* is one combination of grid values; a *task* is a configuration and a seed
+(``noise.seed``). Tasks run on a process pool (default) or a Dask distributed cluster; each
+gives one row (its summary, flattened), appended to the journal ``runs.jsonl`` as soon as it
+finishes, so an interrupted sweep keeps every finished row and ``--resume`` runs only the
+missing tasks; ``runs.csv`` is written from the journal when the sweep ends or stops.
+``aggregate.csv`` / ``aggregate.json`` hold one row per configuration: run count, collision
+rate with its exact (Clopper-Pearson) 95 % upper bound, success rate, clearance quantiles and
+step-time percentiles. A task's row depends only on its scenario and seed, never on the
+executor or on the other tasks (timing fields aside).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import itertools
+import json
+import math
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .scenario import Scenario, ScenarioError, from_dict
+
+#: Short grid keys and the scenario fields they set.
+SHORT_KEYS = {"gamma": "controller.gamma", "horizon": "controller.horizon", "safety": "controller.safety",
+              "solver": "controller.solver", "noise": "noise.variance"}
+#: Fields (prefixes) that measure the machine, not the run: excluded when rows are compared.
+TIMING_FIELDS = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms.", "solve_time_ms.")
+#: Columns of runs.csv before the summary's.
+ID_FIELDS = ("task", "config")
+
+
+def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
+    """``["gamma=0.05,0.1", "obstacles.0.radius=1,2"]`` -> ``{"controller.gamma": [0.05, 0.1], ...}``.
+
+    Values are read as JSON where they parse (numbers, true/false), else kept as strings.
+    """
+    grid: dict[str, list[Any]] = {}
+    for spec in specs:
+        key, sep, values = spec.partition("=")
+        key = key.strip()
+        if not sep or not key or not values.strip():
+            raise ScenarioError(f"--grid: {spec!r}: expected KEY=V1,V2,...")
+        field = SHORT_KEYS.get(key, key)
+        if field in grid:
+            raise ScenarioError(f"--grid: {key}: given twice")
+        grid[field] = [_value(v.strip()) for v in values.split(",")]
+        if any(v == "" for v in grid[field]):
+            raise ScenarioError(f"--grid: {key}: empty value in {values!r}")
+    return grid
+
+
+def _value(text: str) -> Any:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_seeds(spec: str) -> range:
+    """``"A:B"`` -> ``range(A, B)`` (half-open); ``"S"`` -> ``range(S, S + 1)``."""
+    a, sep, b = spec.partition(":")
+    try:
+        seeds = range(int(a), int(b)) if sep else range(int(a), int(a) + 1)
+    except ValueError:
+        raise ScenarioError(f"--seeds: {spec!r}: expected A:B with integers A < B") from None
+    if len(seeds) == 0 or seeds.start < 0:
+        raise ScenarioError(f"--seeds: {spec!r}: expected 0 <= A < B")
+    return seeds
+
+
+def _set(data: dict, dotted: str, value: Any) -> None:
+    """Set ``data[a][b]...`` for ``"a.b..."``; list indices are integers."""
+    *path, last = dotted.split(".")
+    node: Any = data
+    for i, part in enumerate(path):
+        try:
+            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+        except (IndexError, ValueError):
+            raise ScenarioError(f"--grid: {dotted}: no such field ({'.'.join(path[: i + 1])})") from None
+    if isinstance(node, list):
+        try:
+            node[int(last)] = value
+        except (IndexError, ValueError):
+            raise ScenarioError(f"--grid: {dotted}: no such field") from None
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ScenarioError(f"--grid: {dotted}: no such field")
+
+
+def configurations(base: Scenario, grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
+    """Every combination of the grid values (in grid order), each validated against ``base``."""
+    keys = list(grid)
+    out = []
+    for values in itertools.product(*(grid[k] for k in keys)):
+        config = dict(zip(keys, values))
+        scenario_for(base, config, seed=0)  # refuse a bad value before anything runs
+        out.append(config)
+    return out
+
+
+def scenario_for(base: Scenario, config: dict[str, Any], seed: int) -> Scenario:
+    """``base`` with the configuration's fields and ``noise.seed = seed``, re-validated."""
+    data = base.model_dump(mode="json")
+    for field, value in config.items():
+        _set(data, field, value)
+    data["noise"]["seed"] = seed
+    label = ", ".join(f"{k}={v}" for k, v in config.items()) or "base"
+    return from_dict(data, origin=f"{base.name} [{label}]", source_text=base.source_text)
+
+
+def config_id(config: dict[str, Any]) -> str:
+    """A short stable name of a configuration."""
+    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:10]
+
+
+def task_id(config: dict[str, Any], seed: int) -> str:
+    return f"{config_id(config)}-s{seed}"
+
+
+def run_task(base_data: dict[str, Any], source_text: str, config: dict[str, Any], seed: int,
+             log_dir: str | None = None) -> dict[str, Any]:
+    """One task in a worker: the run's summary, flattened, with its task and config ids.
+
+    Takes plain data (picklable for any executor). ``log_dir``: also record ``run.mcap`` there.
+    """
+    from .recording import McapRecorder
+    from .runner import run
+
+    base = from_dict(base_data, origin="sweep", source_text=source_text)
+    sc = scenario_for(base, config, seed)
+    row = {"task": task_id(config, seed), "config": config_id(config)}
+    row.update({f"grid.{k}": v for k, v in config.items()})
+    recorder = None
+    if log_dir is not None:
+        path = Path(log_dir) / task_id(config, seed)
+        path.mkdir(parents=True, exist_ok=True)
+        recorder = McapRecorder(path, rrd=False)
+    try:
+        summary = run(sc, recorder=recorder).summary
+    except ScenarioError as err:  # found only once the scene is built (the airframe inside an obstacle)
+        if recorder is not None:
+            recorder.close()
+        return {**row, "outcome": "invalid", "reason": str(err)}
+    row.update(flatten(summary))
+    return row
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c": [1, 2]}`` -> ``{"a.b": 1, "c": "[1, 2]"}`` (lists as JSON)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v) if isinstance(v, list) else v
+    return out
+
+
+class Journal:
+    """``runs.jsonl``: one JSON row per finished task, appended and flushed as it arrives, so
+    every finished run survives any interruption (``--resume`` reads it back)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        cut = path.exists() and path.stat().st_size > 0 and not path.read_bytes().endswith(b"\n")
+        self._file = path.open("a")
+        if cut:  # a row cut by a kill: end its line, so the next row starts on its own
+            self._file.write("\n")
+
+    @staticmethod
+    def read(path: Path) -> list[dict[str, Any]]:
+        if not path.exists():
+            return []
+        rows = []
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by a kill: that task runs again
+                continue
+        return rows
+
+    def append(self, row: dict[str, Any]) -> None:
+        self._file.write(json.dumps(row) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def write_table(path: Path, rows: list[dict[str, Any]]) -> None:
+    """Rows as CSV (columns in first-seen order; missing values empty), via a temporary file."""
+    columns: dict[str, None] = {}
+    for r in rows:
+        columns.update(dict.fromkeys(r))
+    tmp = path.with_name(f".{path.name}.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(columns))
+        w.writeheader()
+        w.writerows({k: "" if v is None else v for k, v in r.items()} for r in rows)
+    tmp.replace(path)
+
+
+def _float(v: Any) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per configuration (in ``configs`` order, those with at least one run).
+
+    ``collided``: outcome ``collided`` or any contact; the collision rate's 95 % upper bound is
+    the exact Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over
+    the runs' minimum clearances; step times: the median of the runs' medians and the largest
+    p95 / p99 / max.
+    """
+    from scipy.stats import binomtest
+
+    out = []
+    for config in configs:
+        cid = config_id(config)
+        mine = [r for r in rows if r["config"] == cid]
+        if not mine:
+            continue
+        n = len(mine)
+        collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)
+        reached = sum(r["outcome"] == "reached" for r in mine)
+        ci = binomtest(collided, n).proportion_ci(confidence_level=0.95, method="exact")
+        agg = {"config": cid, **config, "runs": n, "collided": collided, "collision_rate": collided / n,
+               "collision_rate_upper95": float(ci.high), "success_rate": reached / n,
+               "aborted": sum(r["outcome"] == "aborted" for r in mine)}
+        for metric in ("min_center_clearance", "min_geometric_clearance"):
+            vals = np.array([_float(r.get(metric)) for r in mine])
+            vals = vals[np.isfinite(vals)]
+            for label, q in (("min", 0.0), ("q01", 0.01), ("q05", 0.05), ("median", 0.5)):
+                agg[f"{metric}.{label}"] = float(np.quantile(vals, q)) if len(vals) else None
+        med = [_float(r.get("step_time_ms.median")) for r in mine]
+        agg["step_time_ms.median"] = float(np.nanmedian(med)) if np.isfinite(med).any() else None
+        for p in ("p95", "p99", "max"):
+            vals = [_float(r.get(f"step_time_ms.{p}")) for r in mine]
+            agg[f"step_time_ms.{p}"] = float(np.nanmax(vals)) if np.isfinite(vals).any() else None
+        out.append(agg)
+    return out
+
+
+def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
+    """``aggregate.json`` and ``aggregate.csv`` (written to temporary names, then renamed)."""
+    tmp = out / ".aggregate.json.tmp"
+    tmp.write_text(json.dumps(table, indent=2) + "\n")
+    tmp.replace(out / "aggregate.json")
+    write_table(out / "aggregate.csv", table)
+
+
+def execute(tasks: list[tuple[dict[str, Any], int]], base: Scenario, *, workers: int, dask: str | None,
+            log_dir: str | None, on_row: Callable[[dict[str, Any]], None],
+            stop: Callable[[], bool] = lambda: False) -> bool:
+    """Run the tasks; ``on_row`` gets each row as it finishes (in completion order).
+
+    Returns False if ``stop()`` turned true (pending tasks are cancelled, finished rows kept).
+    """
+    base_data, text = base.model_dump(mode="json"), base.source_text
+    args = [(base_data, text, config, seed, log_dir) for config, seed in tasks]
+    if dask is not None:
+        return _execute_dask(args, dask, workers, on_row, stop)
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
+    try:
+        pending = {pool.submit(run_task, *a) for a in args}
+        while pending:
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            for f in done:
+                on_row(f.result())
+            if stop():
+                for f in pending:
+                    f.cancel()
+                wait(pending)  # the running ones finish: their rows are kept
+                for f in pending:
+                    if not f.cancelled():
+                        on_row(f.result())
+                return False
+        return True
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _ignore_sigint() -> None:
+    """Workers leave SIGINT to the parent, which stops the sweep cleanly."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _execute_dask(args, address: str, workers: int, on_row, stop) -> bool:
+    from dask.distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if address == "local":
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+        client = Client(cluster)
+    else:
+        client = Client(address)
+    try:
+        futures = [client.submit(run_task, *a, pure=False) for a in args]
+        for f in as_completed(futures):
+            on_row(f.result())
+            if stop():
+                client.cancel(futures)
+                return False
+        return True
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
