@@ -362,7 +362,8 @@ class OsqpMpc:
     the QP with every constraint hard; only when that QP fails (infeasible, or not converged
     in ``max_qp_iter``) is it solved again with a slack on every safety, state-bound and
     terminal row under the penalty ``slack_penalty / 2 * |s|^2`` (the input box stays hard).
-    The iteration stops when the planned positions move less than ``scp_tol`` [m]. Three OSQP
+    The iteration stops when the planned positions move less than ``scp_tol`` [m], or when the
+    solve has spent ``qp_budget`` ADMM iterations over all its QPs. Three OSQP
     problems with fixed sparsity patterns are set up once; iterations update values only,
     warm-started from the previous iterate (the shifted plan at the first).
     """
@@ -402,6 +403,8 @@ class OsqpMpc:
         self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
         self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw)
         self.previous: Plan | None = None
+        #: The last solve's final hard QP was proven infeasible by OSQP (its slack is the problem's own).
+        self.certified_infeasible = False
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
@@ -448,6 +451,7 @@ class OsqpMpc:
         zt = self._T @ (self.Phi_N[-1] @ z0)
         fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, t_lo - zt]), np.concatenate([self._hi_b - zb, t_hi - zt]))
         status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
+        self.certified_infeasible = False
         terminal_slack = 0.0
         if self.free is not None:
             # The QP without safety rows is a relaxation: if its optimum meets the exact safety
@@ -472,6 +476,7 @@ class OsqpMpc:
             qp_iters += res.info.iter
             status = res.info.status
             used_slack = False
+            self.certified_infeasible = status == "primal infeasible"
             if status not in ("solved", "solved inaccurate") and qp_iters < self.qp_budget:
                 res = self.soft.solve(*fixed, coef, lower, z_bar_v, min(self.max_qp_iter, self.qp_budget - qp_iters))
                 qp_iters += res.info.iter
