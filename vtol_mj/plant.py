@@ -39,6 +39,7 @@ class Plant:
         if len(free) != 1:
             raise ValueError(f"scene must have exactly one free joint, found {len(free)}")
         self.free_joint = free[0]
+        self._body = scene.vehicle_body
         qa, va = self.m.jnt_qposadr[free[0]], self.m.jnt_dofadr[free[0]]
         self._scratch = mujoco.MjData(self.m)
         self._qpos = self.d.qpos[qa : qa + 7]  # views: stay valid for the MjData's lifetime
@@ -64,6 +65,8 @@ class Plant:
         self._qpos[:3] = position
         self._qpos[3:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
         self._ctrl[:] = control
+        if self.m.na:  # lagged actuators start at their control
+            self.d.act[:] = control
         mujoco.mj_forward(self.m, self.d)
 
     # -- named read-outs -------------------------------------------------------------------------
@@ -103,6 +106,16 @@ class Plant:
     def actuate(self, u: np.ndarray) -> None:
         """Write ``[u1, u2, u3, u4]`` to the actuators (MuJoCo clamps them to ``ctrlrange``)."""
         self._ctrl[:] = u
+
+    def apply_force(self, force: np.ndarray) -> None:
+        """A world-frame force [N] on the vehicle's centre of mass, held until changed (``xfrc_applied``)."""
+        self.d.xfrc_applied[self._body, :3] = force
+
+    def scale_inertia(self, mass_scale: float, inertia_scale: float) -> None:
+        """Scale the vehicle body's mass and principal inertia (plant mismatch), then MuJoCo's constants."""
+        self.m.body_mass[self._body] *= mass_scale
+        self.m.body_inertia[self._body] *= inertia_scale
+        mujoco.mj_setConst(self.m, self.d)
 
     def ctrl_range(self) -> np.ndarray:
         """Actuator ranges (4, 2) as compiled into the model."""

@@ -53,7 +53,7 @@ def dfl_for(vehicle: VehiclePreset) -> DFL:
 def scene_for(sc: Scenario) -> Scene:
     """The MuJoCo scene of a scenario: its vehicle preset and real obstacles."""
     return compose(PRESETS[sc.vehicle.preset], sc.spheres, timestep=sc.physics.timestep,
-                   floor_height=sc.physics.floor_height)
+                   floor_height=sc.physics.floor_height, motor_tau=sc.disturbance.motor_tau)
 
 
 @dataclass
@@ -128,6 +128,7 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "inflate": c.inflate,
         "inflation": inflation,
         "noise_variance": sc.noise.variance,
+        "disturbance": sc.disturbance.model_dump(mode="json"),
         "seed": sc.noise.seed,
         "outcome": outcome,
         "reason": reason,
@@ -180,6 +181,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     real = sc.spheres
     scene = scene_for(sc)
     plant = Plant(scene)
+    dist = sc.disturbance
+    plant.scale_inertia(1.0 + dist.mass_error_percent / 100.0, 1.0 + dist.inertia_error_percent / 100.0)
     c = sc.controller
     inflation = scene.bounding_radius if c.inflate else 0.0
     constrained = Spheres(real.centers, real.radii + inflation)
@@ -205,6 +208,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     tr = Trace.empty(n, n * sub, o, controller.mpc.N, start_pose)
     substeps = substeps_for(plant, controller, tr, compiled=compiled)
     rng = np.random.default_rng(sc.noise.seed)
+    gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
     sigma = math.sqrt(sc.noise.variance)
     recorder.begin({
         "scenario": sc, "vehicle": vehicle, "scene": scene, "constrained": constrained, "inflation": inflation,
@@ -245,6 +249,9 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
             tr.solve_time[k], tr.plan_position[k] = plan.solve_time, controller.plan_positions(plan)
             i0 = i
+            # Wind, piecewise constant over the sample (the controller does not know it).
+            plant.apply_force(np.asarray(dist.wind_force) + dist.gust_amplitude
+                              * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase))
             done, dfl_time, singular = substeps(i0, sub, h)
             i += done
             if singular is not None:

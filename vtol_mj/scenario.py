@@ -93,6 +93,22 @@ class Noise(_Section):
     seed: Annotated[int, Field(ge=0)] = 0
 
 
+class Disturbance(_Section):
+    """Plant-side disturbances and model mismatch: MuJoCo has them, the controller's model does not."""
+
+    #: Constant force on the vehicle in the world frame [N].
+    wind_force: Vec3 = (0.0, 0.0, 0.0)
+    #: Gusts: on each world axis ``gust_amplitude * sin(2 pi t / gust_period + phase)`` [N], phases
+    #: drawn from ``noise.seed``.
+    gust_amplitude: NonNegative = 0.0
+    gust_period: Positive = 2.0
+    #: Plant mass and inertia relative to the preset the controller uses [%].
+    mass_error_percent: Annotated[float, Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
+    inertia_error_percent: Annotated[float, Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
+    #: First-order lag of all four actuators, ``act_dot = (ctrl - act) / motor_tau`` [s]; 0 = none.
+    motor_tau: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+
+
 class Physics(_Section):
     timestep: Annotated[float, Field(gt=0, le=0.05, allow_inf_nan=False)] = 0.002
     floor_height: FiniteFloat | None = None
@@ -107,6 +123,7 @@ class Scenario(_Section):
     obstacles: list[Obstacle] = []
     controller: Controller = Controller()
     noise: Noise = Noise()
+    disturbance: Disturbance = Disturbance()
     physics: Physics = Physics()
     #: The file's text, kept for logs; not a TOML key.
     source_text: str = Field(default="", exclude=True)

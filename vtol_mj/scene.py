@@ -58,6 +58,7 @@ class Scene:
     obstacle_geoms: np.ndarray  # one sphere geom id per obstacle
     spheres: Spheres  # the real obstacles (centres, radii)
     bounding_radius: float  # radius about the CoM enclosing every vehicle collision geom [m]
+    vehicle_body: int  # MuJoCo body id of the airframe (its mass, inertia and centre of mass)
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -74,14 +75,19 @@ def compose(
     *,
     timestep: float,
     floor_height: float | None = None,
+    motor_tau: float = 0.0,
 ) -> Scene:
     """Arena + quadrotor (preset applied) + sphere obstacles, compiled.
 
-    Uses MuJoCo's RK4 integrator at ``timestep`` and gravity ``-GRAVITY e3``.
+    Uses MuJoCo's RK4 integrator at ``timestep`` and gravity ``-GRAVITY e3``. ``motor_tau > 0``
+    makes every actuator a first-order filter of its control (MJCF ``dyntype="filter"``).
     """
     quad = mjcf.from_path(str(MODEL_PATH))
     quad.model = PREFIX
     _apply_preset(quad, vehicle)
+    if motor_tau > 0:
+        for act in quad.actuator.all_children():
+            act.dyntype, act.dynprm = "filter", [motor_tau]
     quad.find("joint", "root").remove()
     for key in quad.keyframe.all_children():
         key.remove()
@@ -110,4 +116,4 @@ def compose(
     obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(spheres.count)], dtype=int)
     com = m.body_ipos[body]
     bounding = float(max(np.linalg.norm(m.geom_pos[g] - com) + m.geom_rbound[g] for g in vehicle_geoms))
-    return Scene(arena, physics, vehicle_geoms, obstacle_geoms, spheres, bounding)
+    return Scene(arena, physics, vehicle_geoms, obstacle_geoms, spheres, bounding, body)
