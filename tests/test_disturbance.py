@@ -64,3 +64,21 @@ def test_compiled_and_python_loops_agree_under_disturbances():
 def test_bad_disturbances_are_named(field, value):
     with pytest.raises(ScenarioError, match=f"disturbance.{field}"):
         _with(**{field: value})
+
+
+def test_noise_per_signal_group():
+    """Group variances replace ``variance`` per group; all groups equal to it is the same run."""
+    sc = _with(duration=1.0, noise={"variance": 0.05, "seed": 4})
+    same = _with(duration=1.0, noise={"variance": 0.0, "position": 0.05, "attitude": 0.05, "velocity": 0.05,
+                                      "rates": 0.05, "seed": 4})
+    np.testing.assert_array_equal(sc.noise.variances(), same.noise.variances())
+    np.testing.assert_array_equal(vtol_mj.run(sc).trace.pose, vtol_mj.run(same).trace.pose)
+    pos_only = _with(duration=1.0, noise={"position": 0.01, "seed": 4})
+    np.testing.assert_array_equal(pos_only.noise.variances(), [0.01] * 3 + [0.0] * 9)
+    r = vtol_mj.run(pos_only)
+    # z read by the MPC: noisy positions, exact (DFL-derived) velocities from the noise-free attitude/rates
+    assert np.abs(r.trace.z[:, 0] - r.trace.xbar[:, 0]).max() > 1e-3
+    np.testing.assert_allclose(r.trace.z[:, 1], r.trace.xbar[:, 6], atol=1e-12)
+    assert r.summary["noise_variances"] == [0.01] * 3 + [0.0] * 9
+    with pytest.raises(ScenarioError, match="noise.rates"):
+        _with(noise={"rates": -1.0})

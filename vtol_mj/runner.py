@@ -12,7 +12,6 @@ are counted live after each step. :func:`summarize` is also what ``vtol-mj repla
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -128,6 +127,7 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "inflate": c.inflate,
         "inflation": inflation,
         "noise_variance": sc.noise.variance,
+        "noise_variances": sc.noise.variances().tolist(),
         "disturbance": sc.disturbance.model_dump(mode="json"),
         "seed": sc.noise.seed,
         "outcome": outcome,
@@ -209,7 +209,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     substeps = substeps_for(plant, controller, tr, compiled=compiled)
     rng = np.random.default_rng(sc.noise.seed)
     gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
-    sigma = math.sqrt(sc.noise.variance)
+    sigma = np.sqrt(sc.noise.variances())
+    noisy = bool(np.any(sigma > 0))
     recorder.begin({
         "scenario": sc, "vehicle": vehicle, "scene": scene, "constrained": constrained, "inflation": inflation,
         "start_pose": start_pose, "ctrl_range": plant.ctrl_range(), "samples": n, "substeps": sub,
@@ -235,7 +236,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             xb_true = controller.read(x)
             if k > 0:
                 tr.prediction_error[k] = controller.prediction_error(xb_true)
-            result = controller.sample(x + sigma * rng.standard_normal(12) if sigma > 0 else x)
+            result = controller.sample(x + sigma * rng.standard_normal(12) if noisy else x)
             plan = result.plan
             mpc_time = time.perf_counter() - t_step
             pose = plant.pose()

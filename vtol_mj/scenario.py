@@ -89,8 +89,20 @@ class Controller(_Section):
 
 
 class Noise(_Section):
+    """Gaussian feedback noise on the 12 states the MPC reads: ``variance`` on all of them, or per
+    signal group where given (position [m^2], attitude [rad^2], velocity [(m/s)^2], rates [(rad/s)^2])."""
+
     variance: NonNegative = 0.0
+    position: NonNegative | None = None
+    attitude: NonNegative | None = None
+    velocity: NonNegative | None = None
+    rates: NonNegative | None = None
     seed: Annotated[int, Field(ge=0)] = 0
+
+    def variances(self) -> np.ndarray:
+        """Per-state variances (12,) in the plant's state order ``[p, eta, v, omega]``."""
+        groups = (self.position, self.attitude, self.velocity, self.rates)
+        return np.repeat([self.variance if g is None else g for g in groups], 3).astype(float)
 
 
 class Disturbance(_Section):
