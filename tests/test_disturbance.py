@@ -82,3 +82,20 @@ def test_noise_per_signal_group():
     assert r.summary["noise_variances"] == [0.01] * 3 + [0.0] * 9
     with pytest.raises(ScenarioError, match="noise.rates"):
         _with(noise={"rates": -1.0})
+
+
+def test_sensing_delay_reads_the_state_of_k_steps_ago():
+    from vtol_mj.runner import _state_at
+
+    tr = vtol_mj.run(_with(duration=0.5)).trace
+    velocity = np.arange(6.0 * len(tr.pose)).reshape(-1, 6)
+    x = _state_at(10, tr, velocity)  # after 10 steps: pose[9], qvel[9]
+    np.testing.assert_array_equal(x[:3], tr.pose[9, :3]) and np.testing.assert_array_equal(x[6:], velocity[9])
+    start = _state_at(0, tr, velocity)
+    np.testing.assert_array_equal(start[:3], tr.start_pose[:3]) and np.testing.assert_array_equal(start[6:], 0)
+    late = vtol_mj.run(_with(duration=6.0, sensing_delay_steps=25))  # one MPC sample late
+    prompt = vtol_mj.run(_with(duration=6.0))
+    assert late.summary["outcome"] != "aborted" and late.summary["disturbance"]["sensing_delay_steps"] == 25
+    assert late.summary["max_prediction_error"] > 100 * prompt.summary["max_prediction_error"]
+    sc = _with(duration=1.0, sensing_delay_steps=7)
+    np.testing.assert_allclose(vtol_mj.run(sc).trace.pose, vtol_mj.run(sc, compiled=False).trace.pose, rtol=0, atol=1e-9)

@@ -56,8 +56,8 @@ static double now(void) {
    Returns the number of steps done, or -(j + 1) if Abar is singular before step j (not taken). */
 int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int n, double h, const double* v,
                   double* xbar, const unsigned char* geom_kind, double min_thrust, double min_cos,
-                  double* w, long long* iw, double* t_out, double* pose_out, double* ctrl_out,
-                  long long* contacts_out, double* law_time) {
+                  double* w, long long* iw, double* t_out, double* pose_out, double* qvel_out,
+                  double* ctrl_out, long long* contacts_out, double* law_time) {
   double ubar[4], hh = h;
   const casadi_real* arg[3] = {xbar, v, &hh};
   casadi_real* res[1] = {ubar};
@@ -86,6 +86,7 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int n, double h, 
     mj_step(m, d);
     t_out[j] = d->time;
     for (int i = 0; i < 7; i++) pose_out[7 * j + i] = d->qpos[qa + i];
+    for (int i = 0; i < 6; i++) qvel_out[6 * j + i] = d->qvel[va + i];
     long long c = 0;
     for (int i = 0; i < d->ncon; i++) {
       int g1 = d->contact[i].geom[0], g2 = d->contact[i].geom[1];
@@ -100,10 +101,14 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int n, double h, 
 
 
 class PythonSubsteps:
-    """The inner loop in Python, for any controller with ``actuation(x, h)``."""
+    """The inner loop in Python, for any controller with ``actuation(x, h)``.
 
-    def __init__(self, plant: Plant, controller, trace: Trace):
-        self.plant, self.controller, self.trace = plant, controller, trace
+    Besides the trace's physics-rate arrays it fills ``velocity`` (m, 6): the free joint's
+    ``qvel`` after each step (for a delayed read of the state).
+    """
+
+    def __init__(self, plant: Plant, controller, trace: Trace, velocity: np.ndarray):
+        self.plant, self.controller, self.trace, self.velocity = plant, controller, trace, velocity
 
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
         """Run physics steps ``i0 .. i0 + n - 1``; returns (steps done, law time [s], singular reason or None)."""
@@ -119,6 +124,7 @@ class PythonSubsteps:
             plant.step()
             i = i0 + j
             tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
+            self.velocity[i] = plant.state()[6:12]
             tr.contacts[i] = plant.obstacle_contacts()
         return n, law, None
 
@@ -148,10 +154,10 @@ def _ptr(a: np.ndarray, offset: int = 0) -> ctypes.c_void_p:
 class CompiledSubsteps:
     """The cascade's inner loop as C (see the module docstring); same call as :class:`PythonSubsteps`."""
 
-    def __init__(self, plant: Plant, controller: Cascade, trace: Trace, compiler: str):
+    def __init__(self, plant: Plant, controller: Cascade, trace: Trace, velocity: np.ndarray, compiler: str):
         dfl = controller.dfl
         self._fn = _loop_function(dfl, compiler)
-        self.plant, self.controller, self.trace = plant, controller, trace
+        self.plant, self.controller, self.trace, self.velocity = plant, controller, trace, velocity
         m = plant.m
         kind = np.zeros(m.ngeom, dtype=np.uint8)
         kind[np.asarray(plant.scene.vehicle_geoms, dtype=int)] = 1
@@ -164,18 +170,19 @@ class CompiledSubsteps:
         self._fixed = (ctypes.c_void_p(m._address), ctypes.c_void_p(plant.d._address),
                        ctypes.c_int(int(m.jnt_qposadr[free])), ctypes.c_int(int(m.jnt_dofadr[free])))
         self._limits = (ctypes.c_double(dfl.min_thrust), ctypes.c_double(MIN_COS))
-        for name, dtype in (("t_physics", np.float64), ("pose", np.float64), ("ctrl", np.float64),
-                            ("contacts", np.int64)):
-            a = getattr(trace, name)
+        for name, a, dtype in (("t_physics", trace.t_physics, np.float64), ("pose", trace.pose, np.float64),
+                               ("ctrl", trace.ctrl, np.float64), ("contacts", trace.contacts, np.int64),
+                               ("velocity", velocity, np.float64)):
             if a.dtype != dtype or not a.flags.c_contiguous:
-                raise TypeError(f"trace.{name} must be C-contiguous {np.dtype(dtype).name}")
+                raise TypeError(f"{name} must be C-contiguous {np.dtype(dtype).name}")
 
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
         c, tr = self.controller, self.trace
         self._law.value = 0.0
         done = self._fn(*self._fixed, ctypes.c_int(n), ctypes.c_double(h), _ptr(c.v), _ptr(c.xbar),
                         _ptr(self._kind), *self._limits, _ptr(self._w), _ptr(self._iw), _ptr(tr.t_physics, i0),
-                        _ptr(tr.pose, i0), _ptr(tr.ctrl, i0), _ptr(tr.contacts, i0), ctypes.byref(self._law))
+                        _ptr(tr.pose, i0), _ptr(self.velocity, i0), _ptr(tr.ctrl, i0), _ptr(tr.contacts, i0),
+                        ctypes.byref(self._law))
         c.sync_yaw()
         if done < 0:
             try:
@@ -186,13 +193,13 @@ class CompiledSubsteps:
         return done, self._law.value, None
 
 
-def substeps_for(plant: Plant, controller, trace: Trace, *, compiled: bool = True):
+def substeps_for(plant: Plant, controller, trace: Trace, velocity: np.ndarray, *, compiled: bool = True):
     """The compiled loop for the cascade where a C compiler is found, else the Python one."""
     if compiled and isinstance(controller, Cascade):
         compiler = find_compiler()
         if compiler is not None:
             try:
-                return CompiledSubsteps(plant, controller, trace, compiler)
+                return CompiledSubsteps(plant, controller, trace, velocity, compiler)
             except (OSError, subprocess.CalledProcessError) as err:
                 warnings.warn(f"compiled inner loop unavailable ({err}); using Python", stacklevel=2)
-    return PythonSubsteps(plant, controller, trace)
+    return PythonSubsteps(plant, controller, trace, velocity)

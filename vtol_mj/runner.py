@@ -27,7 +27,7 @@ from .inner import substeps_for
 from .dfl import DFL, SingularDecouplingError
 from .mpc import build_problem
 from .nmpc import Nmpc
-from .plant import Plant
+from .plant import Plant, quat_to_euler_zyx
 from .qcqp import CheckedMpc, IpoptMpc
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
@@ -80,6 +80,12 @@ def _stats_ms(seconds: np.ndarray) -> dict[str, float | None]:
     ms = 1e3 * np.asarray(seconds)
     return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "p99": float(np.percentile(ms, 99)),
             "max": float(ms.max())}
+
+
+def _state_at(j: int, tr: Trace, velocity: np.ndarray) -> np.ndarray:
+    """The plant state ``x`` (12) after ``j`` physics steps (before the first: the start, at rest)."""
+    pose, qvel = (tr.pose[j - 1], velocity[j - 1]) if j > 0 else (tr.start_pose, np.zeros(6))
+    return np.concatenate([pose[:3], quat_to_euler_zyx(pose[3:]), qvel])
 
 
 def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, inflation: float,
@@ -206,7 +212,9 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     n = int(round(sc.duration / c.dt))
     o = real.count
     tr = Trace.empty(n, n * sub, o, controller.mpc.N, start_pose)
-    substeps = substeps_for(plant, controller, tr, compiled=compiled)
+    velocity = np.full((n * sub, 6), np.nan)  # qvel after each physics step, for a delayed read
+    substeps = substeps_for(plant, controller, tr, velocity, compiled=compiled)
+    delay = dist.sensing_delay_steps
     rng = np.random.default_rng(sc.noise.seed)
     gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
     sigma = np.sqrt(sc.noise.variances())
@@ -236,7 +244,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
             xb_true = controller.read(x)
             if k > 0:
                 tr.prediction_error[k] = controller.prediction_error(xb_true)
-            result = controller.sample(x + sigma * rng.standard_normal(12) if noisy else x)
+            sensed = x if delay == 0 else _state_at(i - delay, tr, velocity)
+            result = controller.sample(sensed + sigma * rng.standard_normal(12) if noisy else sensed)
             plan = result.plan
             mpc_time = time.perf_counter() - t_step
             pose = plant.pose()

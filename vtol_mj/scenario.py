@@ -119,6 +119,8 @@ class Disturbance(_Section):
     inertia_error_percent: Annotated[float, Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
     #: First-order lag of all four actuators, ``act_dot = (ctrl - act) / motor_tau`` [s]; 0 = none.
     motor_tau: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    #: The MPC reads the state of this many physics steps ago (the DFL law reads the current one).
+    sensing_delay_steps: Annotated[int, Field(ge=0, le=10000)] = 0
 
 
 class Physics(_Section):
