@@ -1,12 +1,22 @@
-"""What recording costs a run: the same scenario run without a recorder, with MCAP only
-(``--no-rrd``) and with MCAP + Rerun, side by side; wall time of the whole ``run`` call
-(closed loop + summary + waiting for the log writer to finish both files).
+"""What recording costs a run: the same scenario without a recorder, with MCAP only (``--no-rrd``)
+and with MCAP + Rerun, side by side, interleaved so that drift affects every mode alike.
+
+Two measurements:
+
+* ``run()``: wall time of one ``vtol_mj.run`` call (setup, closed loop, summary, waiting for the
+  log writer to finish both files) in a warm process — the writer's start-up overlaps only the
+  run's setup, the strictest case;
+* ``vtol-mj run``: wall time of the command a user types, a fresh process each time (the CLI
+  starts the writer before its own imports). Its no-recording mode is the same command with the
+  recorder replaced by the base ``Recorder``, which records nothing.
 
 Run: python benchmarks/recording_cost.py [SCENARIO] [--repeat K]
 """
 
 import argparse
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -14,13 +24,46 @@ from pathlib import Path
 import vtol_mj
 from vtol_mj.recording import McapRecorder
 
+#: ``vtol-mj run`` with the recorder replaced by one that records nothing.
+UNRECORDED_CLI = """
+import sys
+import vtol_mj.recording
+from vtol_mj.trace import Recorder
 
-def timed(scenario, recorder_factory) -> float:
+class Unrecorded(Recorder):
+    error = None
+    def __init__(self, directory, rrd=True): pass
+    def close(self): pass
+
+vtol_mj.recording.McapRecorder = Unrecorded
+from vtol_mj.cli import main
+sys.exit(main())
+"""
+
+
+def in_process(scenario, recorder_factory) -> float:
     with tempfile.TemporaryDirectory() as tmp:
-        recorder = recorder_factory(Path(tmp))
         t0 = time.perf_counter()
-        vtol_mj.run(scenario, recorder=recorder)
+        vtol_mj.run(scenario, recorder=recorder_factory(Path(tmp)))
         return time.perf_counter() - t0
+
+
+def end_to_end(scenario_path: str, mode: str) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["run", scenario_path, "--out", tmp, "--json"] + (["--no-rrd"] if mode == "mcap" else [])
+        cmd = [sys.executable, "-c", UNRECORDED_CLI, *args] if mode == "none" else \
+            [sys.executable, "-m", "vtol_mj.cli", *args]
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+
+def report(title: str, times: dict[str, list[float]]) -> None:
+    base = statistics.median(times["none"])
+    print(f"{title}\n  {'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}")
+    for mode, label in (("none", "no recording"), ("mcap", "MCAP (--no-rrd)"), ("rrd", "MCAP + RRD")):
+        med = statistics.median(times[mode])
+        print(f"  {label:18s} {med:16.3f} {100 * (med / base - 1):8.1f}%")
 
 
 def main() -> None:
@@ -30,20 +73,16 @@ def main() -> None:
     args = ap.parse_args()
     sc = vtol_mj.load_scenario(args.scenario)
     vtol_mj.run(sc, duration=1.0)  # warm the DFL build cache
-    modes = {
-        "no recording": lambda d: None,
-        "MCAP (--no-rrd)": lambda d: McapRecorder(d, rrd=False),
-        "MCAP + RRD": lambda d: McapRecorder(d, rrd=True),
-    }
-    times = {name: [] for name in modes}
-    for _ in range(args.repeat):  # interleaved, so drift affects every mode alike
-        for name, factory in modes.items():
-            times[name].append(timed(sc, factory))
-    base = statistics.median(times["no recording"])
-    print(f"{'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}")
-    for name, ts in times.items():
-        med = statistics.median(ts)
-        print(f"{name:18s} {med:16.3f} {100 * (med / base - 1):8.1f}%")
+    factories = {"none": lambda d: None, "mcap": lambda d: McapRecorder(d, rrd=False),
+                 "rrd": lambda d: McapRecorder(d, rrd=True)}
+    warm = {mode: [] for mode in factories}
+    cold = {mode: [] for mode in factories}
+    for _ in range(args.repeat):
+        for mode, factory in factories.items():
+            warm[mode].append(in_process(sc, factory))
+            cold[mode].append(end_to_end(args.scenario, mode))
+    report(f"run() in a warm process, median of {args.repeat}", warm)
+    report(f"vtol-mj run (a fresh process each), median of {args.repeat}", cold)
 
 
 if __name__ == "__main__":

@@ -183,3 +183,24 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
     log = read_log(tmp_path / "run.mcap")
     assert log.end is not None and 0 < len(log.trace.t) == summary["samples"]
     assert (tmp_path / "run.rrd").exists()
+
+
+def test_a_writer_that_falls_behind_loses_nothing(tmp_path):
+    """The run never blocks on the pipe: with the writer stopped (for 2 s) and the pipe at one page,
+    the closed loop still finishes (in a fraction of those 2 s), every sample waits in the
+    recorder's backlog, and all of it reaches the MCAP once the writer resumes."""
+    import fcntl
+    import os
+    import threading
+
+    recorder = McapRecorder(tmp_path, rrd=False)
+    fcntl.fcntl(recorder._fd, fcntl.F_SETPIPE_SZ, 4096)
+    os.kill(recorder._proc.pid, signal.SIGSTOP)
+    resume = threading.Timer(2.0, os.kill, (recorder._proc.pid, signal.SIGCONT))
+    resume.start()
+    result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0, recorder=recorder)
+    assert result.summary["wall_time_s"] < 1.0  # the loop did not wait for the stopped writer
+    assert recorder.error is None
+    log = read_log(tmp_path / "run.mcap")
+    assert log.counts[POSE] == result.summary["physics_steps"] and len(log.trace.t) == result.summary["samples"]
+    np.testing.assert_array_equal(log.trace.pose, result.trace.pose)

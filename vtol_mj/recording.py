@@ -22,21 +22,21 @@ Metadata records: ``scenario`` (the file's text), ``config`` (the resolved confi
 :class:`McapRecorder` streams a run to a writer process (serialization there costs the
 closed loop almost nothing); the writer ignores SIGINT/SIGTERM and always finalizes the file
 when the run ends, however it ends (or when the run's process dies). The ``.rrd`` is then
-made by :func:`write_rrd` from the finished MCAP alone — the same function
-``vtol-mj replay`` runs, so an old log gives the same recording.
+made by the writer from the same records: opened when the run begins (:class:`RrdFile`),
+finished when it ends — the code ``vtol-mj replay`` runs on a finished MCAP, so an old log
+gives the same recording.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
 import os
 import pickle
-import queue
 import signal
 import subprocess
 import sys
-import threading
 import uuid
 from dataclasses import dataclass
 from importlib import metadata
@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 
 from .trace import Recorder, Trace
 
@@ -87,6 +88,13 @@ RUN_SCHEMA = {
 
 def _ns(t: float) -> int:
     return int(round(t * 1e9))
+
+
+def _tolist(x):
+    """orjson's fallback: arrays it does not take directly (not C-contiguous) as lists."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
 
 
 def _plain(x):
@@ -190,9 +198,9 @@ class _McapFile:
         self.w.add_message(self.ch[topic], log_time=ns, data=data, publish_time=ns)
 
     def _json(self, topic: str, t: float, record: dict) -> dict:
-        plain = _plain(record)
-        self._add(topic, t, json.dumps(plain, allow_nan=False).encode())
-        return plain
+        """Log ``record`` as JSON (orjson: arrays as lists, non-finite numbers as null); returns it."""
+        self._add(topic, t, orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY, default=_tolist))
+        return record
 
     def _obstacles(self, ev: dict) -> None:
         msg = self._SceneUpdate()
@@ -238,19 +246,18 @@ class _McapFile:
 
 
 def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
-    """Writer process: the MCAP from the stream on stdin, then the .rrd from the same records.
+    """Writer process: the MCAP from the stream on stdin, and the .rrd from the same records.
 
     Messages are pickled ``(kind, payload)`` pairs: ``begin``, ``sample`` ..., ``end``. The
-    outcome (an error string or None) is pickled to stdout when both files are done.
+    recording is opened at ``begin`` (Rerun's import and first calls run while the run does)
+    and finished from the collected samples at the end. The outcome (an error string or None)
+    is pickled to stdout when both files are done.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when to stop; we always finalize
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if rrd_path is not None:
-        import rerun  # noqa: F401 - import (half a second) while the run is still going
-
     stream = sys.stdin.buffer
-    f, begin, end, records, t_phys, poses, plans = None, None, None, [], [], [], []
-    error = None
+    f, rrd, begin, end, records, t_phys, poses, plans = None, None, None, None, [], [], [], []
+    error = rrd_error = None
     try:
         while True:
             try:
@@ -260,6 +267,11 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
             if kind == "begin":
                 begin = payload
                 f = _McapFile(Path(mcap_path), payload)
+                if rrd_path is not None:
+                    try:
+                        rrd = RrdFile(begin["event"], rrd_path)
+                    except Exception as err:  # noqa: BLE001 - the MCAP goes on without it
+                        rrd_error = f"rerun recording: {type(err).__name__}: {err}"
             elif kind == "sample":
                 payload = _unpack(payload, len(begin["event"]["obstacle_radii"]))
                 t_phys.append(payload["physics_t"])
@@ -275,23 +287,32 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
         if f is not None:
             f.end(float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
                   end or {"reason": "the run's process ended without an end record"})
-    if rrd_path is not None and f is not None and error is None:
+    if rrd is not None:
         try:
-            trace = _trace(begin["event"], records, np.concatenate(t_phys) if t_phys else np.zeros(0),
-                           np.concatenate(poses) if poses else np.zeros((0, 7)), np.array(plans))
-            write_rrd(begin["event"], trace, rrd_path)
+            if error is not None:
+                raise RuntimeError("the log is incomplete")
+            rrd.finish(_trace(begin["event"], records, np.concatenate(t_phys) if t_phys else np.zeros(0),
+                              np.concatenate(poses) if poses else np.zeros((0, 7)), np.array(plans)))
         except Exception as err:  # noqa: BLE001
-            error = f"rerun recording: {type(err).__name__}: {err}"
+            rrd_error = f"rerun recording: {type(err).__name__}: {err}"
+            rrd.discard()
+    error = error or rrd_error
     pickle.dump(error, sys.stdout.buffer)
     sys.stdout.buffer.flush()
+    # Both files are closed: skip the interpreter's teardown (Rerun's runtime and atexit hooks
+    # cost the run's tail tens of milliseconds, measured).
+    os._exit(0)
 
 
 class McapRecorder(Recorder):
     """Records a run to ``directory/run.mcap`` (and ``run.rrd`` unless ``rrd=False``).
 
     The files are written by a separate Python process (``python -m vtol_mj.recording``) fed
-    through a pipe, so serialization runs on another core. A failing writer never stops the
-    run: the error is kept in :attr:`error`.
+    through a pipe, so serialization runs on another core. The run never waits for the writer
+    (e.g. while it is still importing): the pipe is non-blocking and what it cannot take yet is
+    kept and sent at the next sample (a feeder thread instead cost the loop 15 %, measured: its
+    wake-ups hand the GIL back and forth every sample). A failing writer never stops the run:
+    the error is kept in :attr:`error`.
     """
 
     def __init__(self, directory: str | Path, *, rrd: bool = True):
@@ -303,25 +324,35 @@ class McapRecorder(Recorder):
         cmd = [sys.executable, "-m", "vtol_mj.recording", str(self.mcap_path)]
         if rrd:
             cmd.append(str(self.rrd_path))
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
-        # A feeder thread writes to the pipe, so the run never waits for the writer (e.g. while it
-        # is still importing): the GIL is released while the thread blocks on the pipe.
-        self._queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._feeder = threading.Thread(target=self._feed, name="vtol-mj-log-feeder", daemon=True)
-        self._feeder.start()
-
-    def _feed(self) -> None:
-        while (item := self._queue.get()) is not None:
+        # One BLAS thread: the writer does no linear algebra, and NumPy's thread pool start-up is CPU
+        # taken from the run.
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+                                      env=env)
+        self._fd = self._proc.stdin.fileno()
+        if hasattr(fcntl, "F_SETPIPE_SZ"):  # Linux: a larger pipe (1 MiB: about 300 samples) is written less often
             try:
-                self._proc.stdin.write(item)
-                self._proc.stdin.flush()
-            except (BrokenPipeError, OSError) as err:
-                self.error = self.error or f"the log writer stopped ({err})"
-                return
+                fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, 1 << 20)
+            except OSError:
+                pass
+        os.set_blocking(self._fd, False)
+        self._backlog = bytearray()
+
+    def _push(self) -> None:
+        """Write as much of the backlog as the pipe takes now."""
+        try:
+            while self._backlog:
+                del self._backlog[: os.write(self._fd, self._backlog)]
+        except BlockingIOError:
+            pass
+        except OSError as err:
+            self.error = self.error or f"the log writer stopped ({err})"
+            self._backlog.clear()
 
     def _send(self, kind: str, payload) -> None:
         if self.error is None:
-            self._queue.put(pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL))
+            self._backlog += pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL)
+            self._push()
 
     def begin(self, info: dict[str, Any]) -> None:
         sc = info["scenario"]
@@ -356,15 +387,19 @@ class McapRecorder(Recorder):
         self.close()
 
     def close(self) -> None:
-        """Wait for the writer to finish both files."""
-        self._queue.put(None)
-        self._feeder.join()
+        """Send what is left, then wait for the writer to finish both files (once)."""
+        if self._proc.returncode is not None:
+            return
         try:
+            os.set_blocking(self._fd, True)
+            self._push()
             out, _ = self._proc.communicate(timeout=600)
             error = pickle.loads(out) if out else "the log writer ended without a report"
         except (subprocess.TimeoutExpired, pickle.UnpicklingError, EOFError) as err:
             self._proc.kill()
             error = f"the log writer did not finish ({type(err).__name__})"
+        except OSError as err:  # the pipe is already closed (close() called twice) or broken
+            error = f"the log writer stopped ({err})"
         self.error = self.error or error
 
 
@@ -503,69 +538,90 @@ def blueprint():
     )
 
 
+class RrdFile:
+    """A run's Rerun recording (timeline ``sim_time``), headless, in two halves: the constructor
+    logs the blueprint and the static scene from the begin record, :meth:`finish` the trace, then
+    renames the file into place (an unfinished recording leaves no ``.rrd``). The writer process
+    opens it when the run begins, so only :meth:`finish` is left when the run ends."""
+
+    def __init__(self, begin: dict[str, Any], path: str | Path):
+        import rerun as rr
+
+        self.begin, self.path = begin, Path(path)
+        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        b = begin
+        self.rec = rec = rr.RecordingStream("vtol-mj", recording_id=b["recording_id"])
+        rec.save(self.tmp, default_blueprint=blueprint())
+        self.centers, self.radii, inflated = (
+            np.array(b[k], dtype=float).reshape(-1, *s)
+            for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ())))
+        if len(self.radii):
+            rec.log("world/obstacles", rr.Ellipsoids3D(centers=self.centers, radii=self.radii,
+                                                      colors=[217, 77, 51, 220], fill_mode="solid"), static=True)
+            rec.log("world/obstacles_constrained", rr.Ellipsoids3D(centers=self.centers, radii=inflated,
+                                                                  colors=[217, 77, 51, 90]), static=True)
+        rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
+        rec.log("world/start", rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230],
+                                           labels=["start"]), static=True)
+        d, rr_ = b["arm_length"], b["rotor_radius"]
+        tips = d / math.sqrt(2.0) * np.array([[1, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
+        rec.log("world/vehicle/arms", rr.LineStrips3D([[t, -t] for t in tips[:2]], radii=0.012, colors=[40, 40, 40]),
+                static=True)
+        rec.log("world/vehicle/rotors", rr.Ellipsoids3D(centers=tips + [0, 0, 0.02],
+                                                       half_sizes=[[rr_, rr_, 0.005]] * 4,
+                                                       colors=[150, 150, 165, 160], fill_mode="solid"), static=True)
+        rec.log("world/vehicle/hull", rr.Boxes3D(half_sizes=[0.08, 0.06, 0.035], colors=[64, 77, 89],
+                                                 fill_mode="solid"), static=True)
+
+    def finish(self, trace: Trace) -> None:
+        """Log the trace as columns, close the recording and move it into place."""
+        import rerun as rr
+
+        rec, tr, d = self.rec, trace, self.begin["arm_length"]
+        poses = np.vstack([tr.start_pose, tr.pose])
+        t_phys = np.concatenate([[0.0], tr.t_physics])
+        rec.send_columns("world/vehicle", indexes=[rr.TimeColumn("sim_time", duration=t_phys)],
+                         columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]))
+        n = len(tr.t)
+        if n:
+            samples = [rr.TimeColumn("sim_time", duration=tr.t)]
+            rec.send_columns("world/plan", indexes=samples,
+                             columns=rr.LineStrips3D.columns(strips=list(tr.plan_position), colors=[[51, 153, 255]] * n,
+                                                              radii=[0.02] * n).partition([1] * n))
+            trail = tr.xbar[:, :3]
+            rec.send_columns("world/trail", indexes=samples,
+                             columns=rr.LineStrips3D.columns(strips=[trail[: k + 1] for k in range(n)],
+                                                              colors=[[230, 180, 40]] * n).partition([1] * n))
+
+            def scalars(entity, values, index=samples):
+                rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
+
+            phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
+            for j in range(len(self.radii)):
+                scalars(f"clearance/center/obstacle_{j}",
+                        np.linalg.norm(tr.pose[:, :3] - self.centers[j], axis=1) - self.radii[j], phys_steps)
+                scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j])
+                scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j])
+                scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j])
+            scalars("timing/solve_ms", 1e3 * tr.solve_time)
+            scalars("timing/step_ms", 1e3 * tr.step_time)
+            scalars("controls/thrust_N", tr.ctrl[:, 0], phys_steps)
+            for a, axis in enumerate("xyz"):
+                scalars(f"controls/torque_{axis}_Nm", d * tr.ctrl[:, 1 + a], phys_steps)
+        rec.flush()
+        rec.disconnect()
+        os.replace(self.tmp, self.path)
+
+    def discard(self) -> None:
+        """Close without a recording (the run's log could not be completed)."""
+        self.rec.disconnect()
+        self.tmp.unlink(missing_ok=True)
+
+
 def write_rrd(begin: dict[str, Any], trace: Trace, path: str | Path) -> None:
-    """Build a run's Rerun recording (timeline ``sim_time``) from its begin record and trace;
-    headless. Both the writer process and ``vtol-mj replay`` call this."""
-    import rerun as rr
-
-    b, tr = begin, trace
-    rec = rr.RecordingStream("vtol-mj", recording_id=b["recording_id"])
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp")
-    rec.save(tmp, default_blueprint=blueprint())
-    centers, radii, inflated = (np.array(b[k], dtype=float).reshape(-1, *s) for k, s in
-                                (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ())))
-    if len(radii):
-        rec.log("world/obstacles", rr.Ellipsoids3D(centers=centers, radii=radii, colors=[217, 77, 51, 220],
-                                                  fill_mode="solid"), static=True)
-        rec.log("world/obstacles_constrained", rr.Ellipsoids3D(centers=centers, radii=inflated,
-                                                              colors=[217, 77, 51, 90]), static=True)
-    rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
-    rec.log("world/start", rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230], labels=["start"]),
-            static=True)
-    d, rr_ = b["arm_length"], b["rotor_radius"]
-    tips = d / math.sqrt(2.0) * np.array([[1, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
-    rec.log("world/vehicle/arms", rr.LineStrips3D([[t, -t] for t in tips[:2]], radii=0.012, colors=[40, 40, 40]),
-            static=True)
-    rec.log("world/vehicle/rotors", rr.Ellipsoids3D(centers=tips + [0, 0, 0.02], half_sizes=[[rr_, rr_, 0.005]] * 4,
-                                                   colors=[150, 150, 165, 160], fill_mode="solid"), static=True)
-    rec.log("world/vehicle/hull", rr.Boxes3D(half_sizes=[0.08, 0.06, 0.035], colors=[64, 77, 89], fill_mode="solid"),
-            static=True)
-
-    poses = np.vstack([tr.start_pose, tr.pose])
-    t_phys = np.concatenate([[0.0], tr.t_physics])
-    phys = [rr.TimeColumn("sim_time", duration=t_phys)]
-    rec.send_columns("world/vehicle", indexes=phys,
-                     columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]))
-    n = len(tr.t)
-    if n:
-        samples = [rr.TimeColumn("sim_time", duration=tr.t)]
-        plans = tr.plan_position
-        rec.send_columns("world/plan", indexes=samples,
-                         columns=rr.LineStrips3D.columns(strips=list(plans), colors=[[51, 153, 255]] * n,
-                                                          radii=[0.02] * n).partition([1] * n))
-        trail = tr.xbar[:, :3]
-        rec.send_columns("world/trail", indexes=samples,
-                         columns=rr.LineStrips3D.columns(strips=[trail[: k + 1] for k in range(n)],
-                                                          colors=[[230, 180, 40]] * n).partition([1] * n))
-
-        def scalars(entity, values, index=samples):
-            rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
-
-        for j in range(len(radii)):
-            scalars(f"clearance/center/obstacle_{j}", np.linalg.norm(tr.pose[:, :3] - centers[j], axis=1) - radii[j],
-                    [rr.TimeColumn("sim_time", duration=tr.t_physics)])
-            scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j])
-            scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j])
-            scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j])
-        scalars("timing/solve_ms", 1e3 * tr.solve_time)
-        scalars("timing/step_ms", 1e3 * tr.step_time)
-        phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
-        scalars("controls/thrust_N", tr.ctrl[:, 0], phys_steps)
-        for a, axis in enumerate("xyz"):
-            scalars(f"controls/torque_{axis}_Nm", d * tr.ctrl[:, 1 + a], phys_steps)
-    rec.flush()
-    rec.disconnect()
-    os.replace(tmp, path)
+    """Build a run's Rerun recording from its begin record and trace (what ``vtol-mj replay``
+    runs; the writer process does the same in two halves, :class:`RrdFile`)."""
+    RrdFile(begin, path).finish(trace)
 
 
 if __name__ == "__main__":  # the log writer process of McapRecorder
