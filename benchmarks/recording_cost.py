@@ -59,11 +59,14 @@ def end_to_end(scenario_path: str, mode: str) -> float:
 
 
 def report(title: str, times: dict[str, list[float]]) -> None:
-    base = statistics.median(times["none"])
-    print(f"{title}\n  {'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}")
+    """Median wall time per mode, and the overhead as the median (and quartiles) over rounds of the
+    round's own ratio to its no-recording run (robust to this VM's drift between rounds)."""
+    print(f"{title}\n  {'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}  {'quartiles':>15s}")
     for mode, label in (("none", "no recording"), ("mcap", "MCAP (--no-rrd)"), ("rrd", "MCAP + RRD")):
-        med = statistics.median(times[mode])
-        print(f"  {label:18s} {med:16.3f} {100 * (med / base - 1):8.1f}%")
+        ratios = [100 * (t / t0 - 1) for t, t0 in zip(times[mode], times["none"])]
+        q1, q2, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
+        print(f"  {label:18s} {statistics.median(times[mode]):16.3f} {statistics.median(ratios):8.1f}%  "
+              f"{q1:6.1f}% ..{q3:5.1f}%")
 
 
 def main() -> None:
@@ -77,12 +80,14 @@ def main() -> None:
                  "rrd": lambda d: McapRecorder(d, rrd=True)}
     warm = {mode: [] for mode in factories}
     cold = {mode: [] for mode in factories}
-    for _ in range(args.repeat):
+    for _ in range(args.repeat):  # each round runs every mode once, so drift affects all alike
         for mode, factory in factories.items():
             warm[mode].append(in_process(sc, factory))
+    report(f"run() in a warm process, {args.repeat} rounds", warm)
+    for _ in range(args.repeat):
+        for mode in factories:
             cold[mode].append(end_to_end(args.scenario, mode))
-    report(f"run() in a warm process, median of {args.repeat}", warm)
-    report(f"vtol-mj run (a fresh process each), median of {args.repeat}", cold)
+    report(f"vtol-mj run (a fresh process each), {args.repeat} rounds", cold)
 
 
 if __name__ == "__main__":

@@ -184,12 +184,13 @@ def test_checked_path_falls_back_to_the_exact_solve():
     z, fallbacks = START, 0
     for _ in range(30):
         plan = checked.solve(z, ORIGIN, ORIGIN[P])
-        fallbacks += plan.fallback
+        fallbacks += plan.fallback == "exact"
+        assert plan.fallback in ("", "exact")
         assert plan.ok and (plan.fallback or meets_constraints(pr, plan.z, plan.margin))
         z = plan.z[1]
     strict = CheckedMpc(pr, verify_tol=-1.0)  # nothing passes: every sample goes to IPOPT
     plan = strict.solve(START, ORIGIN, ORIGIN[P])
-    assert plan.fallback and plan.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert plan.fallback == "exact" and plan.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert plan.violation < 1e-6 and strict.fast.previous is plan
     ref = IpoptMpc(pr).solve(START, ORIGIN, ORIGIN[P])
     np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=1e-5)

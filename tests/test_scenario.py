@@ -56,6 +56,8 @@ def test_paper_scenario_is_the_papers_task():
         (("controller", "safety"), "cbff", "controller.safety"),
         (("controller", "dt"), 0.051, "controller.dt"),
         (("noise", "variance"), -0.1, "noise.variance"),
+        (("controller", "max_slack"), 0.0, "controller.max_slack"),
+        (("controller", "max_slack"), float("nan"), "controller.max_slack"),
         (("obstacles", 0, "radius"), 0.0, "obstacles.0.radius"),
         (("obstacles", 0, "center"), [1, 2], "obstacles.0.center"),
         (("start", "position"), [3.5, 3.5, 0.2], "start.position lies inside obstacles.0"),

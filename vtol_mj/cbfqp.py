@@ -201,6 +201,9 @@ class CbfQp:
         v = np.clip(-pr.K @ (z0 - z_ref), pr.v_min, pr.v_max)
         return tie_broken_nominal(v, z0[list(Z_POSITION)], pr.spheres, goal, pr.v_min, pr.v_max)
 
+    def warm_start(self, plan: Plan | None) -> None:
+        """Nothing to warm: each sample's QP stands alone."""
+
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Filter the nominal input at the measured ``z0`` (14,) towards ``z_ref``; ``goal`` sets the tie-break."""
         t0 = time.perf_counter()

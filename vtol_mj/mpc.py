@@ -195,8 +195,9 @@ class Plan:
     ``z`` (N+1, 14) starts at the measured ``z_0``; ``v`` (N, 4); ``slack`` (N, n_obs)
     on the safety rows; ``terminal_slack`` the largest on the bound and terminal rows;
     ``margin`` (N, n_obs) exact safety margins of the plan; ``violation`` = worst exact
-    violation of safety and state bounds (>= 0); ``fallback``: the fast solve's plan failed
-    its exact check and this is the exact solve's (:class:`~vtol_mj.qcqp.CheckedMpc`).
+    violation of safety and state bounds (>= 0); ``fallback``: "" for the solver's own plan, else
+    what replaced it (:data:`vtol_mj.fallback.KINDS`: ``exact`` when the fast plan failed its exact
+    check in :class:`~vtol_mj.qcqp.CheckedMpc`, or a link of :class:`~vtol_mj.fallback.FallbackChain`).
     """
 
     z: np.ndarray
@@ -210,7 +211,7 @@ class Plan:
     solve_time: float
     ok: bool
     terminal_slack: float = 0.0
-    fallback: bool = False
+    fallback: str = ""
 
     @property
     def used_slack(self) -> bool:
@@ -438,6 +439,10 @@ class OsqpMpc:
         scale = 1.0 / np.maximum(np.linalg.norm(a, axis=2), 1e-6)
         flat = (coef * scale[..., None]).reshape(N * self.o, -1)
         return flat[self._safe_rc], (lower * scale).ravel()
+
+    def warm_start(self, plan: Plan | None) -> None:
+        """Linearize the next solve about ``plan`` shifted by one sample."""
+        self.previous = plan
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,)."""

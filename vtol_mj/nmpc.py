@@ -85,7 +85,7 @@ class NmpcPlan:
     used_slack: bool
     #: As :class:`~vtol_mj.mpc.Plan`: no inner QP iterations and no fallback here.
     qp_iterations: int = 0
-    fallback: bool = False
+    fallback: str = ""
 
 
 def rk4(f: ca.Function, x: ca.SX, u: ca.SX, delta: float, steps: int) -> ca.SX:

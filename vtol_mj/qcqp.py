@@ -215,7 +215,7 @@ class CheckedMpc:
     needed slack without OSQP proving its hard QP infeasible — a hard QP that merely ran out of
     iterations proves nothing), the sample is solved again by
     :class:`IpoptMpc`, primal-warm-started from the same shifted plan, and its plan (marked
-    ``fallback``) is used and becomes both solvers' warm start. ``solve_time`` covers both solves.
+    ``fallback = "exact"``) is used and becomes both solvers' warm start. ``solve_time`` covers both solves.
     """
 
     def __init__(self, problem: MpcProblem, **osqp_options):
@@ -229,6 +229,10 @@ class CheckedMpc:
     def previous(self) -> Plan | None:
         return self.fast.previous
 
+    def warm_start(self, plan: Plan | None) -> None:
+        """Start the next solve from ``plan`` shifted by one sample."""
+        self.fast.warm_start(plan)
+
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """OSQP's plan if it passes the exact check, else the exact solve's."""
         t0 = time.perf_counter()
@@ -239,7 +243,7 @@ class CheckedMpc:
             return plan
         self.exact.warm_start(shifted_from)
         exact = self.exact.solve(z0, z_ref, goal)
-        exact.fallback, exact.solve_time = True, time.perf_counter() - t0
+        exact.fallback, exact.solve_time = "exact", time.perf_counter() - t0
         exact.qp_iterations += plan.qp_iterations
         self.fast.previous = exact
         return exact

@@ -70,7 +70,8 @@ CONTROL_SCHEMA = {
         "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
         "violation": {"type": "number"}, "prediction_error": {"type": ["number", "null"]},
         "ok": {"type": "boolean"}, "used_slack": {"type": "boolean"}, "status": {"type": "string"},
-        "fallback": {"type": "boolean", "description": "the fast plan failed its exact check: the exact solve's plan"},
+        "fallback": {"type": "string", "enum": ["", "exact", "shifted", "lqr", "hover"],
+                     "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain"},
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
         "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
         "solve_time": {"type": "number", "description": "[s]"}, "step_time": {"type": "number", "description": "[s]"},
@@ -222,13 +223,12 @@ class _McapFile:
 
     def sample(self, rec: dict) -> None:
         m = self._pose_msg
-        for t, p in zip(rec.pop("physics_t"), rec.pop("physics_pose")):
-            ns = _ns(t)
-            m.timestamp.seconds, m.timestamp.nanos = divmod(ns, 1_000_000_000)
-            m.pose.position.x, m.pose.position.y, m.pose.position.z = float(p[0]), float(p[1]), float(p[2])
-            q = m.pose.orientation
-            q.w, q.x, q.y, q.z = float(p[3]), float(p[4]), float(p[5]), float(p[6])
-            self.w.add_message(self.ch[POSE], log_time=ns, data=m.SerializeToString(), publish_time=ns)
+        stamp, position, q, channel = m.timestamp, m.pose.position, m.pose.orientation, self.ch[POSE]
+        times = np.round(rec.pop("physics_t") * 1e9).astype(np.int64).tolist()
+        for ns, p in zip(times, rec.pop("physics_pose").tolist()):  # plain floats: set fastest
+            stamp.seconds, stamp.nanos = divmod(ns, 1_000_000_000)
+            position.x, position.y, position.z, q.w, q.x, q.y, q.z = p
+            self.w.add_message(channel, log_time=ns, data=m.SerializeToString(), publish_time=ns)
         plan = self._SceneUpdate()
         line = plan.entities.add(id="plan", frame_id=FRAME).lines.add(type=0, thickness=0.03, scale_invariant=False)
         line.pose.orientation.w = 1.0
@@ -378,7 +378,7 @@ class McapRecorder(Recorder):
         floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in _FLOATS])
         physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
         flags = (k, bool(trace.ok[k]), bool(trace.used_slack[k]), bool(trace.terminal_cbf[k]), trace.status[k],
-                 int(trace.iterations[k]), int(trace.qp_iterations[k]), bool(trace.fallback[k]))
+                 int(trace.iterations[k]), int(trace.qp_iterations[k]), str(trace.fallback[k]))
         self._send("sample", (floats, physics, trace.plan_position[k], flags))
 
     def end(self, summary: dict[str, Any]) -> None:
@@ -482,6 +482,10 @@ def _decode_plan(data: bytes) -> np.ndarray:
     return np.array([[p.x, p.y, p.z] for p in line.points])
 
 
+#: Logs before the fallback chain held a boolean ``fallback`` (the exact solve replaced the fast plan).
+_FALLBACK_OF_BOOL = {True: "exact", False: ""}
+
+
 def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray) -> Trace:
     """A :class:`Trace` from the logged records, poses and planned paths."""
     def col(name, shape=None, dtype=float, default=None):
@@ -499,7 +503,8 @@ def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarr
         center_clearance=col("center_clearance", (o,)), geometric_clearance=col("geometric_clearance", (o,)),
         margin=col("margin", (o,)), slack=col("slack", (o,)), violation=col("violation"),
         prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool, default=False),
-        fallback=col("fallback", dtype=bool, default=False),
+        fallback=np.array([_FALLBACK_OF_BOOL.get(r.get("fallback", ""), r.get("fallback", "")) for r in records],
+                          dtype="<U8"),
         terminal_cbf=col("terminal_cbf", dtype=bool, default=True), status=[r["status"] for r in records],
         iterations=col("iterations", dtype=int), qp_iterations=col("qp_iterations", dtype=int),
         solve_time=col("solve_time"), step_time=col("step_time"), plan_position=plan_position,

@@ -25,6 +25,7 @@ from .cbfqp import CbfQp
 from .controller import Cascade, Direct
 from .inner import substeps_for
 from .dfl import DFL, SingularDecouplingError
+from .fallback import KINDS, FallbackChain
 from .mpc import build_problem
 from .nmpc import Nmpc
 from .plant import Plant, quat_to_euler_zyx
@@ -107,7 +108,8 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
     saturated = int(np.count_nonzero(np.any((trace.ctrl < lo) | (trace.ctrl > hi), axis=1)))
     contact_steps = int(np.count_nonzero(trace.contacts))
     d = PRESETS[sc.vehicle.preset].arm_length
-    torques = d * np.abs(trace.ctrl[:, 1:])
+    applied = trace.ctrl[np.all(np.isfinite(trace.ctrl), axis=1)]  # MuJoCo refuses a non-finite control
+    torques = d * np.abs(applied[:, 1:])
     if reason is not None:
         outcome = "aborted"
     elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
@@ -150,11 +152,12 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "max_slack": worst(trace.slack),
         "failed_solves": int(np.count_nonzero(~trace.ok)),
         "slack_steps": int(np.count_nonzero(trace.used_slack)),
-        "fallbacks": int(np.count_nonzero(trace.fallback)),
+        "fallbacks": int(np.count_nonzero(trace.fallback != "")),
+        "fallback_kinds": {kind: int(np.count_nonzero(trace.fallback == kind)) for kind in KINDS},
         "terminal_horizon": c.terminal_horizon,
         "terminal_cbf_failures": int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
-        "max_thrust": float(trace.ctrl[:, 0].max()) if len(trace.ctrl) else None,
-        "max_torque": torques.max(axis=0).tolist() if len(trace.ctrl) else None,
+        "max_thrust": float(applied[:, 0].max()) if len(applied) else None,
+        "max_torque": torques.max(axis=0).tolist() if len(applied) else None,
         "saturated_steps": saturated,
         "samples": len(trace.t),
         "physics_steps": len(trace.t_physics),
@@ -201,7 +204,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     if c.solver in BASELINES:
         controller = Direct(dfl_for(vehicle), BASELINES[c.solver](vehicle, problem, plant.ctrl_range()), *goal)
     else:
-        controller = Cascade(dfl_for(vehicle), BACKENDS[c.solver](problem), *goal)
+        controller = Cascade(dfl_for(vehicle), FallbackChain(BACKENDS[c.solver](problem), c.max_slack), *goal)
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
     start_pose = plant.pose().copy()
     for j in range(real.count):
@@ -264,6 +267,8 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
                               * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase))
             done, dfl_time, singular = substeps(i0, sub, h)
             i += done
+            if not np.all(np.isfinite(tr.ctrl[i0:i])):
+                raise _Abort(f"non-finite control from the DFL law at t = {plant.time:.3f} s")
             if singular is not None:
                 raise SingularDecouplingError(singular)
             tr.u[k] = tr.ctrl[i0]

@@ -78,6 +78,9 @@ class Controller(_Section):
     slack_penalty: Positive = 1e6
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
     terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
+    #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
+    #: it (vtol_mj.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
+    max_slack: Annotated[float, Field(gt=0)] = 0.3
 
     @model_validator(mode="after")
     def _bounds_ordered(self):
