@@ -49,6 +49,8 @@ def _print_summary(s: dict, out: Path) -> None:
         f"{_fmt(s['time_to_goal'], ' s', 2)}",
         f"  linear model    max prediction error {s['max_prediction_error']:.2e}, max constraint violation "
         f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}",
+        f"  solver          failed solves {s['failed_solves']}, slack at {s['slack_steps']} samples, fallbacks "
+        f"{s['fallbacks']}" + "".join(f", {k} {n}" for k, n in s["fallback_kinds"].items() if n),
         f"  timing          step {_fmt(s['step_time_ms']['median'], ' ms', 2)} median / "
         f"{_fmt(s['step_time_ms']['p95'], ' ms', 2)} p95, real-time factor {_fmt(s['real_time_factor'], 'x', 1)}",
         f"  written         {out / 'summary.json'}",
