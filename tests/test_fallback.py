@@ -11,10 +11,11 @@ import vtol_mj
 from vtol_mj import runner
 from vtol_mj.controller import goal_state
 from vtol_mj.dfl import Z_OUTPUT, Z_POSITION
-from vtol_mj.fallback import KINDS, FallbackChain, at_rest, rollout
+from vtol_mj.fallback import FallbackChain, at_rest, rollout
 from vtol_mj.mpc import OsqpMpc, meets_constraints
 from vtol_mj.recording import McapRecorder, read_log
 from vtol_mj.safety import constraint_margin
+from vtol_mj.trace import FALLBACK_KINDS as KINDS
 
 P = list(Z_POSITION)
 START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)

@@ -30,8 +30,6 @@ from .mpc import MpcProblem, Plan, exact_violation, meets_constraints
 from .safety import constraint_margin
 
 P = list(Z_POSITION)
-#: The ``fallback`` of a plan: none, the checked path's exact solve, or a link of the chain.
-KINDS = ("exact", "shifted", "lqr", "hover")
 
 
 def rollout(problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray,

@@ -196,7 +196,7 @@ class Plan:
     on the safety rows; ``terminal_slack`` the largest on the bound and terminal rows;
     ``margin`` (N, n_obs) exact safety margins of the plan; ``violation`` = worst exact
     violation of safety and state bounds (>= 0); ``fallback``: "" for the solver's own plan, else
-    what replaced it (:data:`vtol_mj.fallback.KINDS`: ``exact`` when the fast plan failed its exact
+    what replaced it (:data:`vtol_mj.trace.FALLBACK_KINDS`: ``exact`` when the fast plan failed its exact
     check in :class:`~vtol_mj.qcqp.CheckedMpc`, or a link of :class:`~vtol_mj.fallback.FallbackChain`).
     """
 

@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from .trace import Recorder, Trace
+from .trace import FALLBACK_KINDS, Recorder, Trace
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
 FRAME = "world"
@@ -70,7 +70,7 @@ CONTROL_SCHEMA = {
         "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
         "violation": {"type": "number"}, "prediction_error": {"type": ["number", "null"]},
         "ok": {"type": "boolean"}, "used_slack": {"type": "boolean"}, "status": {"type": "string"},
-        "fallback": {"type": "string", "enum": ["", "exact", "shifted", "lqr", "hover"],
+        "fallback": {"type": "string", "enum": ["", *FALLBACK_KINDS],
                      "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain"},
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
         "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
@@ -482,8 +482,10 @@ def _decode_plan(data: bytes) -> np.ndarray:
     return np.array([[p.x, p.y, p.z] for p in line.points])
 
 
-#: Logs before the fallback chain held a boolean ``fallback`` (the exact solve replaced the fast plan).
-_FALLBACK_OF_BOOL = {True: "exact", False: ""}
+def _fallback(record: dict) -> str:
+    """A record's ``fallback``; logs before the fallback chain held a boolean (True: the exact solve)."""
+    value = record.get("fallback", "")
+    return ("exact" if value else "") if isinstance(value, bool) else value
 
 
 def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray) -> Trace:
@@ -503,8 +505,7 @@ def _trace(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarr
         center_clearance=col("center_clearance", (o,)), geometric_clearance=col("geometric_clearance", (o,)),
         margin=col("margin", (o,)), slack=col("slack", (o,)), violation=col("violation"),
         prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool, default=False),
-        fallback=np.array([_FALLBACK_OF_BOOL.get(r.get("fallback", ""), r.get("fallback", "")) for r in records],
-                          dtype="<U8"),
+        fallback=np.array([_fallback(r) for r in records], dtype="<U8"),
         terminal_cbf=col("terminal_cbf", dtype=bool, default=True), status=[r["status"] for r in records],
         iterations=col("iterations", dtype=int), qp_iterations=col("qp_iterations", dtype=int),
         solve_time=col("solve_time"), step_time=col("step_time"), plan_position=plan_position,

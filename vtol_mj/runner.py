@@ -25,7 +25,7 @@ from .cbfqp import CbfQp
 from .controller import Cascade, Direct
 from .inner import substeps_for
 from .dfl import DFL, SingularDecouplingError
-from .fallback import KINDS, FallbackChain
+from .fallback import FallbackChain
 from .mpc import build_problem
 from .nmpc import Nmpc
 from .plant import Plant, quat_to_euler_zyx
@@ -33,7 +33,7 @@ from .qcqp import CheckedMpc, IpoptMpc
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
 from .scene import Scene, compose
-from .trace import Recorder, Trace
+from .trace import FALLBACK_KINDS, Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
 #: Controllers by ``controller.solver``: the cascade's MPC backends (``osqp``: the checked fast path,
@@ -153,7 +153,7 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         "failed_solves": int(np.count_nonzero(~trace.ok)),
         "slack_steps": int(np.count_nonzero(trace.used_slack)),
         "fallbacks": int(np.count_nonzero(trace.fallback != "")),
-        "fallback_kinds": {kind: int(np.count_nonzero(trace.fallback == kind)) for kind in KINDS},
+        "fallback_kinds": {kind: int(np.count_nonzero(trace.fallback == kind)) for kind in FALLBACK_KINDS},
         "terminal_horizon": c.terminal_horizon,
         "terminal_cbf_failures": int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
         "max_thrust": float(applied[:, 0].max()) if len(applied) else None,

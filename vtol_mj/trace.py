@@ -22,7 +22,7 @@ class Trace:
     ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact first-stage safety margin of
     the plan), ``slack`` (n, n_obs: largest over the horizon), ``violation`` (n), ``prediction_error``
     (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``used_slack``, ``fallback`` (n strings: "" or what replaced the solver's plan,
-    :data:`vtol_mj.fallback.KINDS`), ``terminal_cbf``
+    :data:`FALLBACK_KINDS`), ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
     ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
     MPC's predicted path.
@@ -89,6 +89,11 @@ class Trace:
     @property
     def quaternion(self) -> np.ndarray:
         return self.pose[:, 3:]
+
+
+#: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
+#: exact solve (vtol_mj.qcqp.CheckedMpc), or a link of the fallback chain (vtol_mj.fallback).
+FALLBACK_KINDS = ("exact", "shifted", "lqr", "hover")
 
 
 class Recorder:
