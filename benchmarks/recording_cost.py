@@ -74,7 +74,10 @@ def main() -> None:
     ap.add_argument("scenario", nargs="?", default=str(Path(__file__).parents[1] / "scenarios" / "paper.toml"))
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    sc = vtol_mj.load_scenario(args.scenario)
+    try:
+        sc = vtol_mj.load_scenario(args.scenario)
+    except vtol_mj.ScenarioError as err:
+        sys.exit(f"recording_cost: {err}")
     vtol_mj.run(sc, duration=1.0)  # warm the DFL build cache
     factories = {"none": lambda d: None, "mcap": lambda d: McapRecorder(d, rrd=False),
                  "rrd": lambda d: McapRecorder(d, rrd=True)}

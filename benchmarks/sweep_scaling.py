@@ -20,8 +20,10 @@ def sweep(scenario: str, seeds: str, duration: float, workers: int, out: Path) -
     cmd = [sys.executable, "-m", "vtol_mj.cli", "sweep", scenario, "--grid", "noise=0.05",
            "--grid", f"duration={duration}", "--seeds", seeds, "--workers", str(workers), "--out", str(out)]
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t0
+    if done.returncode not in (0, 1):  # 1: the sweep ran, some runs did not reach the goal
+        sys.exit((done.stderr.strip().splitlines() or [f"vtol-mj sweep exited {done.returncode}"])[-1])
     rows = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
     rows = sorted(({k: v for k, v in r.items() if not k.startswith(TIMING)} for r in rows), key=lambda r: r["task"])
     return wall, rows
