@@ -21,6 +21,12 @@ GOLDEN = Path(__file__).resolve().parent / "golden" / "clearance.json"
 #: suite must catch: gamma 0.1 -> 0.3 costs 0.35 m of clearance, dropping inflation 0.4 m.
 TOLERANCE = 0.01
 METRICS = ("min_center_clearance", "min_geometric_clearance")
+#: Cases that are one sample path of a noisy closed loop. Such a path is chaotic: a last-bit change
+#: anywhere (another CPU's SIMD kernels, a BLAS build) sends it elsewhere — measured: 1e-13 in the LQR
+#: gain moved seed 1's clearance by 2.2 cm, OSQP's eps 1e-6 -> 1e-7 moved seed 0's by 0.9 m. Their
+#: golden values are recorded for information and their safety (no contact, positive clearance, the
+#: outcome) is checked; the clearance *distribution* under noise is a campaign's to measure.
+SAMPLE_PATHS = ("paper-cbf-noise-s1-osqp",)
 
 #: case name -> (scenario file, overrides, slow)
 CASES: dict[str, tuple[str, dict, bool]] = {

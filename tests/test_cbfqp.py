@@ -144,12 +144,12 @@ def test_tie_break_turns_a_head_on_nominal_input():
     assert tie_broken_nominal(off_line, z0[P], pr.spheres, np.zeros(3), pr.v_min, pr.v_max) is off_line
 
 
-def fly(qp: CbfQp, pr, seconds: float, fine: int = 10):
+def fly(qp: CbfQp, pr, seconds: float, fine: int = 10, start=(7.0, 7.0, 0.0)):
     """Closed loop on the linear-equivalent model, the input held over each sample: positions at ``fine``
     points per sample (exact ZOH), the plans, and psi_4 at each sample."""
     dt = pr.A[0, 1]
     A_f, B_f = discretize(*linear_equivalent(), dt / fine)
-    z, z_ref, goal = state([7, 7, 0]), goal_state([0, 0, 0], 0.0), np.zeros(3)
+    z, z_ref, goal = state(start), goal_state([0, 0, 0], 0.0), np.zeros(3)
     positions, plans, psi = [z[P]], [], []
     for _ in range(round(seconds / dt)):
         plan = qp.solve(z, z_ref, goal)
@@ -179,10 +179,16 @@ def test_paper_task_passes_the_obstacle_safely():
 
 
 def test_without_the_tie_break_the_filter_stalls_head_on(monkeypatch):
-    """The deadlock the tie-break exists for: braking along the line only, the vehicle stops on the barrier."""
+    """The deadlock the tie-break exists for: braking along the line only, the vehicle stops on the barrier.
+
+    The paper's encounter turned onto the x axis (start 7 sqrt 2 along x, the sphere half-way), so that
+    "never left the line" is exact on any CPU: every term that could move y or z is a product with an
+    exact zero (the chains' gains are exactly decoupled), whatever the order of floating-point sums.
+    """
     monkeypatch.setattr(cbfqp, "TIE_BREAK_ANGLE", 0.0)
-    sc, pr = paper_problem()
-    positions, _, _ = fly(CbfQp(pr), pr, sc.duration, fine=1)
+    d = 7.0 * math.sqrt(2.0)
+    sc, pr = paper_problem(Spheres(np.array([[d / 2, 0.0, 0.0]]), np.array([1.0 + INFLATION])))
+    positions, _, _ = fly(CbfQp(pr), pr, sc.duration, fine=1, start=(d, 0.0, 0.0))
     assert np.linalg.norm(positions[-1]) > 5.0
     assert barrier(positions[-1], pr.spheres)[0] < 1e-3
-    np.testing.assert_allclose(positions[:, 0], positions[:, 1], atol=1e-12)  # never left the line
+    np.testing.assert_array_equal(positions[:, 1:], 0.0)  # never left the line

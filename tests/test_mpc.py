@@ -46,7 +46,15 @@ def test_terminal_ingredients():
     np.testing.assert_allclose(Qbar - A_K.T @ Qbar @ A_K, Q + K.T @ R @ K, rtol=1e-7, atol=1e-9)
     P = scipy.linalg.solve_discrete_are(A, B, Q, R)
     np.testing.assert_allclose(Qbar, P, rtol=1e-6, atol=1e-8)
-    np.testing.assert_allclose(K, np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), rtol=1e-9)
+    # The full 14-state DARE couples the decoupled chains at rounding level (1e-14 here): compare
+    # with an absolute floor far below the gains (1 to 20).
+    np.testing.assert_allclose(K, np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), rtol=1e-9, atol=1e-9)
+    # Built chain by chain: exactly block-diagonal, the x, y and z blocks identical to the bit.
+    for M in (A, Qbar, K.T @ K):
+        for a, b in ((slice(0, 4), slice(4, 14)), (slice(4, 8), slice(8, 14)), (slice(8, 12), slice(12, 14))):
+            assert not M[a, b].any() and not M[b, a].any()
+        np.testing.assert_array_equal(M[0:4, 0:4], M[4:8, 4:8])
+        np.testing.assert_array_equal(M[0:4, 0:4], M[8:12, 8:12])
 
 
 def test_terminal_constraints_rows():

@@ -186,20 +186,30 @@ def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
 
 
 def test_a_writer_that_falls_behind_loses_nothing(tmp_path):
-    """The run never blocks on the pipe: with the writer stopped (for 2 s) and the pipe at one page,
-    the closed loop still finishes (in a fraction of those 2 s), every sample waits in the
-    recorder's backlog, and all of it reaches the MCAP once the writer resumes."""
+    """The run never blocks on the pipe: with the writer stopped for the whole closed loop and the
+    pipe at one page, the loop still finishes, every sample waits in the recorder's backlog, and all
+    of it reaches the MCAP once the writer resumes (no wall-time threshold: a loop that waited on the
+    writer could only return after the safety timer resumed it)."""
     import fcntl
     import os
     import threading
 
     recorder = McapRecorder(tmp_path, rrd=False)
     fcntl.fcntl(recorder._fd, fcntl.F_SETPIPE_SZ, 4096)
-    os.kill(recorder._proc.pid, signal.SIGSTOP)
-    resume = threading.Timer(2.0, os.kill, (recorder._proc.pid, signal.SIGCONT))
-    resume.start()
-    result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0, recorder=recorder)
-    assert result.summary["wall_time_s"] < 1.0  # the loop did not wait for the stopped writer
+    pid = recorder._proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    safety = threading.Timer(120.0, os.kill, (pid, signal.SIGCONT))  # never hang the suite
+    safety.start()
+    seen = {}
+
+    def progress(k: int, n: int) -> None:
+        if k == n:  # the loop's last sample: resume the writer only now
+            seen["loop_done_while_stopped"] = safety.is_alive()
+            os.kill(pid, signal.SIGCONT)
+
+    result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0, recorder=recorder, progress=progress)
+    safety.cancel()
+    assert seen["loop_done_while_stopped"]  # the loop did not wait for the stopped writer
     assert recorder.error is None
     log = read_log(tmp_path / "run.mcap")
     assert log.counts[POSE] == result.summary["physics_steps"] and len(log.trace.t) == result.summary["samples"]

@@ -27,7 +27,7 @@ from osqp.interface import SolverStatus
 import scipy.linalg
 import scipy.sparse as sp
 
-from .dfl import N_Z, Z_OUTPUT, Z_POSITION, linear_equivalent
+from .dfl import N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION, linear_equivalent
 from .safety import Safety, Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
 
 N_V = 4
@@ -142,6 +142,18 @@ def terminal_cbf_holds(problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray) 
     return bool(np.all(constraint_margin(path, problem.spheres, "cbf", problem.gamma) >= -1e-9))
 
 
+def lqr_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LQR gain ``K`` and terminal weight ``Qbar`` of ``(A, B, Q, R)`` (Theorem 1, eqs. 55-1, 56-1).
+
+    ``K = (R + B' P B)^-1 B' P A`` with ``P`` the DARE solution; ``Qbar`` solves the discrete
+    Lyapunov equation ``Qbar - A_K' Qbar A_K = Q + K' R K``, ``A_K = A - B K`` (it equals ``P``).
+    """
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    A_K = A - B @ K
+    return K, scipy.linalg.solve_discrete_lyapunov(A_K.T, Q + K.T @ R @ K)
+
+
 def build_problem(
     *,
     delta: float,
@@ -170,13 +182,18 @@ def build_problem(
     ``v_max`` = (snap bound, yaw-acceleration bound), symmetric; ``acc_max`` bounds
     ``|z3|, |z7|, |z11|`` (None: no acceleration bound, the paper's form).
     """
-    A, B = discretize(*linear_equivalent(), delta)
+    A_z, B_z = linear_equivalent()
     Q = np.diag(np.concatenate([q_chain, q_chain, q_chain, q_yaw]))
     R = np.diag([r[0], r[0], r[0], r[1]])
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-    A_K = A - B @ K
-    Qbar = scipy.linalg.solve_discrete_lyapunov(A_K.T, Q + K.T @ R @ K)
+    A, B = np.zeros_like(A_z), np.zeros_like(B_z)
+    K, Qbar = np.zeros((N_V, N_Z)), np.zeros((N_Z, N_Z))
+    for j, (start, n) in enumerate(zip(Z_OUTPUT, RELATIVE_DEGREE)):
+        # The chains are decoupled: each is discretized and gets its terminal ingredients on its own,
+        # so every matrix is exactly block-diagonal and the x, y, z blocks are identical to the bit
+        # (on any CPU or BLAS: a full 14-state DARE couples them at 1e-13).
+        blk, col = slice(start, start + n), slice(j, j + 1)
+        A[blk, blk], B[blk, col] = discretize(A_z[blk, blk], B_z[blk, col], delta)
+        K[col, blk], Qbar[blk, blk] = lqr_terminal(A[blk, blk], B[blk, col], Q[blk, blk], R[col, col])
     vmax = np.array([v_max[0]] * 3 + [v_max[1]])
     bounded, lo, hi = Z_OUTPUT, np.asarray(z_lo, float), np.asarray(z_hi, float)
     if acc_max is not None:

@@ -369,7 +369,8 @@ class McapRecorder(Recorder):
         meta = {  # the writer adds "versions" and the git commit (same environment, off the run's core)
             "scenario": {"name": sc.name, "text": sc.source_text},
             "config": {"json": json.dumps(sc.config())},
-            "run": {"seed": str(sc.noise.seed), "recording_id": self.recording_id},
+            "run": {"seed": str(sc.noise.seed), "recording_id": self.recording_id,
+                    "threads": json.dumps(info.get("threads", []))},
         }
         self._send("begin", {"metadata": meta, "event": _plain(event)})
 

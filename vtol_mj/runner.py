@@ -18,7 +18,6 @@ from functools import lru_cache
 from typing import Any, Callable
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from . import __version__
 from .cbfqp import CbfQp
@@ -33,6 +32,7 @@ from .qcqp import CheckedMpc, IpoptMpc
 from .safety import Spheres
 from .scenario import Scenario, ScenarioError, with_overrides
 from .scene import Scene, compose
+from .threads import single_threaded, thread_settings
 from .trace import FALLBACK_KINDS, Recorder, Trace
 from .vehicle import PRESETS, VehiclePreset
 
@@ -184,7 +184,11 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     physics-rate loop in Python (:mod:`vtol_mj.inner`; the same trajectory, slower).
     """
     sc = with_overrides(scenario, **overrides) if overrides else scenario
-    recorder = recorder or Recorder()
+    with single_threaded():
+        return _run(sc, progress=progress, recorder=recorder or Recorder(), stop=stop, compiled=compiled)
+
+
+def _run(sc: Scenario, *, progress, recorder: Recorder, stop, compiled: bool) -> RunResult:
     setup_start = time.perf_counter()
     vehicle = PRESETS[sc.vehicle.preset]
     real = sc.spheres
@@ -225,14 +229,15 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
     recorder.begin({
         "scenario": sc, "vehicle": vehicle, "scene": scene, "constrained": constrained, "inflation": inflation,
         "start_pose": start_pose, "ctrl_range": plant.ctrl_range(), "samples": n, "substeps": sub,
+        "threads": thread_settings(),
     })
     setup_time = time.perf_counter() - setup_start
 
     reason = None
     k = i = 0  # samples and physics steps completed
-    # The loop's matrices are small: BLAS threads only contend with the log writer and with
-    # parallel runs, never help (measured), so the loop runs single-threaded.
-    blas = threadpool_limits(limits=1, user_api="blas")
+    # Libraries loaded during the setup (the solvers' plug-ins) are held at one thread too.
+    pinned = single_threaded()
+    pinned.__enter__()
     wall_start = time.perf_counter()
     try:
         for k in range(n):
@@ -288,7 +293,7 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         log.exception("run aborted by an unexpected error")
         reason = f"{type(err).__name__}: {err}"
     wall = time.perf_counter() - wall_start
-    blas.restore_original_limits()
+    pinned.__exit__(None, None, None)
     trace = tr.truncated(k, i)
     summary = summarize(sc, plant, trace, reason=reason, inflation=inflation, setup_time=setup_time, wall_time=wall)
     recorder.end(summary)

@@ -1,0 +1,33 @@
+"""Bit-reproducibility: a run's numbers depend on the scenario, the seed and the package versions only."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
+#: Summary keys that measure the machine, not the run.
+TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms")
+
+
+def _summary(tmp_path: Path, name: str, **env: str) -> dict:
+    cmd = [sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--noise-var", "0.05", "--seed", "3",
+           "--duration", "6", "--json", "--no-rrd", "--out", str(tmp_path / name)]
+    base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
+    p = subprocess.run(cmd, capture_output=True, text=True, env={**base, **env, "MPLBACKEND": "Agg"}, timeout=600)
+    assert p.returncode in (0, 1), p.stderr
+    s = json.loads(p.stdout)
+    return {k: v for k, v in s.items() if k not in TIMING}
+
+
+@pytest.mark.slow
+def test_a_noisy_run_does_not_depend_on_thread_environment_variables(tmp_path):
+    """The same noisy run with the thread pools' environment unset, at one thread and at four: identical
+    summaries (every float to the bit), since the run holds every pool at one thread, setup included."""
+    ref = _summary(tmp_path, "default")
+    assert ref["fallbacks"] > 0 and ref["slack_steps"] > 0  # a run whose path the chain and slack shape
+    assert _summary(tmp_path, "omp1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1") == ref
+    assert _summary(tmp_path, "blas4", OPENBLAS_NUM_THREADS="4", OMP_NUM_THREADS="4") == ref

@@ -1,0 +1,34 @@
+"""One thread for every threaded numerical library during a run, setup included.
+
+A run's numbers must depend only on its scenario, seed and package versions. OpenBLAS splits a
+matrix product differently for different thread counts, and the edge tiles of each split are
+summed in another order: the condensed MPC matrices (and SciPy's DARE) then differ in the last
+bit, which a noisy closed loop amplifies into another sample path (measured on a 2-core AMD EPYC:
+min clearance 1.143 m with two BLAS threads, 0.981 m with ``OMP_NUM_THREADS=1``). So every
+thread pool that :mod:`threadpoolctl` finds — NumPy's and SciPy's OpenBLAS, OpenMP — is held at
+one thread for the whole run; the loop's matrices are small, and more threads never helped it.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from collections.abc import Iterator
+from typing import Any
+
+from threadpoolctl import threadpool_info, threadpool_limits
+
+
+@contextmanager
+def single_threaded() -> Iterator[None]:
+    """Hold every loaded thread pool at one thread; SciPy's own OpenBLAS is loaded first, so that
+    the limit covers the linear algebra of the setup too. Re-enter after loading more libraries."""
+    import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS before the limit is applied
+
+    with threadpool_limits(limits=1):
+        yield
+
+
+def thread_settings() -> list[dict[str, Any]]:
+    """The loaded thread pools as (library, API, threads), for the run's metadata."""
+    return [{"library": i["filepath"].rsplit("/", 1)[-1], "api": i["internal_api"], "threads": i["num_threads"]}
+            for i in threadpool_info()]
