@@ -22,20 +22,20 @@ import time
 from pathlib import Path
 
 import vtol_mj
-from vtol_mj.recording import McapRecorder
+from vtol_mj.io.writer import McapRecorder
 
 #: ``vtol-mj run`` with the recorder replaced by one that records nothing.
 UNRECORDED_CLI = """
 import sys
-import vtol_mj.recording
-from vtol_mj.trace import Recorder
+import vtol_mj.io.writer
+from vtol_mj.sim.trace import Recorder
 
 class Unrecorded(Recorder):
     error = None
     def __init__(self, directory, rrd=True): pass
     def close(self): pass
 
-vtol_mj.recording.McapRecorder = Unrecorded
+vtol_mj.io.writer.McapRecorder = Unrecorded
 from vtol_mj.cli import main
 sys.exit(main())
 """

@@ -17,7 +17,7 @@ TIMING = ("step_time_ms", "solve_time_ms", "setup_time_s", "wall_time_s", "real_
 
 
 def sweep(scenario: str, seeds: str, duration: float, workers: int, out: Path) -> tuple[float, list[dict]]:
-    cmd = [sys.executable, "-m", "vtol_mj.cli", "sweep", scenario, "--grid", "noise=0.05",
+    cmd = [sys.executable, "-m", "vtol_mj.cli", "sweep", scenario, "--grid", "noise_var=0.05",
            "--grid", f"duration={duration}", "--seeds", seeds, "--workers", str(workers), "--out", str(out)]
     t0 = time.perf_counter()
     done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

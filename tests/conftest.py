@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from vtol_mj.dfl import DFL
-from vtol_mj.vehicle import PRESETS
+from vtol_mj.model.dfl import DFL
+from vtol_mj.model.vehicle import PRESETS
 
 
 @pytest.fixture(scope="session", params=sorted(PRESETS))

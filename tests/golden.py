@@ -49,7 +49,7 @@ def run_case(name: str) -> dict:
     import vtol_mj
 
     path, overrides, _ = CASES[name]
-    s = vtol_mj.run(vtol_mj.load_scenario(ROOT / "scenarios" / path), **overrides).summary
+    s = vtol_mj.run(vtol_mj.load_scenario(ROOT / "scenarios" / path), **overrides).summary.as_dict()
     return {k: s[k] for k in ("outcome", "contacts", *METRICS)}
 
 

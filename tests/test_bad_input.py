@@ -13,7 +13,7 @@ import sys
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vtol_mj.scenario import Scenario, ScenarioError, from_dict
+from vtol_mj.sim.scenario import Scenario, ScenarioError, from_dict
 
 BASE = {"name": "t", "duration": 5.0, "start": {"position": [7, 7, 0]}, "goal": {"position": [0, 0, 0]},
         "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vtol_mj import bench
-from vtol_mj.scenario import load_scenario, with_overrides
+from vtol_mj.studies import bench
+from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_scenario(ROOT / "scenarios" / "paper.toml")

@@ -7,31 +7,30 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from vtol_mj import cbfqp
-from vtol_mj.cbfqp import CbfQp, barrier_derivatives, default_pole, hocbf, tie_broken_nominal
-from vtol_mj.controller import goal_state
-from vtol_mj.dfl import N_Z, Z_POSITION, linear_equivalent
-from vtol_mj.mpc import build_problem, discretize
-from vtol_mj.safety import Spheres, barrier, constraint_margin
-from vtol_mj.scenario import load_scenario
+from vtol_mj.control import cbfqp
+from vtol_mj.control.cbfqp import CbfQp, barrier_derivatives, default_pole, hocbf, tie_broken_nominal
+from vtol_mj.model.state import goal_state
+from vtol_mj.model.dfl import linear_equivalent
+from vtol_mj.model.state import N_Z, Z_POSITION
+from vtol_mj.model.problem import build_problem, discretize
+from vtol_mj.sim.build import problem_for, scene_for
+from vtol_mj.model.safety import Spheres, barrier, constraint_margin
+from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
-#: The paper vehicle's bounding radius (rotor tips), by which the runner inflates the obstacles.
-INFLATION = 0.42
 P = list(Z_POSITION)
 
 
 def paper_problem(spheres: Spheres | None = None, safety: str | None = None):
-    """``build_problem`` with the runner's arguments for scenarios/paper.toml."""
-    sc = load_scenario(PAPER)
-    c = sc.controller
-    spheres = spheres or Spheres(sc.spheres.centers, sc.spheres.radii + INFLATION)
-    return sc, build_problem(
-        delta=c.dt, horizon=c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r, v_max=(c.snap_max, c.yaw_acc_max),
-        z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max], safety=safety or c.safety,
-        gamma=c.gamma, spheres=spheres, slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon,
-        acc_max=c.acc_max,
-    )
+    """The MpcProblem of scenarios/paper.toml as a run builds it, optionally with other constrained spheres."""
+    sc = with_overrides(load_scenario(PAPER), safety=safety)
+    pr = problem_for(sc)
+    return sc, pr if spheres is None else build_problem(sc.controller.mpc_settings(), spheres)
+
+
+def inflation() -> float:
+    """The paper vehicle's bounding radius, by which a run inflates the obstacles."""
+    return scene_for(load_scenario(PAPER)).bounding_radius
 
 
 def state(p, v=(0.0, 0.0, 0.0), a=(0.0, 0.0, 0.0), j=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -187,7 +186,7 @@ def test_without_the_tie_break_the_filter_stalls_head_on(monkeypatch):
     """
     monkeypatch.setattr(cbfqp, "TIE_BREAK_ANGLE", 0.0)
     d = 7.0 * math.sqrt(2.0)
-    sc, pr = paper_problem(Spheres(np.array([[d / 2, 0.0, 0.0]]), np.array([1.0 + INFLATION])))
+    sc, pr = paper_problem(Spheres(np.array([[d / 2, 0.0, 0.0]]), np.array([1.0 + inflation()])))
     positions, _, _ = fly(CbfQp(pr), pr, sc.duration, fine=1, start=(d, 0.0, 0.0))
     assert np.linalg.norm(positions[-1]) > 5.0
     assert barrier(positions[-1], pr.spheres)[0] < 1e-3

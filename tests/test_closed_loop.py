@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import vtol_mj
-from vtol_mj.scenario import from_dict, with_overrides
+from vtol_mj.sim.scenario import from_dict, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -32,49 +32,49 @@ def ed(paper):
 
 def test_paper_cbf_reaches_the_goal_safely(cbf):
     s = cbf.summary
-    assert s["outcome"] == "reached"
-    assert s["contacts"] == 0
-    assert s["min_center_clearance"] > 0 and s["min_geometric_clearance"] > 0
-    assert s["final_position_error"] < 0.05
-    assert s["time_to_goal"] is not None and s["time_to_goal"] < s["simulated_time_s"]
-    assert s["failed_solves"] == 0 and s["samples"] == 400 and s["physics_steps"] == 10000
+    assert s.outcome == "reached"
+    assert s.contacts == 0
+    assert s.min_center_clearance > 0 and s.min_geometric_clearance > 0
+    assert s.final_position_error < 0.05
+    assert s.time_to_goal is not None and s.time_to_goal < s.simulated_time_s
+    assert s.failed_solves == 0 and s.samples == 400 and s.physics_steps == 10000
 
 
 def test_linear_equivalence_holds_in_physics(cbf):
     """Noise-free, the MPC's one-step prediction of z matches Phi of MuJoCo's next state."""
-    assert cbf.summary["max_prediction_error"] < 1e-3
+    assert cbf.summary.max_prediction_error < 1e-3
 
 
 def test_ed_runs_to_the_end_with_less_clearance(cbf, ed):
     s = ed.summary
-    assert s["outcome"] in ("reached", "collided") and s["reason"] is None
-    assert s["samples"] == 400
-    assert s["min_center_clearance"] < cbf.summary["min_center_clearance"]
+    assert s.outcome in ("reached", "collided") and s.reason is None
+    assert s.samples == 400
+    assert s.min_center_clearance < cbf.summary.min_center_clearance
 
 
 def test_inflation_keeps_the_airframe_clear(paper, ed):
     """The constrained radius is the obstacle's plus the vehicle's bounding radius. Without it
     (the paper's point mass) the distance constraint lets the rotors strike the sphere."""
     s = ed.summary
-    assert s["inflation"] > 0.3 and s["contacts"] == 0 and s["min_geometric_clearance"] > 0
-    assert s["min_center_clearance"] > s["inflation"] - 0.01  # ED rides the inflated sphere
+    assert s.inflation > 0.3 and s.contacts == 0 and s.min_geometric_clearance > 0
+    assert s.min_center_clearance > s.inflation - 0.01  # ED rides the inflated sphere
     data = paper.model_dump()
     data["controller"].update(inflate=False, safety="ed")
     data["duration"] = 8.0
     bare = vtol_mj.run(from_dict(data)).summary
-    assert bare["inflation"] == 0.0
-    assert bare["outcome"] == "collided" and bare["contacts"] > 0 and bare["min_geometric_clearance"] < 0
-    assert bare["min_center_clearance"] > 0  # the centre never entered: the airframe did
+    assert bare.inflation == 0.0
+    assert bare.outcome == "collided" and bare.contacts > 0 and bare.min_geometric_clearance < 0
+    assert bare.min_center_clearance > 0  # the centre never entered: the airframe did
 
 
 def test_time_series(cbf):
-    n, m = cbf.summary["samples"], cbf.summary["physics_steps"]
+    n, m = cbf.summary.samples, cbf.summary.physics_steps
     assert cbf.t.shape == (n,) and cbf.z.shape == (n, 14) and cbf.v.shape == (n, 4)
     assert cbf.position.shape == (m, 3) and cbf.quaternion.shape == (m, 4) and cbf.ctrl.shape == (m, 4)
     assert cbf.center_clearance.shape == (n, 1) and cbf.geometric_clearance.shape == (n, 1)
     np.testing.assert_allclose(np.linalg.norm(cbf.quaternion, axis=1), 1.0, atol=1e-9)
     # The physics-rate minimum is never above the control-rate one, and geometric <= centre.
-    assert cbf.summary["min_center_clearance"] <= cbf.center_clearance.min() + 1e-12
+    assert cbf.summary.min_center_clearance <= cbf.center_clearance.min() + 1e-12
     assert np.all(cbf.geometric_clearance <= cbf.center_clearance)
     # The vehicle started at hover thrust m g and the first v keeps it there to first order.
     assert cbf.xbar[0, 9] == pytest.approx(0.7 * 9.81)
@@ -83,15 +83,15 @@ def test_time_series(cbf):
 @pytest.mark.parametrize("name", ["offset", "multi", "realistic"])
 def test_other_scenarios_are_safe(name):
     s = vtol_mj.run(vtol_mj.load_scenario(ROOT / "scenarios" / f"{name}.toml")).summary
-    assert s["outcome"] == "reached", s
-    assert s["contacts"] == 0 and s["min_geometric_clearance"] > 0
+    assert s.outcome == "reached", s
+    assert s.contacts == 0 and s.min_geometric_clearance > 0
 
 
 def test_yaw_is_tracked_across_pi():
     sc = from_dict({"name": "yaw", "duration": 8.0, "start": {"position": [0, 0, 0], "yaw": 3.0},
                     "goal": {"position": [1, 0, 0.5], "yaw": -3.0}})
     r = vtol_mj.run(sc)
-    assert r.summary["outcome"] == "reached"
+    assert r.summary.outcome == "reached"
     assert r.xbar[-1, 5] == pytest.approx(-3.0 + 2 * np.pi, abs=1e-3)  # the short way round
 
 
@@ -104,8 +104,8 @@ def test_singular_decoupling_aborts_with_a_reason():
                     "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1], "acc_max": [6, 6, 30],
                                    "position_min": [-100, -100, -100]}})
     s = vtol_mj.run(sc).summary
-    assert s["outcome"] == "aborted" and "thrust" in s["reason"]
-    assert s["samples"] < 120
+    assert s.outcome == "aborted" and "thrust" in s.reason
+    assert s.samples < 120
 
 
 def test_cli_run_json_matches_summary_file(tmp_path):
@@ -135,7 +135,7 @@ def test_obstacle_straight_above_is_passed():
     sc = from_dict({"name": "climb", "duration": 12.0, "start": {"position": [0, 0, 0]},
                     "goal": {"position": [0, 0, 6]}, "obstacles": [{"center": [0, 0, 3], "radius": 1.0}]})
     s = vtol_mj.run(sc).summary
-    assert s["outcome"] == "reached" and s["contacts"] == 0 and s["min_geometric_clearance"] > 0
+    assert s.outcome == "reached" and s.contacts == 0 and s.min_geometric_clearance > 0
 
 
 def test_airframe_inside_an_obstacle_at_the_start_is_refused():
@@ -153,7 +153,7 @@ def test_compiled_inner_loop_flies_the_python_loop_exactly():
     for name in ("pose", "ctrl", "t_physics", "xbar", "contacts"):
         np.testing.assert_allclose(getattr(fast.trace, name), getattr(slow.trace, name), rtol=0, atol=1e-9,
                                    err_msg=name)
-    assert fast.summary["min_center_clearance"] == pytest.approx(slow.summary["min_center_clearance"], abs=1e-9)
+    assert fast.summary.min_center_clearance == pytest.approx(slow.summary.min_center_clearance, abs=1e-9)
 
 
 def test_both_loops_stop_at_the_same_singular_step():
@@ -163,5 +163,5 @@ def test_both_loops_stop_at_the_same_singular_step():
                     "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1],
                                    "acc_max": [6, 6, 30], "position_min": [-100, -100, -100]}})
     fast, slow = (vtol_mj.run(sc, compiled=c).summary for c in (True, False))
-    assert fast["outcome"] == slow["outcome"] == "aborted" and "thrust" in fast["reason"]
-    assert fast["reason"] == slow["reason"] and fast["physics_steps"] == slow["physics_steps"] > 0
+    assert fast.outcome == slow.outcome == "aborted" and "thrust" in fast.reason
+    assert fast.reason == slow.reason and fast.physics_steps == slow.physics_steps > 0

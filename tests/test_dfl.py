@@ -1,5 +1,6 @@
 """The DFL is exact: derived by AD, checked against the linear chain and closed forms."""
 
+import math
 import casadi as ca
 import numpy as np
 import pytest
@@ -8,9 +9,10 @@ from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
 from conftest import random_xbar
-from vtol_mj import dynamics
-from vtol_mj.dfl import RELATIVE_DEGREE, Z_OUTPUT, SingularDecouplingError, lie_derivative, linear_equivalent
-from vtol_mj.plant import quat_to_euler_zyx
+from vtol_mj.model import dynamics
+from vtol_mj.model.dfl import SingularDecouplingError, lie_derivative, linear_equivalent
+from vtol_mj.model.state import RELATIVE_DEGREE, Z_OUTPUT
+from vtol_mj.model.readout import pose_to_state, unwrap
 
 
 def test_rotation_is_zyx_and_orthonormal():
@@ -25,10 +27,24 @@ def test_rotation_is_zyx_and_orthonormal():
 
 
 def test_quaternion_to_euler_round_trip():
+    """The one readout (generated C, as the compiled loop runs it): x of a MuJoCo pose and qvel."""
     rng = np.random.default_rng(1)
     for e in rng.uniform([-3, -1.5, -3], [3, 1.5, 3], (50, 3)):
         x, y, z, w = Rotation.from_euler("ZYX", e[::-1]).as_quat()
-        np.testing.assert_allclose(quat_to_euler_zyx([w, x, y, z]), e, atol=1e-9)
+        p, qvel = rng.normal(size=3), rng.normal(size=6)
+        state = pose_to_state(np.r_[p, w, x, y, z], qvel)
+        np.testing.assert_allclose(state[3:6], e, atol=1e-9)
+        np.testing.assert_array_equal(state[[0, 1, 2, 6, 7, 8, 9, 10, 11]], np.r_[p, qvel])
+
+
+def test_unwrap_is_pythons_modulo():
+    """The symbolic wrap is Python's (a + pi) % (2 pi) - pi to the bit, edges included."""
+    rng = np.random.default_rng(9)
+    angles = np.concatenate([rng.uniform(-20, 20, 200), np.pi * np.arange(-6, 7), [0.0, -0.0, 1e-300]])
+    for a in angles:
+        near = float(rng.uniform(-10, 10))
+        assert unwrap(a, near) == near + ((a - near + math.pi) % (2 * math.pi) - math.pi)
+        assert abs(unwrap(a, near) - near) <= math.pi
 
 
 def test_euler_rates_invert_body_rates():

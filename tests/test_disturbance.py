@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import vtol_mj
-from vtol_mj.runner import scene_for
-from vtol_mj.scenario import ScenarioError, from_dict, load_scenario
-from vtol_mj.vehicle import PRESETS
+from vtol_mj.sim.build import scene_for
+from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario
+from vtol_mj.model.vehicle import PRESETS
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_scenario(ROOT / "scenarios" / "paper.toml")
@@ -30,7 +30,7 @@ def test_mass_error_leaves_the_steady_state_offset_dfl_predicts():
     assert heavy.trace.position[-1, 2] < -1.0 < 1.0 < light.trace.position[-1, 2]
     m_nom = PRESETS[PAPER.vehicle.preset].mass
     assert heavy.trace.xbar[-1, 9] == pytest.approx(1.2 * m_nom * 9.81, rel=1e-3)  # thrust holds the true weight
-    assert heavy.summary["disturbance"]["mass_error_percent"] == 20 and heavy.summary["contacts"] == 0
+    assert heavy.summary.disturbance["mass_error_percent"] == 20 and heavy.summary.contacts == 0
 
 
 def test_motor_lag_is_an_mjcf_filter_that_starts_at_hover():
@@ -39,8 +39,8 @@ def test_motor_lag_is_an_mjcf_filter_that_starts_at_hover():
     assert np.all(scene.model.actuator_dyntype == 2)  # mjDYN_FILTER
     np.testing.assert_allclose(scene.model.actuator_dynprm[:, 0], 0.03)
     lagged, ideal = vtol_mj.run(sc), vtol_mj.run(_with())
-    assert lagged.summary["outcome"] != "aborted"
-    assert lagged.summary["max_prediction_error"] > 100 * ideal.summary["max_prediction_error"]
+    assert lagged.summary.outcome != "aborted"
+    assert lagged.summary.max_prediction_error > 100 * ideal.summary.max_prediction_error
     assert abs(lagged.trace.position[0, 2]) < 1e-5  # no drop at the start: act = ctrl at reset
 
 
@@ -79,13 +79,13 @@ def test_noise_per_signal_group():
     # z read by the MPC: noisy positions, exact (DFL-derived) velocities from the noise-free attitude/rates
     assert np.abs(r.trace.z[:, 0] - r.trace.xbar[:, 0]).max() > 1e-3
     np.testing.assert_allclose(r.trace.z[:, 1], r.trace.xbar[:, 6], atol=1e-12)
-    assert r.summary["noise_variances"] == [0.01] * 3 + [0.0] * 9
+    assert r.summary.noise_variances == [0.01] * 3 + [0.0] * 9
     with pytest.raises(ScenarioError, match="noise.rates"):
         _with(noise={"rates": -1.0})
 
 
 def test_sensing_delay_reads_the_state_of_k_steps_ago():
-    from vtol_mj.runner import _state_at
+    from vtol_mj.sim.runner import _state_at
 
     tr = vtol_mj.run(_with(duration=0.5)).trace
     velocity = np.arange(6.0 * len(tr.pose)).reshape(-1, 6)
@@ -95,7 +95,7 @@ def test_sensing_delay_reads_the_state_of_k_steps_ago():
     np.testing.assert_array_equal(start[:3], tr.start_pose[:3]) and np.testing.assert_array_equal(start[6:], 0)
     late = vtol_mj.run(_with(duration=6.0, sensing_delay_steps=25))  # one MPC sample late
     prompt = vtol_mj.run(_with(duration=6.0))
-    assert late.summary["outcome"] != "aborted" and late.summary["disturbance"]["sensing_delay_steps"] == 25
-    assert late.summary["max_prediction_error"] > 100 * prompt.summary["max_prediction_error"]
+    assert late.summary.outcome != "aborted" and late.summary.disturbance["sensing_delay_steps"] == 25
+    assert late.summary.max_prediction_error > 100 * prompt.summary.max_prediction_error
     sc = _with(duration=1.0, sensing_delay_steps=7)
     np.testing.assert_allclose(vtol_mj.run(sc).trace.pose, vtol_mj.run(sc, compiled=False).trace.pose, rtol=0, atol=1e-9)

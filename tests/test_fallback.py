@@ -8,14 +8,16 @@ import numpy as np
 from test_mpc import problem
 
 import vtol_mj
-from vtol_mj import runner
-from vtol_mj.controller import goal_state
-from vtol_mj.dfl import Z_OUTPUT, Z_POSITION
-from vtol_mj.fallback import FallbackChain, at_rest, rollout
-from vtol_mj.mpc import OsqpMpc, meets_constraints
-from vtol_mj.recording import McapRecorder, read_log
-from vtol_mj.safety import constraint_margin
-from vtol_mj.trace import FALLBACK_KINDS as KINDS
+from vtol_mj.control import registry
+from vtol_mj.model.state import goal_state
+from vtol_mj.model.state import Z_OUTPUT, Z_POSITION
+from vtol_mj.control.fallback import FallbackChain, at_rest, rollout
+from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.model.problem import meets_constraints
+from vtol_mj.io.reader import read_log
+from vtol_mj.io.writer import McapRecorder
+from vtol_mj.model.safety import constraint_margin
+from vtol_mj.sim.trace import FALLBACK_KINDS as KINDS
 
 P = list(Z_POSITION)
 START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)
@@ -119,13 +121,13 @@ class Flaky(Failing):
 
 
 def test_a_flaky_solver_in_the_closed_loop_is_counted_and_logged(monkeypatch, tmp_path):
-    monkeypatch.setitem(runner.BACKENDS, "osqp", Flaky)
+    monkeypatch.setitem(registry.BACKENDS, "osqp", Flaky)
     result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=10.0, recorder=McapRecorder(tmp_path, rrd=False))
     s = result.summary
-    assert s["outcome"] != "aborted", s["reason"]
-    assert s["failed_solves"] >= s["samples"] // 3 and s["fallbacks"] >= s["failed_solves"]
-    assert set(s["fallback_kinds"]) == set(KINDS) and sum(s["fallback_kinds"].values()) == s["fallbacks"]
-    assert s["fallback_kinds"]["shifted"] > 0 and s["contacts"] == 0
+    assert s.outcome != "aborted", s.reason
+    assert s.failed_solves >= s.samples // 3 and s.fallbacks >= s.failed_solves
+    assert set(s.fallback_kinds) == set(KINDS) and sum(s.fallback_kinds.values()) == s.fallbacks
+    assert s.fallback_kinds["shifted"] > 0 and s.contacts == 0
     log = read_log(tmp_path / "run.mcap")
     np.testing.assert_array_equal(log.trace.fallback, result.trace.fallback)
 
@@ -142,7 +144,7 @@ class Wild(Failing):
 
 
 def test_non_finite_control_aborts_with_a_reason(monkeypatch):
-    monkeypatch.setitem(runner.BACKENDS, "osqp", Wild)
+    monkeypatch.setitem(registry.BACKENDS, "osqp", Wild)
     s = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0).summary
-    assert s["outcome"] == "aborted"
-    assert s["reason"].startswith("non-finite control") and s["physics_steps"] == 1 and s["max_thrust"] is None
+    assert s.outcome == "aborted"
+    assert s.reason.startswith("non-finite control") and s.physics_steps == 1 and s.max_thrust is None

@@ -4,10 +4,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from vtol_mj.plant import Plant
-from vtol_mj.safety import Spheres
-from vtol_mj.scene import ACTUATORS, MODEL_PATH, compose
-from vtol_mj.vehicle import PAPER
+from vtol_mj.sim.plant import Plant
+from vtol_mj.model.safety import Spheres
+from vtol_mj.sim.scene import ACTUATORS, MODEL_PATH, compose
+from vtol_mj.model.vehicle import PAPER
 
 ONE_OBSTACLE = Spheres(np.array([[3.0, 0.0, 0.0]]), np.array([1.0]))
 

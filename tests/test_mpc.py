@@ -6,19 +6,20 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from vtol_mj.controller import goal_state
-from vtol_mj.dfl import Z_POSITION, linear_equivalent
-from vtol_mj.mpc import OsqpMpc, build_problem, discretize, terminal_cbf_holds, terminal_constraints
-from vtol_mj.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+from vtol_mj.model.state import goal_state
+from vtol_mj.model.dfl import linear_equivalent
+from vtol_mj.model.state import Z_POSITION
+from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.model.problem import MpcSettings, build_problem, discretize, terminal_cbf_holds, terminal_constraints
+from vtol_mj.model.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
 
 DT = 0.05
 
 
 def problem(safety="cbf", horizon=20, spheres=None, gamma=0.1):
     spheres = spheres or Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42]))
-    return build_problem(delta=DT, horizon=horizon, q_chain=(1, 1, 0.2, 0.01), q_yaw=(1, 0.5), r=(0.01, 0.1),
-                         v_max=(40, 4), z_lo=[-50, -50, -50, -7], z_hi=[50, 50, 50, 7], safety=safety, gamma=gamma,
-                         spheres=spheres, slack_penalty=1e6)
+    settings = MpcSettings(dt=DT, horizon=horizon, safety=safety, gamma=gamma, yaw_min=-7, yaw_max=7, acc_max=None)
+    return build_problem(settings, spheres)
 
 
 def test_zoh_discretization_closed_form():
@@ -59,9 +60,9 @@ def test_terminal_ingredients():
 
 def test_terminal_constraints_rows():
     """lo <= T z_N <= hi holds exactly when the terminal law keeps inputs and outputs in bounds."""
-    pr = build_problem(delta=DT, horizon=10, q_chain=(1, 1, 0.2, 0.01), q_yaw=(1, 0.5), r=(0.01, 0.1),
-                       v_max=(40, 4), z_lo=[-50, -50, -50, -7], z_hi=[50, 50, 50, 7], safety="cbf", gamma=0.1,
-                       spheres=Spheres(np.zeros((0, 3)), np.zeros(0)), slack_penalty=1e4, terminal_horizon=5)
+    settings = MpcSettings(dt=DT, horizon=10, safety="cbf", gamma=0.1, yaw_min=-7, yaw_max=7, acc_max=None,
+                           slack_penalty=1e4, terminal_horizon=5)
+    pr = build_problem(settings, Spheres(np.zeros((0, 3)), np.zeros(0)))
     z_ref = goal_state([1.0, -2.0, 3.0], 0.5)
     T, lo, hi = terminal_constraints(pr, z_ref)
     assert T.shape == (8 * 6, 14)

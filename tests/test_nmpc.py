@@ -8,31 +8,22 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from vtol_mj.dynamics import rigid_body
-from vtol_mj.mpc import build_problem
-from vtol_mj.nmpc import SUCCESS, Nmpc
-from vtol_mj.safety import Spheres, barrier, constraint_margin
-from vtol_mj.scenario import load_scenario
-from vtol_mj.vehicle import GRAVITY, PRESETS
+from vtol_mj.model.dynamics import rigid_body
+from vtol_mj.sim.build import problem_for
+from vtol_mj.control.nmpc import SUCCESS, Nmpc
+from vtol_mj.model.safety import Spheres, barrier, constraint_margin
+from vtol_mj.sim.scenario import load_scenario, with_overrides
+from vtol_mj.model.vehicle import GRAVITY, PRESETS
 
 SCENARIO = load_scenario(Path(__file__).parents[1] / "scenarios" / "paper.toml")
-#: The paper vehicle's bounding radius (README), by which runner.py inflates the obstacles.
-INFLATION = 0.42
 PAPER = PRESETS["paper"]
 START = np.array([7.0, 7.0, 0.0])
 GOAL = np.zeros(3)
 
 
 def paper_problem(horizon: int | None = None, safety: str | None = None):
-    """The MpcProblem of scenarios/paper.toml, built as runner.py builds it."""
-    c = SCENARIO.controller
-    real = SCENARIO.spheres
-    return build_problem(
-        delta=c.dt, horizon=horizon or c.horizon, q_chain=c.q_chain, q_yaw=c.q_yaw, r=c.r,
-        v_max=(c.snap_max, c.yaw_acc_max), z_lo=[*c.position_min, c.yaw_min], z_hi=[*c.position_max, c.yaw_max],
-        safety=safety or c.safety, gamma=c.gamma, spheres=Spheres(real.centers, real.radii + INFLATION),
-        slack_penalty=c.slack_penalty, terminal_horizon=c.terminal_horizon, acc_max=c.acc_max,
-    )
+    """The MpcProblem of scenarios/paper.toml, as a run builds it."""
+    return problem_for(with_overrides(SCENARIO, horizon=horizon, safety=safety))
 
 
 def hover(position) -> np.ndarray:
@@ -74,14 +65,14 @@ def test_first_solve_from_hover(safety):
     x0 = hover(START)
     plan = mpc.solve(x0, GOAL, 0.0)
     assert plan.ok and not plan.used_slack and plan.status in SUCCESS and mpc.previous is plan
-    assert plan.x.shape == (N + 1, 12) and plan.u.shape == (N, 4)
+    assert plan.x.shape == (N + 1, 12) and plan.v.shape == (N, 4)
     assert plan.slack.shape == plan.margin.shape == (N, 1) and np.all(plan.slack == 0.0)
     np.testing.assert_array_equal(plan.x[0], x0)
-    np.testing.assert_allclose(plan.x, mpc.rollout(x0, plan.u), atol=1e-12)
+    np.testing.assert_allclose(plan.x, mpc.rollout(x0, plan.v), atol=1e-12)
     np.testing.assert_allclose(plan.margin, constraint_margin(plan.x[:, :3], pr.spheres, safety, pr.gamma))
     assert plan.margin.min() >= -1e-6 and plan.violation <= 1e-6
     lo, hi = PAPER.ctrl_range.T
-    assert np.all((lo <= plan.u) & (plan.u <= hi))
+    assert np.all((lo <= plan.v) & (plan.v <= hi))
     assert np.all(np.abs(plan.x[:, 3:5]) <= 1.2 + 1e-6)
     assert (plan.x[1, :3] - START) @ (GOAL - START) > 0  # the first step already heads for the goal
     assert np.linalg.norm(plan.x[-1, :3] - GOAL) < np.linalg.norm(START - GOAL) - 0.1
@@ -103,7 +94,7 @@ def test_closed_loop_on_the_model(horizon):
         plan = mpc.solve(x, GOAL, 0.0)
         assert plan.ok and not plan.used_slack
         assert plan.margin.min() >= -1e-6
-        x = np.asarray(mpc.step(x, plan.u[0])).ravel()
+        x = np.asarray(mpc.step(x, plan.v[0])).ravel()
         np.testing.assert_allclose(x, plan.x[1], atol=1e-12)
         path.append(x[:3])
     path = np.array(path)
@@ -133,4 +124,4 @@ def test_unsafe_start_falls_back_to_slack():
     # The softened rows hold: margin / (2 r) + s >= 0.
     assert np.min(plan.margin / (2 * r) + plan.slack) >= -1e-6
     lo, hi = PAPER.ctrl_range.T
-    assert np.all((lo <= plan.u) & (plan.u <= hi))
+    assert np.all((lo <= plan.v) & (plan.v <= hi))

@@ -6,9 +6,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import random_xbar
-from vtol_mj.plant import Plant
-from vtol_mj.safety import Spheres
-from vtol_mj.scene import compose
+from vtol_mj.sim.plant import Plant
+from vtol_mj.model.safety import Spheres
+from vtol_mj.sim.scene import compose
 
 
 def _posed_plant(vehicle, xb, u_torque):
@@ -60,7 +60,7 @@ def test_phi_matches_mujoco_derivatives(dfls, vehicle, seed):
         p.step()
         p.actuate(np.array([xb[9] + eps * xb[10], *u_torque]))
         mujoco.mj_forward(p.m, p.d)
-        return p.d.qacc[:3].copy(), p.euler()[2]
+        return p.d.qacc[:3].copy(), p.state()[5]
 
     eps = 1e-5
     (a1, psi1), (a2, psi2) = acc_after(eps), acc_after(2 * eps)

@@ -7,11 +7,13 @@ import pytest
 import scipy.linalg
 from test_mpc import problem
 
-from vtol_mj.controller import goal_state
-from vtol_mj.dfl import Z_POSITION
-from vtol_mj.mpc import OsqpMpc, meets_constraints, prediction_matrices
-from vtol_mj.qcqp import CheckedMpc, IpoptMpc
-from vtol_mj.safety import Spheres, tie_broken_points
+from vtol_mj.model.state import goal_state
+from vtol_mj.model.state import Z_POSITION
+from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.model.problem import meets_constraints, prediction_matrices
+from vtol_mj.control.checked import CheckedMpc
+from vtol_mj.control.ipopt_mpc import IpoptMpc
+from vtol_mj.model.safety import Spheres, tie_broken_points
 
 P = list(Z_POSITION)
 START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)

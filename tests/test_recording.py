@@ -15,7 +15,9 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 import vtol_mj
-from vtol_mj.recording import CONTROL, OBSTACLES, PLAN, POSE, RUN, McapRecorder, read_log
+from vtol_mj.io.channels import CONTROL, OBSTACLES, PLAN, POSE, RUN
+from vtol_mj.io.reader import read_log
+from vtol_mj.io.writer import McapRecorder
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -160,10 +162,10 @@ def test_an_exception_mid_run_leaves_a_finalized_log(tmp_path):
 
     recorder = McapRecorder(tmp_path, rrd=False)
     result = vtol_mj.run(vtol_mj.load_scenario(PAPER), progress=progress, recorder=recorder)
-    assert result.summary["outcome"] == "aborted" and "RuntimeError: boom" in result.summary["reason"]
+    assert result.summary.outcome == "aborted" and "RuntimeError: boom" in result.summary.reason
     assert recorder.error is None
     log = read_log(tmp_path / "run.mcap")
-    assert len(log.trace.t) == 30 and log.end["reason"] == result.summary["reason"]
+    assert len(log.trace.t) == 30 and log.end["reason"] == result.summary.reason
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -212,5 +214,5 @@ def test_a_writer_that_falls_behind_loses_nothing(tmp_path):
     assert seen["loop_done_while_stopped"]  # the loop did not wait for the stopped writer
     assert recorder.error is None
     log = read_log(tmp_path / "run.mcap")
-    assert log.counts[POSE] == result.summary["physics_steps"] and len(log.trace.t) == result.summary["samples"]
+    assert log.counts[POSE] == result.summary.physics_steps and len(log.trace.t) == result.summary.samples
     np.testing.assert_array_equal(log.trace.pose, result.trace.pose)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from vtol_mj.scenario import ScenarioError, from_dict, load_scenario, with_overrides
+from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))

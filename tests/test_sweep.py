@@ -12,13 +12,13 @@ from pathlib import Path
 import pytest
 from scipy.stats import binomtest
 
-from vtol_mj import sweep
-from vtol_mj.scenario import ScenarioError, load_scenario
+from vtol_mj.studies import sweep
+from vtol_mj.sim.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
 #: Short noisy runs: 1 s of the paper's task, so a sweep of a few runs takes seconds.
-QUICK = ["--grid", "duration=1.0", "--grid", "noise=0.05"]
+QUICK = ["--grid", "duration=1.0", "--grid", "noise_var=0.05"]
 
 
 def _cli(*args, cwd, **kw):
@@ -28,7 +28,7 @@ def _cli(*args, cwd, **kw):
 
 def test_grid_keys_values_and_seeds():
     grid = sweep.parse_grid(["gamma=0.05,0.1", "horizon=10,20", "safety=cbf,ed", "obstacles.0.radius=1.5",
-                             "noise=0.05"])
+                             "noise_var=0.05"])
     assert grid == {"controller.gamma": [0.05, 0.1], "controller.horizon": [10, 20],
                     "controller.safety": ["cbf", "ed"], "obstacles.0.radius": [1.5], "noise.variance": [0.05]}
     assert sweep.parse_seeds("0:100") == range(0, 100) and sweep.parse_seeds("7") == range(7, 8)

@@ -86,8 +86,8 @@ class _StopOnSignal:
 
 
 def _cmd_run(args) -> int:
-    from .recording import McapRecorder
-    from .scenario import ScenarioError, load_scenario, with_overrides
+    from .io.writer import McapRecorder
+    from .sim.scenario import ScenarioError, load_scenario, with_overrides
 
     try:
         scenario = load_scenario(args.scenario)
@@ -117,7 +117,7 @@ def _cmd_run(args) -> int:
     recorder = McapRecorder(out, rrd=not args.no_rrd)
     from tqdm import tqdm
 
-    from .runner import run
+    from .sim.runner import run
 
     try:
         with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
@@ -129,7 +129,7 @@ def _cmd_run(args) -> int:
             shutil.rmtree(created, ignore_errors=True)
         print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
         return 2
-    summary = result.summary
+    summary = result.summary.as_dict()
     _write_json(out / "summary.json", summary)
     if recorder.error:
         print(f"vtol-mj: warning: {out / 'run.rrd'} not written: {recorder.error}", file=sys.stderr)
@@ -141,7 +141,8 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_replay(args) -> int:
-    from .recording import LogError, read_log, summary_from_log, write_rrd
+    from .io.reader import LogError, read_log, summary_from_log
+    from .io.rerun import write_rrd
 
     try:
         log = read_log(args.log)
@@ -149,7 +150,7 @@ def _cmd_replay(args) -> int:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
     if args.summary:
-        print(json.dumps(summary_from_log(log), indent=2))
+        print(json.dumps(summary_from_log(log).as_dict(), indent=2))
         if not args.output:
             return 0
     target = Path(args.output) if args.output else Path(args.log).with_suffix(".rrd")
@@ -165,9 +166,9 @@ def _cmd_replay(args) -> int:
 def _cmd_report(args) -> int:
     from tqdm import tqdm
 
-    from . import report
-    from .runner import scene_for
-    from .scenario import ScenarioError, load_scenario
+    from .sim.build import scene_for
+    from .sim.scenario import ScenarioError, load_scenario
+    from .studies import report
 
     solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
     bad = [s for s in solvers if s not in report.SOLVERS]
@@ -202,8 +203,8 @@ def _cmd_report(args) -> int:
 def _cmd_bench(args) -> int:
     from tqdm import tqdm
 
-    from . import bench
-    from .scenario import ScenarioError, load_scenario
+    from .sim.scenario import ScenarioError, load_scenario
+    from .studies import bench
 
     try:
         scenario = load_scenario(args.scenario)
@@ -225,8 +226,8 @@ def _cmd_bench(args) -> int:
 def _cmd_sweep(args) -> int:
     from tqdm import tqdm
 
-    from . import sweep
-    from .scenario import ScenarioError, load_scenario
+    from .sim.scenario import ScenarioError, load_scenario
+    from .studies import sweep
 
     try:
         base = load_scenario(args.scenario)
@@ -342,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
     w.add_argument("scenario", help="base scenario TOML file")
     w.add_argument("--grid", action="append", metavar="KEY=V1,V2",
-                   help="gamma, horizon, safety, solver, noise (noise.variance) or a dotted scenario field "
+                   help="gamma, horizon, safety, solver, noise_var, seed, duration, terminal_horizon, or a dotted "
+                        "scenario field "
                         "(controller.gamma, obstacles.0.radius); repeat for more keys")
     w.add_argument("--seeds", default="0:1", help="half-open range A:B of noise.seed (default 0:1)")
     w.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")

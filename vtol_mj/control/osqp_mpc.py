@@ -1,288 +1,25 @@
-"""Linear MPC with a discrete-time CBF (or distance) constraint on the linear-equivalent model.
-
-Problem (eqs. cost, 42-2 .. 46), for the sample ``delta`` and horizon ``N``::
-
-    min   sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_{k=0}^{N-1} |v_k|_R^2
-    s.t.  z_{k+1} = A_d z_k + B_d v_k,            z_0 = Phi(xbar) measured
-          v_min <= v_k <= v_max
-          z_lo <= z_k[i] <= z_hi                  for i in (z1, z5, z9, z13) and (z3, z7, z11)
-          safety margin_k >= 0                    (cbf or ed, see :mod:`vtol_mj.safety`)
-
-``Qbar`` is the DARE solution for ``(A_d, B_d, Q, R)``. The safety constraint is
-non-convex; :class:`OsqpMpc` solves it by sequential convexification: linearize
-``H`` about the previous (shifted) plan, solve the QP with OSQP, re-linearize
-about the new plan, until the plan moves less than ``scp_tol``. When a QP with
-hard safety rows is infeasible it is solved again with one slack per row under
-``slack_penalty / 2 |s|^2``. The exact constraints are evaluated on the returned plan.
-"""
+"""The fast path: the MPC of :class:`~vtol_mj.model.problem.MpcProblem` on OSQP, condensed, by
+sequential convexification of the safety constraint (see :class:`OsqpMpc`)."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import osqp
-from osqp.interface import SolverStatus
 import scipy.linalg
 import scipy.sparse as sp
+from osqp.interface import SolverStatus
 
-from .dfl import N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION, linear_equivalent
-from .safety import Safety, Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+from ..model.plan import Plan, shift
+from ..model.problem import (VERIFY_TOL, MpcProblem, exact_violation, meets_constraints, prediction_matrices,
+                             terminal_constraints)
+from ..model.safety import barrier, linearize_barrier, tie_broken_points
+from ..model.state import N_V, N_Z, Z_POSITION
 
-N_V = 4
-#: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
-#: bounds (ten times OSQP's eps of the fast path).
-VERIFY_TOL = 1e-4
 #: ADMM iterations one OsqpMpc solve may spend over all its QPs (the checked path hands a sample
 #: that needs more to the exact solve, which is then cheaper).
 QP_BUDGET = 2000
-
-
-def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretization.
-
-    ``A_d = e^{A delta}``, ``B_d = int_0^delta e^{A s} ds B``, from one matrix
-    exponential of ``[[A, B], [0, 0]] delta``. For the integrator chains this gives
-    ``A_d = sum_j (A delta)^j / j!`` (``delta^j / j!`` on the j-th superdiagonal) and
-    ``B_d = (delta^r / r!, ..., delta)``; the paper's ``I + delta A``, ``delta B``
-    (eq. 80) keeps only the first-order terms.
-    """
-    n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
-    E = scipy.linalg.expm(M * delta)
-    return E[:n, :n], E[:n, n:]
-
-
-@dataclass(frozen=True)
-class MpcProblem:
-    """One description of the MPC, consumed by every backend.
-
-    Attributes
-    ----------
-    A, B : ndarray (14, 14), (14, 4)
-        ``A_d, B_d`` of the linear-equivalent model.
-    Q, R, Qbar : ndarray
-        Stage, input and terminal weights; ``Qbar`` solves the DARE.
-    K : ndarray (4, 14)
-        LQR gain, ``v = -K (z - z_ref)``, for the terminal extension of a plan.
-    horizon : int
-        Prediction horizon N.
-    v_min, v_max : ndarray (4,)
-        Bounds on ``v`` (snap in x, y, z [m/s^4]; yaw acceleration [rad/s^2]).
-    z_lo, z_hi : ndarray
-        Bounds on ``z[bounded]``.
-    bounded : tuple of int
-        Indices of the bounded states: ``z1, z5, z9, z13`` (x, y, z [m], psi [rad]; eq. 43-2),
-        then, when an acceleration bound is given, ``z3, z7, z11`` (x, y, z acceleration
-        [m/s^2]) — Assumption 2 made a constraint: bounded acceleration keeps the tilt below
-        pi/2 and the thrust above 0, where ``Abar`` is regular.
-    safety : {"cbf", "ed"}
-    gamma : float
-        CBF decay ``0 < gamma <= 1`` (eq. 46).
-    spheres : Spheres
-        Obstacles as constrained: radii already inflated by the vehicle's bounding radius
-        when ``inflate`` is on.
-    slack_penalty : float
-        Weight of the slack on a safety row when the constraints cannot be met.
-    terminal_horizon : int
-        Constraint-checking horizon ``N_c`` of the terminal constraints (eqs. 45-2, 47);
-        0 = none.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
-    Qbar: np.ndarray
-    K: np.ndarray
-    horizon: int
-    v_min: np.ndarray
-    v_max: np.ndarray
-    z_lo: np.ndarray
-    z_hi: np.ndarray
-    safety: Safety
-    gamma: float
-    spheres: Spheres
-    slack_penalty: float
-    terminal_horizon: int = 0
-    bounded: tuple[int, ...] = Z_OUTPUT
-
-    @property
-    def A_K(self) -> np.ndarray:
-        """Closed loop of the terminal law ``v = -K (z - z_ref)``: ``A_d - B_d K``."""
-        return self.A - self.B @ self.K
-
-
-def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Terminal constraints (eqs. 45-2, 47) as ``lo <= T z_N <= hi``.
-
-    Under the terminal law, ``e_i = A_K^i (z_N - z_ref)`` for i = 0..N_c; the inputs
-    ``-K e_i`` must stay in ``[v_min, v_max]`` and the bounded outputs ``z1, z5, z9, z13`` of
-    ``e_i + z_ref`` in ``[z_lo, z_hi]``. ``T`` has ``(4 + n_bounded) (N_c + 1)`` rows (none if N_c = 0).
-    """
-    n = problem.A.shape[0]
-    S = np.eye(n)[list(problem.bounded)]
-    rows, lo, hi = [np.zeros((0, n))], [np.zeros(0)], [np.zeros(0)]
-    M = np.eye(n)
-    for _ in range(problem.terminal_horizon + 1 if problem.terminal_horizon > 0 else 0):
-        G_v, G_z = -problem.K @ M, S @ M  # on z_N: subtract their value at z_ref
-        rows += [G_v, G_z]
-        lo += [problem.v_min + G_v @ z_ref, problem.z_lo - S @ z_ref + G_z @ z_ref]
-        hi += [problem.v_max + G_v @ z_ref, problem.z_hi - S @ z_ref + G_z @ z_ref]
-        M = problem.A_K @ M
-    return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
-
-
-def terminal_cbf_holds(problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray) -> bool:
-    """Theorem 1's terminal condition ``H(A_K-step of z_N) >= (1 - gamma) H(z_N)`` for every obstacle."""
-    z_next = problem.A_K @ (z_N - z_ref) + z_ref
-    path = np.vstack([z_N, z_next])[:, list(Z_POSITION)]
-    return bool(np.all(constraint_margin(path, problem.spheres, "cbf", problem.gamma) >= -1e-9))
-
-
-def lqr_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """LQR gain ``K`` and terminal weight ``Qbar`` of ``(A, B, Q, R)`` (Theorem 1, eqs. 55-1, 56-1).
-
-    ``K = (R + B' P B)^-1 B' P A`` with ``P`` the DARE solution; ``Qbar`` solves the discrete
-    Lyapunov equation ``Qbar - A_K' Qbar A_K = Q + K' R K``, ``A_K = A - B K`` (it equals ``P``).
-    """
-    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
-    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
-    A_K = A - B @ K
-    return K, scipy.linalg.solve_discrete_lyapunov(A_K.T, Q + K.T @ R @ K)
-
-
-def build_problem(
-    *,
-    delta: float,
-    horizon: int,
-    q_chain: tuple[float, float, float, float],
-    q_yaw: tuple[float, float],
-    r: tuple[float, float],
-    v_max: tuple[float, float],
-    z_lo: np.ndarray,
-    z_hi: np.ndarray,
-    safety: Safety,
-    gamma: float,
-    spheres: Spheres,
-    slack_penalty: float,
-    terminal_horizon: int = 0,
-    acc_max: tuple[float, float, float] | None = None,
-) -> MpcProblem:
-    """Discretize and derive the terminal ingredients once (Theorem 1).
-
-    ``K`` is the LQR gain of ``(A_d, B_d, Q, R)`` (stabilizing: ``|eig(A_d - B_d K)| < 1``);
-    ``Qbar`` solves the discrete Lyapunov equation of eq. 56-1,
-    ``Qbar - A_K' Qbar A_K = Q + K' R K`` with ``A_K = A_d - B_d K``, so the terminal cost is
-    the infinite-horizon cost of the terminal law (eq. 55-1).
-    ``q_chain`` weighs (position, velocity, acceleration, jerk) of each of x, y, z;
-    ``q_yaw`` (psi, psi_dot); ``r`` = (snap weight, yaw-acceleration weight);
-    ``v_max`` = (snap bound, yaw-acceleration bound), symmetric; ``acc_max`` bounds
-    ``|z3|, |z7|, |z11|`` (None: no acceleration bound, the paper's form).
-    """
-    A_z, B_z = linear_equivalent()
-    Q = np.diag(np.concatenate([q_chain, q_chain, q_chain, q_yaw]))
-    R = np.diag([r[0], r[0], r[0], r[1]])
-    A, B = np.zeros_like(A_z), np.zeros_like(B_z)
-    K, Qbar = np.zeros((N_V, N_Z)), np.zeros((N_Z, N_Z))
-    for j, (start, n) in enumerate(zip(Z_OUTPUT, RELATIVE_DEGREE)):
-        # The chains are decoupled: each is discretized and gets its terminal ingredients on its own,
-        # so every matrix is exactly block-diagonal and the x, y, z blocks are identical to the bit
-        # (on any CPU or BLAS: a full 14-state DARE couples them at 1e-13).
-        blk, col = slice(start, start + n), slice(j, j + 1)
-        A[blk, blk], B[blk, col] = discretize(A_z[blk, blk], B_z[blk, col], delta)
-        K[col, blk], Qbar[blk, blk] = lqr_terminal(A[blk, blk], B[blk, col], Q[blk, blk], R[col, col])
-    vmax = np.array([v_max[0]] * 3 + [v_max[1]])
-    bounded, lo, hi = Z_OUTPUT, np.asarray(z_lo, float), np.asarray(z_hi, float)
-    if acc_max is not None:
-        bounded = Z_OUTPUT + tuple(i + 2 for i in Z_POSITION)
-        lo, hi = np.concatenate([lo, -np.asarray(acc_max, float)]), np.concatenate([hi, np.asarray(acc_max, float)])
-    return MpcProblem(
-        A, B, Q, R, Qbar, K, int(horizon), -vmax, vmax, lo, hi,
-        safety, float(gamma), spheres, float(slack_penalty), int(terminal_horizon), tuple(bounded),
-    )
-
-
-@dataclass
-class Plan:
-    """One MPC solution.
-
-    ``z`` (N+1, 14) starts at the measured ``z_0``; ``v`` (N, 4); ``slack`` (N, n_obs)
-    on the safety rows; ``terminal_slack`` the largest on the bound and terminal rows;
-    ``margin`` (N, n_obs) exact safety margins of the plan; ``violation`` = worst exact
-    violation of safety and state bounds (>= 0); ``fallback``: "" for the solver's own plan, else
-    what replaced it (:data:`vtol_mj.trace.FALLBACK_KINDS`: ``exact`` when the fast plan failed its exact
-    check in :class:`~vtol_mj.qcqp.CheckedMpc`, or a link of :class:`~vtol_mj.fallback.FallbackChain`).
-    """
-
-    z: np.ndarray
-    v: np.ndarray
-    slack: np.ndarray
-    margin: np.ndarray
-    violation: float
-    status: str
-    iterations: int
-    qp_iterations: int
-    solve_time: float
-    ok: bool
-    terminal_slack: float = 0.0
-    fallback: str = ""
-
-    @property
-    def used_slack(self) -> bool:
-        """Whether the constraints (safety, bounds or terminal) could only be met with slack."""
-        return bool(self.slack.max(initial=0.0) > 0.0 or self.terminal_slack > 0.0)
-
-
-def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Shift a plan by one sample, extending it with the LQR gain (terminal law)."""
-    v_last = np.clip(-problem.K @ (plan.z[-1] - z_ref), problem.v_min, problem.v_max)
-    z = np.vstack([plan.z[1:], problem.A @ plan.z[-1] + problem.B @ v_last])
-    v = np.vstack([plan.v[1:], v_last])
-    return z, v
-
-
-def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, float]:
-    """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds."""
-    margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
-    bounded = z[1:, list(problem.bounded)]
-    bound_violation = np.maximum(problem.z_lo - bounded, bounded - problem.z_hi)
-    worst = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
-    return margin, worst
-
-
-def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, tol: float | None = None) -> bool:
-    """Whether a plan meets the QCQP's constraints within ``tol`` (:data:`VERIFY_TOL`).
-
-    Safety rows scaled as the solvers pose them, ``margin_kj / (2 r_j) >= -tol`` [m]; bounds
-    relative, ``violation <= tol * max(1, |bound|)`` (OSQP's own tolerance is relative too).
-    """
-    tol = VERIFY_TOL if tol is None else tol
-    if np.any(margin / (2.0 * problem.spheres.radii) < -tol):
-        return False
-    bounded = z[1:, list(problem.bounded)]
-    return bool(np.all(problem.z_lo - bounded <= tol * np.maximum(1.0, np.abs(problem.z_lo)))
-                and np.all(bounded - problem.z_hi <= tol * np.maximum(1.0, np.abs(problem.z_hi))))
-
-
-def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Condensed prediction ``Z = Phi_N z_0 + Gamma V`` for stages 1..N.
-
-    ``Phi_N`` (N, 14, 14) holds ``A_d^k``; ``Gamma`` (N, 14, N, 4) holds
-    ``A_d^{k-1-j} B_d`` for j < k, else 0.
-    """
-    A, B, N = problem.A, problem.B, problem.horizon
-    powers = [np.eye(A.shape[0])]
-    for _ in range(N):
-        powers.append(A @ powers[-1])
-    Phi_N = np.array(powers[1:])
-    Gamma = np.zeros((N, A.shape[0], N, B.shape[1]))
-    for k in range(1, N + 1):
-        for j in range(k):
-            Gamma[k - 1, :, j, :] = powers[k - 1 - j] @ B
-    return Phi_N, Gamma
 
 
 class _CondensedQP:
@@ -488,8 +225,8 @@ class OsqpMpc:
                 p = z[1:, list(Z_POSITION)]
                 if (np.all(margin >= 0.0) and meets_constraints(pr, z, margin, self.verify_tol)
                         and np.array_equal(tie_broken_points(p, pr.spheres, goal), np.repeat(p[:, None], self.o, 1))):
-                    return self._keep(Plan(z, v, slack, margin, violation, "solved (safety inactive)", 0,
-                                           int(qp_iters), time.perf_counter() - t0, True))
+                    return self._keep(Plan(v, slack, margin, violation, "solved (safety inactive)", 0,
+                                           int(qp_iters), time.perf_counter() - t0, True, z=z))
             v = None
         for it in range(1, self.scp_max_iter + 1):
             coef, lower = self._linearize(z0, z_bar, goal)
@@ -522,8 +259,8 @@ class OsqpMpc:
             v = v_bar
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        return self._keep(Plan(z, v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0,
-                               ok, terminal_slack))
+        return self._keep(Plan(v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0,
+                               ok, z=z, terminal_slack=terminal_slack))
 
     def _keep(self, plan: Plan) -> Plan:
         self.previous = plan

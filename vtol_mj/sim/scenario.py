@@ -16,8 +16,10 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .safety import Spheres
-from .vehicle import PRESETS
+from ..control import registry
+from ..model.problem import MpcSettings
+from ..model.safety import Spheres
+from ..model.vehicle import PRESETS
 
 
 class ScenarioError(ValueError):
@@ -54,11 +56,12 @@ class Obstacle(_Section):
 
 
 class Controller(_Section):
-    """MPC settings; see ``vtol_mj.mpc.build_problem`` for the weights' meaning."""
+    """MPC settings; see :class:`vtol_mj.model.problem.MpcSettings` for the weights' meaning."""
 
     safety: Literal["cbf", "ed"] = "cbf"
-    #: osqp / ipopt: the cascade's MPC backends; cbf-qp, nmpc: the baselines (see vtol_mj.runner).
-    solver: Literal["osqp", "ipopt", "cbf-qp", "nmpc"] = "osqp"
+    #: osqp / ipopt: the cascade's MPC backends; cbf-qp, nmpc: the baselines; or a user's controller,
+    #: "module:Class" or an entry-point name (vtol_mj.control.registry).
+    solver: Annotated[str, Field(min_length=1)] = "osqp"
     horizon: Annotated[int, Field(ge=1, le=500)] = 20
     gamma: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
     dt: Positive = 0.05
@@ -89,6 +92,10 @@ class Controller(_Section):
         if self.q_chain[0] <= 0:
             raise ValueError("q_chain[0] (position weight) must be > 0")
         return self
+
+    def mpc_settings(self) -> MpcSettings:
+        """The MPC part of this section."""
+        return MpcSettings(**{f: getattr(self, f) for f in MpcSettings.__dataclass_fields__})
 
 
 class Noise(_Section):
@@ -144,6 +151,8 @@ class Scenario(_Section):
     physics: Physics = Physics()
     #: The file's text, kept for logs; not a TOML key.
     source_text: str = Field(default="", exclude=True)
+    #: The file's folder, where a user's controller module may sit; not a TOML key.
+    source_dir: str = Field(default="", exclude=True)
 
     @field_validator("name")
     @classmethod
@@ -164,6 +173,10 @@ class Scenario(_Section):
             for i, ob in enumerate(self.obstacles):
                 if math.dist(pose.position, ob.center) <= ob.radius:
                     raise ValueError(f"{label}.position lies inside obstacles.{i}")
+        try:
+            registry.check(self.controller.solver, self.source_dir or None)
+        except ValueError as err:
+            raise ValueError(f"controller.solver: {err}") from None
         return self
 
     @property
@@ -184,16 +197,17 @@ class Scenario(_Section):
         return self.model_dump(mode="json")
 
 
-#: CLI/API override names and the scenario fields they set.
+#: The one registry of short override names (the CLI's flags, ``run(**overrides)``, sweep grid keys)
+#: and the scenario fields they set; any field can also be named by its dotted path.
 OVERRIDES = {
-    "safety": ("controller", "safety"),
-    "solver": ("controller", "solver"),
-    "horizon": ("controller", "horizon"),
-    "gamma": ("controller", "gamma"),
-    "noise_var": ("noise", "variance"),
-    "seed": ("noise", "seed"),
-    "duration": (None, "duration"),
-    "terminal_horizon": ("controller", "terminal_horizon"),
+    "safety": "controller.safety",
+    "solver": "controller.solver",
+    "horizon": "controller.horizon",
+    "gamma": "controller.gamma",
+    "noise_var": "noise.variance",
+    "seed": "noise.seed",
+    "duration": "duration",
+    "terminal_horizon": "controller.terminal_horizon",
 }
 
 
@@ -207,7 +221,7 @@ def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
         if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
             return []
         model = ann
-    return [n for n in model.model_fields if n != "source_text"]
+    return [n for n in model.model_fields if n not in ("source_text", "source_dir")]
 
 
 def _one_line(err: ValidationError, origin: str) -> str:
@@ -226,10 +240,11 @@ def _one_line(err: ValidationError, origin: str) -> str:
     return f"{origin}: {field}: {msg}" if field else f"{origin}: {msg}"
 
 
-def from_dict(data: dict[str, Any], origin: str = "<scenario>", source_text: str = "") -> Scenario:
+def from_dict(data: dict[str, Any], origin: str = "<scenario>", source_text: str = "",
+              source_dir: str = "") -> Scenario:
     """Validate a scenario given as a dict (as parsed from TOML)."""
     try:
-        return Scenario.model_validate({**data, "source_text": source_text} if "source_text" not in data else data)
+        return Scenario.model_validate({"source_text": source_text, "source_dir": source_dir, **data})
     except ValidationError as err:
         raise ScenarioError(_one_line(err, origin)) from None
 
@@ -245,9 +260,31 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: invalid TOML: {err}") from None
-    if "source_text" in data:
-        raise ScenarioError(f"{path}: source_text: unknown key")
-    return from_dict(data, str(path), text)
+    for private in ("source_text", "source_dir"):
+        if private in data:
+            raise ScenarioError(f"{path}: {private}: unknown key")
+    return from_dict(data, str(path), text, str(path.resolve().parent))
+
+
+def set_field(data: dict, dotted: str, value: Any) -> None:
+    """Set ``data[a][b]...`` for a dotted field name ``"a.b..."`` (list indices are integers);
+    :class:`ScenarioError` if there is no such place."""
+    *path, last = dotted.split(".")
+    node: Any = data
+    for i, part in enumerate(path):
+        try:
+            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
+        except (IndexError, ValueError):
+            raise ScenarioError(f"{dotted}: no such field ({'.'.join(path[: i + 1])})") from None
+    if isinstance(node, list):
+        try:
+            node[int(last)] = value
+        except (IndexError, ValueError):
+            raise ScenarioError(f"{dotted}: no such field") from None
+    elif isinstance(node, dict):
+        node[last] = value
+    else:
+        raise ScenarioError(f"{dotted}: no such field")
 
 
 def with_overrides(scenario: Scenario, origin: str = "override", **overrides: Any) -> Scenario:
@@ -258,7 +295,5 @@ def with_overrides(scenario: Scenario, origin: str = "override", **overrides: An
             continue
         if key not in OVERRIDES:
             raise ScenarioError(f"{origin}: {key}: unknown override (allowed: {', '.join(OVERRIDES)})")
-        section, name = OVERRIDES[key]
-        (data.setdefault(section, {}) if section else data)[name] = value
-    data["source_text"] = scenario.source_text
-    return from_dict(data, origin)
+        set_field(data, OVERRIDES[key], value)
+    return from_dict(data, origin, scenario.source_text, scenario.source_dir)

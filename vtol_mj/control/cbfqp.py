@@ -45,12 +45,10 @@ import osqp
 import scipy.sparse as sp
 from osqp.interface import SolverStatus
 
-from .dfl import Z_POSITION
-from .mpc import N_V, MpcProblem, Plan, exact_violation
-from .safety import TIE_BREAK_ANGLE, Spheres
-
-#: The chain states of x, y, z: position, velocity, acceleration, jerk, as (4, 3) indices into z.
-_CHAIN = np.array(Z_POSITION) + np.arange(4)[:, None]
+from ..model.plan import Plan, one_step_plan
+from ..model.problem import MpcProblem
+from ..model.safety import TIE_BREAK_ANGLE, Spheres
+from ..model.state import N_V, Z_CHAIN, Z_POSITION
 _SOLVED = ("solved", "solved inaccurate")
 #: OSQP's eps_abs = eps_rel.
 _EPS = 1e-8
@@ -59,17 +57,16 @@ _EPS = 1e-8
 def default_pole(problem: MpcProblem) -> float:
     """``a = -ln(1 - gamma) / delta``: the continuous rate of the MPC's decay, ``e^{-a delta} = 1 - gamma``.
 
-    ``delta`` is read from ``problem.A[0, 1]``: ``A_d = e^{A_z delta}`` has ``delta`` on its first
-    superdiagonal. The same pole serves ``safety = "ed"``, whose MPC has no decay of its own.
+    The same pole serves ``safety = "ed"``, whose MPC has no decay of its own.
     """
     if problem.gamma >= 1.0:
         raise ValueError("gamma = 1 gives an infinite pole: pass pole explicitly")
-    return -math.log(1.0 - problem.gamma) / float(problem.A[0, 1])
+    return -math.log(1.0 - problem.gamma) / problem.delta
 
 
 def barrier_derivatives(z: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3)."""
-    p, p1, p2, p3 = z[_CHAIN]
+    p, p1, p2, p3 = z[Z_CHAIN]
     d = p - spheres.centers  # (o, 3)
     H = np.stack([
         np.einsum("oi,oi->o", d, d) - spheres.radii**2,
@@ -219,8 +216,8 @@ class CbfQp:
             qp_iters, soft = qp_iters + res.info.iter, True
         ok = res.info.status in _SOLVED
         v = res.x[:N_V].copy() if ok else v_nom  # no QP solved: the nominal input, flagged not ok
-        slack = np.abs(res.x[N_V:]) if ok and soft else np.zeros(o)
-        z = np.vstack([z0, pr.A @ z0 + pr.B @ v])
-        margin, violation = exact_violation(pr, z)
-        return Plan(z, v[None, :], slack[None, :], margin, violation, res.info.status, 1, int(qp_iters),
-                    time.perf_counter() - t0, ok)
+        plan = one_step_plan(pr, z0, v, status=res.info.status, iterations=1, qp_iterations=int(qp_iters),
+                             solve_time=time.perf_counter() - t0, ok=ok)
+        if ok and soft:
+            plan.slack[0] = np.abs(res.x[N_V:])
+        return plan

@@ -43,49 +43,23 @@ stage extended by one more RK4 step under the last input), primal and dual, with
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from .dynamics import N_U, N_X, rigid_body
-from .mpc import MpcProblem
-from .safety import constraint_margin
-from .vehicle import GRAVITY, VehiclePreset
+from ..model.dynamics import rigid_body
+from ..model.plan import Plan
+from ..model.problem import MpcProblem
+from ..model.safety import barrier, condition, constraint_margin
+from ..model.state import N_U, N_X
+from ..model.vehicle import GRAVITY, VehiclePreset
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: Bound on |roll| and |pitch| [rad] of every predicted state: away from the Euler singularity at pi/2.
 MAX_TILT = 1.2
 #: Indices in x of the bounded outputs x, y, z, psi (``problem.z_lo[:4]``, ``problem.z_hi[:4]``).
 X_OUTPUT = (0, 1, 2, 5)
-
-
-@dataclass
-class NmpcPlan:
-    """One NMPC solution.
-
-    ``x`` (N+1, 12) predicted states (``x[0] = x0``, then the RK4 roll-out of ``u``); ``u`` (N, 4)
-    inputs ``[thrust N, u2, u3, u4]`` (MuJoCo ctrl units; torques ``d * u_i``); ``slack`` (N, n_obs)
-    on the scaled safety rows (0 when the hard problem solved); ``margin`` (N, n_obs) exact safety
-    margins of the predicted positions; ``violation`` worst exact violation (>= 0) of the safety
-    margins and the x, y, z, psi bounds; ``used_slack`` whether the hard problem failed and the
-    softened one was solved instead.
-    """
-
-    x: np.ndarray
-    u: np.ndarray
-    slack: np.ndarray
-    margin: np.ndarray
-    violation: float
-    status: str
-    iterations: int
-    solve_time: float
-    ok: bool
-    used_slack: bool
-    #: As :class:`~vtol_mj.mpc.Plan`: no inner QP iterations and no fallback here.
-    qp_iterations: int = 0
-    fallback: str = ""
 
 
 def rk4(f: ca.Function, x: ca.SX, u: ca.SX, delta: float, steps: int) -> ca.SX:
@@ -128,7 +102,7 @@ class Nmpc:
     vehicle : VehiclePreset
         Mass, inertia and arm length of the model; ``hover_thrust`` for the input reference.
     problem : MpcProblem
-        Horizon, sample time (read from ``A_d``), weights, obstacles, safety form, gamma,
+        Horizon, sample time ``delta``, weights, obstacles, safety form, gamma,
         slack penalty and the x, y, z, psi bounds.
     ctrl_range : ndarray (4, 2)
         Input bounds: thrust, then u2, u3, u4 (MuJoCo's actuator ranges).
@@ -144,8 +118,7 @@ class Nmpc:
                  tol: float = 1e-6, max_iter: int = 100, ipopt_options: dict | None = None):
         self.vehicle, self.problem = vehicle, problem
         self.N, self.o = N, o = problem.horizon, problem.spheres.count
-        # MpcProblem carries no sample time: A_d has delta on its first superdiagonal (dp/dv of the x chain).
-        self.delta = float(problem.A[0, 1])
+        self.delta = problem.delta
         model = rigid_body(vehicle)
         f = ca.Function("f", [model.x, model.u], [model.rhs()])
         self.step = ca.Function("rk4", [model.x, model.u], [rk4(f, model.x, model.u, self.delta, rk4_steps)])
@@ -168,13 +141,10 @@ class Nmpc:
         cost = (ca.sum2(ca.mtimes(ca.DM(self.Qx).T, E[:, :-1] ** 2)) + ca.bilin(P, E[:, -1], E[:, -1])
                 + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2)) + 0.5 * problem.slack_penalty * ca.sumsqr(s))
         dynamics = X - self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)
-        path = ca.horzcat(x0[:3], X[:3, :])  # p_0..p_N
-        rows = []
-        for k in range(N):
-            for j, (c, r) in enumerate(zip(problem.spheres.centers, problem.spheres.radii)):
-                H_next, H_now = ca.sumsqr(path[:, k + 1] - c) - r**2, ca.sumsqr(path[:, k] - c) - r**2
-                row = H_next - (1.0 - problem.gamma) * H_now if problem.safety == "cbf" else H_next
-                rows.append(row / (2.0 * r) + s[k * o + j])
+        path = np.array([[x0[i] for i in range(3)]] + [[X[i, k] for i in range(3)] for k in range(N)], dtype=object)
+        H = barrier(path, problem.spheres)  # (N+1, o) of SX: p_0..p_N
+        rows = [condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma) / (2.0 * problem.spheres.radii[j])
+                + s[k * o + j] for k in range(N) for j in range(o)]
         nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U), s), "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)), "f": cost,
                "g": ca.vertcat(ca.vec(dynamics), *rows)}
 
@@ -192,7 +162,7 @@ class Nmpc:
         ipopt.update(ipopt_options or {})
         self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         self._multipliers: dict[str, np.ndarray] = {}
-        self.previous: NmpcPlan | None = None
+        self.previous: Plan | None = None
 
     def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States ``x_0..x_N`` (N+1, 12) under inputs ``u`` (N, 4), by the NLP's own RK4."""
@@ -213,11 +183,11 @@ class Nmpc:
         if self.previous is None:
             u = np.tile(self.u_hover, (self.N, 1))
             return self.rollout(x0, u)[1:], u
-        x, u = self.previous.x, self.previous.u
+        x, u = self.previous.x, self.previous.v
         last = np.asarray(self.step(x[-1], u[-1])).ravel()
         return np.vstack([x[2:], last]), np.vstack([u[1:], u[-1:]])
 
-    def solve(self, x0: np.ndarray, goal_position: np.ndarray, goal_yaw: float) -> NmpcPlan:
+    def solve(self, x0: np.ndarray, goal_position: np.ndarray, goal_yaw: float) -> Plan:
         """Solve from the measured state ``x0`` (12,) towards ``goal_position`` (3,), ``goal_yaw`` (continuous)."""
         t0 = time.perf_counter()
         pr, N, o = self.problem, self.N, self.o
@@ -247,8 +217,8 @@ class Nmpc:
         out = x[1:, list(X_OUTPUT)]
         bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
         violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
-        plan = NmpcPlan(x, u, slack, margin, violation, stats["return_status"], iterations,
-                        time.perf_counter() - t0, ok, used_slack)
+        plan = Plan(u, slack, margin, violation, stats["return_status"], iterations, 0,
+                    time.perf_counter() - t0, ok, x=x, softened=used_slack)
         self.previous = plan
         return plan
 

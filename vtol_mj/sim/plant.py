@@ -14,16 +14,8 @@ import math
 import mujoco
 import numpy as np
 
+from ..model.readout import pose_to_state
 from .scene import Scene
-
-
-def quat_to_euler_zyx(q: np.ndarray) -> tuple[float, float, float]:
-    """ZYX Euler angles (phi, theta, psi) of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    phi = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    theta = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    psi = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return phi, theta, psi
 
 
 class Plant:
@@ -49,7 +41,6 @@ class Plant:
         self._obstacle_index = {int(g): i for i, g in enumerate(scene.obstacle_geoms)}
         self._centers = scene.spheres.centers
         self._radii = scene.spheres.radii
-        self._state = np.zeros(12)
 
     @property
     def time(self) -> float:
@@ -70,37 +61,19 @@ class Plant:
         mujoco.mj_forward(self.m, self.d)
 
     # -- named read-outs -------------------------------------------------------------------------
-    def position(self) -> np.ndarray:
-        """Centre-of-mass position in the world frame [m]."""
-        return self._qpos[:3].copy()
-
-    def quaternion(self) -> np.ndarray:
-        """Attitude quaternion (w, x, y, z), body to world."""
-        return self._qpos[3:7].copy()
-
     def pose(self) -> np.ndarray:
-        """Position and quaternion ``[p, (w, x, y, z)]`` (7,): a view, valid until the next step."""
+        """Centre-of-mass position [m] and attitude quaternion (w, x, y, z), body to world:
+        ``[p, q]`` (7,), a view valid until the next step."""
         return self._qpos
 
-    def euler(self) -> tuple[float, float, float]:
-        """ZYX Euler angles (phi, theta, psi) [rad]; psi is wrapped to (-pi, pi]."""
-        return quat_to_euler_zyx(self._qpos[3:7])
-
-    def velocity(self) -> np.ndarray:
-        """Linear velocity in the world frame [m/s]."""
-        return self._qvel[:3].copy()
-
-    def body_rates(self) -> np.ndarray:
-        """Angular velocity in the body frame [rad/s]."""
-        return self._qvel[3:6].copy()
+    def qvel(self) -> np.ndarray:
+        """Linear velocity in the world frame [m/s] and angular velocity in the body frame [rad/s]
+        (6,), a view valid until the next step."""
+        return self._qvel
 
     def state(self) -> np.ndarray:
-        """``x = [p, (phi, theta, psi), v, omega]`` (12,), a buffer reused by the next call."""
-        s = self._state
-        s[0:3] = self._qpos[:3]
-        s[3:6] = quat_to_euler_zyx(self._qpos[3:7])
-        s[6:12] = self._qvel
-        return s
+        """``x = [p, (phi, theta, psi), v, omega]`` (12,) (:func:`~vtol_mj.model.readout.pose_to_state`)."""
+        return pose_to_state(self._qpos, self._qvel)
 
     # -- actuation and stepping ------------------------------------------------------------------
     def actuate(self, u: np.ndarray) -> None:

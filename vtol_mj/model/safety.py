@@ -7,7 +7,10 @@
 * ``cbf`` (MPC-CBF, eq. 46): ``H(p_{k+1}) >= (1 - gamma) H(p_k)``, k = 0..N-1;
 * ``ed``  (MPC-ED baseline): ``H(p_k) >= 0``, k = 1..N (``p_0`` is not a decision).
 
-Both are written as ``margin >= 0`` with ``margin`` of shape (N, n_obstacles).
+Both are written as ``margin >= 0`` with ``margin`` of shape (N, n_obstacles). This module is
+the one home of both equations: :func:`barrier` and :func:`condition` take NumPy arrays or
+arrays of CasADi symbols alike (the exact QCQP and the NMPC build their rows from them), the
+OSQP path linearizes them (:func:`linearize_barrier`, tested against these at random points).
 """
 
 from __future__ import annotations
@@ -42,20 +45,28 @@ class Spheres:
 
 
 def barrier(p: np.ndarray, spheres: Spheres) -> np.ndarray:
-    """``H(p)`` of eq. 100 for positions ``p`` (..., 3); returns (..., n_obstacles)."""
+    """``H(p) = ||p - c||^2 - r^2`` (eq. 100) for positions ``p`` (..., 3); returns (..., n_obstacles).
+
+    ``p`` may be an object array of CasADi symbols: the result is then the symbolic ``H``.
+    """
     diff = p[..., None, :] - spheres.centers
     return np.einsum("...oi,...oi->...o", diff, diff) - spheres.radii**2
 
 
-def constraint_margin(path: np.ndarray, spheres: Spheres, safety: Safety, gamma: float) -> np.ndarray:
-    """Exact safety margins of a path ``p_0..p_N`` (N+1, 3), shape (N, n_obstacles).
+def condition(H_next, H_now, safety: Safety, gamma: float):
+    """The safety condition as a margin ``>= 0`` from ``H(p_{k+1})`` and ``H(p_k)``.
 
-    ``cbf``: ``H(p_{k+1}) - (1 - gamma) H(p_k)``; ``ed``: ``H(p_{k+1})``.
+    ``cbf`` (eq. 46, the discrete-time CBF): ``H(p_{k+1}) - (1 - gamma) H(p_k)``;
+    ``ed`` (the Euclidean-distance baseline): ``H(p_{k+1})``. Numbers, arrays or CasADi symbols.
     """
+    return H_next - (1.0 - gamma) * H_now if safety == "cbf" else H_next
+
+
+def constraint_margin(path: np.ndarray, spheres: Spheres, safety: Safety, gamma: float) -> np.ndarray:
+    """Exact safety margins of a path ``p_0..p_N`` (N+1, 3), shape (N, n_obstacles): :func:`condition`
+    of :func:`barrier` at consecutive stages."""
     H = barrier(path, spheres)
-    if safety == "cbf":
-        return H[1:] - (1.0 - gamma) * H[:-1]
-    return H[1:]
+    return condition(H[1:], H[:-1], safety, gamma)
 
 
 def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) -> np.ndarray:

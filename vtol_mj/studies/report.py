@@ -11,12 +11,13 @@ from __future__ import annotations
 import json
 import math
 import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from . import executor
 
 #: Distance from the straight start-goal line that counts as "deviating" [m].
 DEVIATION = 0.1
@@ -61,8 +62,8 @@ def _line_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _run_one(args: tuple) -> dict[str, Any]:
     """Worker: one run; returns the report entry and the series the figures need."""
-    from .runner import run
-    from .scenario import with_overrides
+    from ..sim.runner import run
+    from ..sim.scenario import with_overrides
 
     scenario, variant, solver = args
     result = run(with_overrides(scenario, solver=solver, **variant.overrides))
@@ -74,19 +75,19 @@ def _run_one(args: tuple) -> dict[str, Any]:
     late = tr.t_physics >= max(0.0, tr.t_physics[-1] - 5.0) if len(tr.t_physics) else np.zeros(0, bool)
     entry = {
         "name": f"{variant.name}-{solver}", "variant": variant.name, "figures": list(variant.figures),
-        "safety": s["safety"], "solver": s["solver"], "horizon": s["horizon"], "gamma": s["gamma"],
-        "noise_variance": s["noise_variance"], "seed": s["seed"], "terminal_horizon": s["terminal_horizon"],
-        "outcome": s["outcome"], "min_center_clearance": s["min_center_clearance"],
-        "min_geometric_clearance": s["min_geometric_clearance"], "contacts": s["contacts"],
+        "safety": s.safety, "solver": s.solver, "horizon": s.horizon, "gamma": s.gamma,
+        "noise_variance": s.noise_variance, "seed": s.seed, "terminal_horizon": s.terminal_horizon,
+        "outcome": s.outcome.value, "min_center_clearance": s.min_center_clearance,
+        "min_geometric_clearance": s.min_geometric_clearance, "contacts": s.contacts,
         "deviation_onset_s": float(tr.t_physics[onset[0]]) if len(onset) else None,
         "max_deviation": float(off.max()) if len(off) else None,
-        "time_to_goal": s["time_to_goal"], "final_position_error": s["final_position_error"],
+        "time_to_goal": s.time_to_goal, "final_position_error": s.final_position_error,
         "rms_error_last_5s": float(np.sqrt(np.mean(np.sum((tr.position[late] - goal) ** 2, axis=1))))
         if late.any() else None,
-        "solve_time_ms": s["solve_time_ms"], "step_time_ms": s["step_time_ms"],
-        "slack_steps": s["slack_steps"], "failed_solves": s["failed_solves"],
-        "terminal_cbf_failures": s["terminal_cbf_failures"], "max_prediction_error": s["max_prediction_error"],
-        "max_thrust": s["max_thrust"], "max_torque": s["max_torque"], "saturated_steps": s["saturated_steps"],
+        "solve_time_ms": asdict(s.solve_time_ms), "step_time_ms": asdict(s.step_time_ms),
+        "slack_steps": s.slack_steps, "failed_solves": s.failed_solves,
+        "terminal_cbf_failures": s.terminal_cbf_failures, "max_prediction_error": s.max_prediction_error,
+        "max_thrust": s.max_thrust, "max_torque": s.max_torque, "saturated_steps": s.saturated_steps,
     }
     decimate = slice(None, None, max(1, sc.substeps // 5))
     series = {"t": tr.t_physics[decimate].tolist(), "p": tr.position[decimate].tolist(),
@@ -97,15 +98,15 @@ def _run_one(args: tuple) -> dict[str, Any]:
 
 def run_set(scenario, *, solvers=SOLVERS, workers: int | None = None, progress=None) -> list[dict[str, Any]]:
     """Run every variant on every solver, ``workers`` processes at a time (default: all cores)."""
-    jobs = [(scenario, v, solver) for v in variants() for solver in solvers]
-    workers = workers or os.cpu_count() or 1
+    jobs = [((scenario, v, solver),) for v in variants() for solver in solvers]
     results: list[dict[str, Any] | None] = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = {pool.submit(_run_one, job): i for i, job in enumerate(jobs)}
-        for fut in as_completed(futures):
-            results[futures[fut]] = fut.result()
-            if progress is not None:
-                progress()
+
+    def keep(i: int, result: dict[str, Any]) -> None:
+        results[i] = result
+        if progress is not None:
+            progress()
+
+    executor.execute(_run_one, jobs, workers=workers or os.cpu_count() or 1, on_result=keep)
     return results  # type: ignore[return-value]
 
 

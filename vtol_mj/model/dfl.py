@@ -23,16 +23,9 @@ import numpy as np
 
 from . import dynamics
 from .codegen import compile_function
+from .readout import extend, state_of_pose
+from .state import N_V, N_XBAR, N_Z, OUTPUT_INDEX, RELATIVE_DEGREE, Z_OUTPUT, ZETA, ZETA_DOT
 from .vehicle import VehiclePreset
-
-RELATIVE_DEGREE = (4, 4, 4, 2)
-#: Output h_i as an index into xbar: x, y, z, psi.
-OUTPUT_INDEX = (0, 1, 2, 5)
-N_Z = sum(RELATIVE_DEGREE)
-#: Index in z of each output (z1, z5, z9, z13 in the paper's 1-based numbering).
-Z_OUTPUT = tuple(int(i) for i in np.cumsum((0,) + RELATIVE_DEGREE[:-1]))
-Z_POSITION = Z_OUTPUT[:3]
-Z_YAW = Z_OUTPUT[3]
 
 #: Thrust below this fraction of hover makes Abar ill-conditioned (det ~ zeta^2).
 MIN_THRUST_FRACTION = 1e-3
@@ -84,13 +77,40 @@ def lie_terms(vehicle: VehiclePreset) -> LieTerms:
     return LieTerms(model, ca.vertcat(*chains), ca.vertcat(*rows_A), ca.vertcat(*rows_b))
 
 
+#: Layout of :meth:`DFL.step`'s output: the actuator command, the state read, the state after the
+#: step (thrust states advanced), and the two regularity flags.
+STEP_CTRL, STEP_READ, STEP_NEXT, STEP_FLAGS = slice(0, 4), slice(4, 18), slice(18, 32), slice(32, 34)
+
+
+def regularity(xbar: ca.SX, min_thrust: float) -> ca.SX:
+    """The guard of the DFL law: ``[thrust_ok, attitude_ok]`` (1.0 or 0.0).
+
+    ``det Abar = d^3 zeta^2 cos(phi) / (m^3 Ix Iy Iz cos(theta))`` vanishes with the thrust
+    ``zeta`` and with ``cos(phi)``; the ZYX kinematics ``W(eta)^-1`` need ``cos(theta) != 0``
+    (Assumption 2). Regular: ``zeta > min_thrust`` and ``|cos phi|, |cos theta| > MIN_COS``.
+    """
+    phi, theta = xbar[3], xbar[4]
+    return ca.vertcat(xbar[ZETA] > min_thrust,
+                      ca.logic_and(ca.fabs(ca.cos(theta)) > MIN_COS, ca.fabs(ca.cos(phi)) > MIN_COS))
+
+
+def thrust_integrator(zeta, zeta_dot, U1, h):
+    """The dynamic extension's double integrator ``zeta_ddot = U1`` over a step of ``h`` with ``U1``
+    held, exactly: the step's mean thrust (what MuJoCo is given) and ``(zeta, zeta_dot)`` after it::
+
+        mean = zeta + h zeta_dot / 2 + h^2 U1 / 6,   zeta+ = zeta + h zeta_dot + h^2 U1 / 2,   zeta_dot+ = zeta_dot + h U1
+    """
+    return (zeta + 0.5 * h * zeta_dot + h * h / 6.0 * U1, zeta + h * zeta_dot + 0.5 * h * h * U1, zeta_dot + h * U1)
+
+
 @dataclass(eq=False)
 class DFL:
     """Numeric DFL for one vehicle: ``Phi``, ``Abar``, ``b`` and the law, compiled once.
 
-    ``held_law(xbar, v, h)`` is called at the physics rate and ``Phi`` a few times per
-    sample; both run as generated C code (see :mod:`vtol_mj.codegen`), so a call costs a
-    few microseconds instead of a CasADi call's 60-70.
+    :meth:`step` is the whole physics-rate law and runs at every physics step; ``Phi`` a few
+    times per sample. Both run as generated C code (see :mod:`vtol_mj.model.codegen`), so a call
+    costs a few microseconds instead of a CasADi call's 60-70; the compiled inner loop
+    (:mod:`vtol_mj.sim.inner`) runs the C of :attr:`step_fn` itself.
     """
 
     vehicle: VehiclePreset
@@ -98,8 +118,9 @@ class DFL:
 
     def __post_init__(self):
         self.terms = lie_terms(self.vehicle)
+        self.min_thrust = MIN_THRUST_FRACTION * self.vehicle.hover_thrust
         xbar = self.terms.model.x
-        v = ca.SX.sym("v", len(RELATIVE_DEGREE))
+        v = ca.SX.sym("v", N_V)
         ubar = ca.solve(self.terms.Abar, v - self.terms.b)
         self._phi = ca.Function("Phi", [xbar], [self.terms.Phi])
         self._decoupling = ca.Function("decoupling", [xbar], [self.terms.Abar, self.terms.b])
@@ -113,7 +134,16 @@ class DFL:
         self.held_fn = ca.Function("dfl_held", [xbar, v, h], [ubar_mid])
         self._held = compile_function(self.held_fn)
         self._phi_c = compile_function(self._phi)
-        self.min_thrust = MIN_THRUST_FRACTION * self.vehicle.hover_thrust
+        self._regularity = compile_function(ca.Function("dfl_regularity", [xbar], [regularity(xbar, self.min_thrust)]))
+        # The physics-rate law in one function: read the pose, guard, held law, thrust integrator.
+        pose, qvel, xbar_prev = ca.SX.sym("pose", 7), ca.SX.sym("qvel", 6), ca.SX.sym("xbar_prev", N_XBAR)
+        xr = extend(state_of_pose(pose, qvel), xbar_prev)
+        u_step = self.held_fn(xr, v, h)
+        mean, zeta_next, zeta_dot_next = thrust_integrator(xr[ZETA], xr[ZETA_DOT], u_step[0], h)
+        xn = ca.vertcat(xr[:ZETA], zeta_next, zeta_dot_next, xr[ZETA_DOT + 1 :])
+        self.step_fn = ca.Function("vtol_step_law", [pose, qvel, xbar_prev, v, h],
+                                   [ca.vertcat(mean, u_step[1:], xr, xn, regularity(xr, self.min_thrust))])
+        self._step = compile_function(self.step_fn)
 
     @cached_property
     def z_dot_fn(self) -> ca.Function:
@@ -131,17 +161,14 @@ class DFL:
         return np.asarray(A), np.asarray(b).ravel()
 
     def check_regular(self, xbar: np.ndarray) -> None:
-        """Raise :class:`SingularDecouplingError` where ``Abar`` is (near) singular.
-
-        ``det Abar`` vanishes with the thrust ``zeta`` and with ``cos(theta)``; the
-        ZYX Euler kinematics also need ``|phi| < pi/2`` (Assumption 2).
-        """
-        zeta, phi, theta = xbar[dynamics.ZETA], xbar[3], xbar[4]
-        if not zeta > self.min_thrust:
+        """Raise :class:`SingularDecouplingError` where :func:`regularity` fails, naming the cause."""
+        thrust_ok, attitude_ok = self._regularity(xbar)
+        zeta, phi, theta = xbar[ZETA], xbar[3], xbar[4]
+        if not thrust_ok:
             raise SingularDecouplingError(
                 f"decoupling matrix singular: thrust {zeta:.3g} N is below {self.min_thrust:.3g} N"
             )
-        if not (abs(np.cos(theta)) > MIN_COS and abs(np.cos(phi)) > MIN_COS):
+        if not attitude_ok:
             raise SingularDecouplingError(
                 f"decoupling matrix singular: roll {phi:.3f} rad / pitch {theta:.3f} rad at the pi/2 limit"
             )
@@ -158,3 +185,11 @@ class DFL:
         """
         self.check_regular(xbar)
         return self._held(xbar, v, h)
+
+    def step(self, pose: np.ndarray, qvel: np.ndarray, xbar: np.ndarray, v: np.ndarray, h: float) -> np.ndarray:
+        """The physics-rate law of one step: from the free joint's ``pose`` (7) and ``qvel`` (6) and
+        the previous ``xbar`` (yaw to unwrap near, thrust states), the state read, the guard, the
+        held law and the thrust integrator. Returns a (34,) buffer (reused), laid out as
+        :data:`STEP_CTRL`, :data:`STEP_READ`, :data:`STEP_NEXT`, :data:`STEP_FLAGS`.
+        """
+        return self._step(pose, qvel, xbar, v, h)

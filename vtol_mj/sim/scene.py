@@ -19,10 +19,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
-from .safety import Spheres
-from .vehicle import GRAVITY, VehiclePreset
+from ..model.safety import Spheres
+from ..model.vehicle import GRAVITY, VehiclePreset
 
-MODEL_PATH = Path(__file__).resolve().parent.parent / "models" / "quadrotor.xml"
+MODEL_PATH = Path(__file__).resolve().parents[2] / "models" / "quadrotor.xml"
 PREFIX = "quadrotor"
 ACTUATORS = ("thrust", "roll", "pitch", "yaw")
 ROTORS = ("fl", "rl", "rr", "fr")

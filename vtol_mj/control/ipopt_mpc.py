@@ -43,10 +43,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from .dfl import N_Z, Z_POSITION
-from .mpc import (N_V, MpcProblem, OsqpMpc, Plan, exact_violation, meets_constraints, prediction_matrices, shift,
-                  terminal_constraints)
-from .safety import barrier, linearize_barrier, tie_broken_points
+from ..model.plan import Plan, shift
+from ..model.problem import MpcProblem, exact_violation, prediction_matrices, terminal_constraints
+from ..model.safety import barrier, condition, linearize_barrier, tie_broken_points
+from ..model.state import N_V, N_Z, Z_POSITION
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -84,9 +84,8 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
             for j in range(o):
                 r = k * o + j
                 lin = sum(G[3 * r + i] * path[k + 1, i] for i in range(3)) + h0[r]
-                row = W[r] * lin + (1 - W[r]) * H[k + 1, j]
-                if pr.safety == "cbf":
-                    row = row - (1.0 - pr.gamma) * H[k, j]
+                H_next = W[r] * lin + (1 - W[r]) * H[k + 1, j]
+                row = condition(H_next, H[k, j], pr.safety, pr.gamma)
                 rows.append(row / (2.0 * pr.spheres.radii[j]) + s_safe[r])
     bounded = ca.vertcat(*[Z[i, k] for k in range(N) for i in pr.bounded])
     g_term = ca.mtimes(ca.DM(T), Z[:, -1]) - ca.mtimes(ca.DM(C), z_ref) if nt else ca.SX(0, 1)
@@ -200,50 +199,7 @@ class IpoptMpc:
             terminal_slack = 0.0
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(z, v, slack, margin, violation, stats["return_status"], 1, iterations,
-                    time.perf_counter() - t0, ok, terminal_slack)
+        plan = Plan(v, slack, margin, violation, stats["return_status"], 1, iterations,
+                    time.perf_counter() - t0, ok, z=z, terminal_slack=terminal_slack)
         self.previous = plan
         return plan
-
-
-class CheckedMpc:
-    """The fast path, checked: :class:`~vtol_mj.mpc.OsqpMpc`, and the exact QCQP when its plan fails.
-
-    Every OSQP plan is checked against the exact constraints
-    (:func:`~vtol_mj.mpc.meets_constraints`); when no QP solved, or the plan misses them by more
-    than ``verify_tol`` (:data:`~vtol_mj.mpc.VERIFY_TOL` by default: an inaccurate plan, or one that
-    needed slack without OSQP proving its hard QP infeasible — a hard QP that merely ran out of
-    iterations proves nothing), the sample is solved again by
-    :class:`IpoptMpc`, primal-warm-started from the same shifted plan, and its plan (marked
-    ``fallback = "exact"``) is used and becomes both solvers' warm start. ``solve_time`` covers both solves.
-    """
-
-    def __init__(self, problem: MpcProblem, **osqp_options):
-        self.problem = problem
-        self.fast = OsqpMpc(problem, **osqp_options)
-        self.N = self.fast.N
-        # Its duals never fit (it solves only the odd sample): a cold interior-point start.
-        self.exact = IpoptMpc(problem, ipopt_options={"warm_start_init_point": "no", "mu_init": 0.1})
-
-    @property
-    def previous(self) -> Plan | None:
-        return self.fast.previous
-
-    def warm_start(self, plan: Plan | None) -> None:
-        """Start the next solve from ``plan`` shifted by one sample."""
-        self.fast.warm_start(plan)
-
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """OSQP's plan if it passes the exact check, else the exact solve's."""
-        t0 = time.perf_counter()
-        shifted_from = self.fast.previous
-        plan = self.fast.solve(z0, z_ref, goal)
-        if plan.ok and (meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
-                        or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)):
-            return plan
-        self.exact.warm_start(shifted_from)
-        exact = self.exact.solve(z0, z_ref, goal)
-        exact.fallback, exact.solve_time = "exact", time.perf_counter() - t0
-        exact.qp_iterations += plan.qp_iterations
-        self.fast.previous = exact
-        return exact

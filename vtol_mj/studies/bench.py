@@ -15,12 +15,13 @@ from __future__ import annotations
 import math
 import os
 import platform
+from dataclasses import asdict
 from importlib import metadata
 from typing import Any, Callable
 
 import numpy as np
 
-from .scenario import Scenario, from_dict, with_overrides
+from ..sim.scenario import Scenario, from_dict, with_overrides
 
 METHODS = ("osqp", "ipopt", "nmpc", "cbf-qp")
 HORIZONS = (10, 20, 40)
@@ -74,7 +75,7 @@ def path_length(positions: np.ndarray) -> float:
 
 def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[str, Any]:
     """One bench row: a closed-loop run and its timing and safety figures."""
-    from .runner import run
+    from ..sim.runner import run
 
     sc = with_overrides(obstacle_field(base, obstacles), solver=method, horizon=horizon)
     result = run(sc)
@@ -82,10 +83,10 @@ def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[s
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
         "method": method, "horizon": None if method == "cbf-qp" else horizon, "obstacles": obstacles,
-        "outcome": s["outcome"], "step_ms": s["step_time_ms"], "solve_ms": s["solve_time_ms"],
-        "real_time_factor": s["real_time_factor"], "path_length": path_length(positions),
-        "min_center_clearance": s["min_center_clearance"], "fallbacks": s["fallbacks"],
-        "slack_steps": s["slack_steps"], "time_to_goal": s["time_to_goal"],
+        "outcome": s.outcome.value, "step_ms": asdict(s.step_time_ms), "solve_ms": asdict(s.solve_time_ms),
+        "real_time_factor": s.real_time_factor, "path_length": path_length(positions),
+        "min_center_clearance": s.min_center_clearance, "fallbacks": s.fallbacks,
+        "slack_steps": s.slack_steps, "time_to_goal": s.time_to_goal,
     }
 
 
@@ -122,14 +123,13 @@ def growth(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 def recording_row(base: Scenario, out_dir: str) -> dict[str, Any]:
     """The base scenario on the fast path with MCAP + RRD recording on (the CLI's default)."""
-    from .recording import McapRecorder
-    from .runner import run
+    from ..io.writer import McapRecorder
+    from ..sim.runner import run
 
     sc = with_overrides(base, solver="osqp")
     recorder = McapRecorder(out_dir, rrd=True)
-    result = run(sc, recorder=recorder)
-    return {"real_time_factor": result.summary["real_time_factor"], "wall_time_s": result.summary["wall_time_s"],
-            "simulated_time_s": result.summary["simulated_time_s"]}
+    s = run(sc, recorder=recorder).summary
+    return {"real_time_factor": s.real_time_factor, "wall_time_s": s.wall_time_s, "simulated_time_s": s.simulated_time_s}
 
 
 def machine() -> dict[str, Any]:

@@ -4,18 +4,18 @@ A sample's plan is **rejected** when the solve failed (``ok`` false, or a non-fi
 when it needed more slack than ``max_slack`` [m] on a scaled safety row (``margin / (2 r) + s >= 0``:
 for ``ed``, about how far the plan enters the constrained sphere). The chain then tries, in order,
 each candidate rolled out from the *measured* ``z_0`` and accepted if its path stays out of every
-constrained sphere, ``H(p_k) >= 0`` exactly (:func:`~vtol_mj.mpc.meets_constraints` on the ``ed``
+constrained sphere, ``H(p_k) >= 0`` exactly (:func:`~vtol_mj.model.problem.meets_constraints` on the ``ed``
 margins), and within the state bounds. The CBF decay is not asked of a fallback: the old plan's
 active CBF rows are violated by the measurement's own deviation from the old prediction.
 
 1. ``shifted`` — the last plan accepted from the solver, ``a`` samples old (``a < N``): its inputs
-   ``v_a .. v_{N-1}``, then the terminal law (as :func:`~vtol_mj.mpc.shift` extends a plan);
+   ``v_a .. v_{N-1}``, then the terminal law (as :func:`~vtol_mj.model.problem.shift` extends a plan);
 2. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
 3. ``hover`` — the same gain towards the current position and yaw at rest (every derivative 0):
    brake and hold. It is flown unchecked, as the last resort; its margins are logged.
 
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
-failure) and names its kind in ``fallback``. :class:`~vtol_mj.qcqp.CheckedMpc` marks its own
+failure) and names its kind in ``fallback``. :class:`~vtol_mj.control.checked.CheckedMpc` marks its own
 fallback (the exact solve replacing an OSQP plan) ``exact``; all kinds are counted in the summary.
 """
 
@@ -25,9 +25,10 @@ import math
 
 import numpy as np
 
-from .dfl import Z_OUTPUT, Z_POSITION
-from .mpc import MpcProblem, Plan, exact_violation, meets_constraints
-from .safety import constraint_margin
+from ..model.plan import Plan
+from ..model.problem import MpcProblem, exact_violation, meets_constraints
+from ..model.safety import constraint_margin
+from ..model.state import Z_OUTPUT, Z_POSITION
 
 P = list(Z_POSITION)
 
@@ -87,7 +88,7 @@ class FallbackChain:
             if kind == "hover" or meets_constraints(pr, z, constraint_margin(z[:, P], pr.spheres, "ed", pr.gamma)):
                 break
         margin, violation = exact_violation(pr, z)
-        fallback = Plan(z, v, np.zeros_like(margin), margin, violation, plan.status, plan.iterations,
-                        plan.qp_iterations, plan.solve_time, plan.ok, fallback=kind)
+        fallback = Plan(v, np.zeros_like(margin), margin, violation, plan.status, plan.iterations,
+                        plan.qp_iterations, plan.solve_time, plan.ok, z=z, fallback=kind)
         self.mpc.warm_start(fallback)  # the solver's next linearization follows what is flown
         return fallback

@@ -26,11 +26,8 @@ from dataclasses import dataclass
 
 import casadi as ca
 
+from .state import ETA, N_U, N_X, N_XBAR, OMEGA, V, X_ETA, X_OMEGA, X_V, ZETA, ZETA_DOT
 from .vehicle import GRAVITY, VehiclePreset
-
-#: Index slices of xbar, named once.
-P, ETA, V, ZETA, ZETA_DOT, OMEGA = slice(0, 3), slice(3, 6), slice(6, 9), 9, 10, slice(11, 14)
-N_X, N_XBAR, N_U = 12, 14, 4
 
 
 def rotation_zyx(eta: ca.SX) -> ca.SX:
@@ -82,12 +79,12 @@ def rigid_body(vehicle: VehiclePreset) -> AffineModel:
     """12-state rigid-body model (eq. 201, derived from eqs. 18-19)."""
     x = ca.SX.sym("x", N_X)
     u = ca.SX.sym("u", N_U)
-    eta, v, omega = x[3:6], x[6:9], x[9:12]
+    eta, v, omega = x[X_ETA], x[X_V], x[X_OMEGA]
     _, d, g, e3, Jinv, thrust_dir, omega_dot_free = _rigid_body_terms(vehicle, eta, v, omega)
     f = ca.vertcat(v, euler_rates(eta, omega), -g * e3, omega_dot_free)
     G = ca.SX.zeros(N_X, N_U)
-    G[6:9, 0] = thrust_dir
-    G[9:12, 1:4] = d * Jinv
+    G[X_V, 0] = thrust_dir
+    G[X_OMEGA, 1:4] = d * Jinv
     return AffineModel(x, u, f, G)
 
 

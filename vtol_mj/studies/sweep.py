@@ -24,11 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from .scenario import Scenario, ScenarioError, from_dict
+from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_field
+from . import executor
 
-#: Short grid keys and the scenario fields they set.
-SHORT_KEYS = {"gamma": "controller.gamma", "horizon": "controller.horizon", "safety": "controller.safety",
-              "solver": "controller.solver", "noise": "noise.variance"}
 #: Fields (prefixes) that measure the machine, not the run: excluded when rows are compared.
 TIMING_FIELDS = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms.", "solve_time_ms.")
 #: Columns of runs.csv before the summary's.
@@ -46,7 +44,7 @@ def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
         key = key.strip()
         if not sep or not key or not values.strip():
             raise ScenarioError(f"--grid: {spec!r}: expected KEY=V1,V2,...")
-        field = SHORT_KEYS.get(key, key)
+        field = OVERRIDES.get(key, key)
         if field in grid:
             raise ScenarioError(f"--grid: {key}: given twice")
         grid[field] = [_value(v.strip()) for v in values.split(",")]
@@ -74,26 +72,6 @@ def parse_seeds(spec: str) -> range:
     return seeds
 
 
-def _set(data: dict, dotted: str, value: Any) -> None:
-    """Set ``data[a][b]...`` for ``"a.b..."``; list indices are integers."""
-    *path, last = dotted.split(".")
-    node: Any = data
-    for i, part in enumerate(path):
-        try:
-            node = node[int(part)] if isinstance(node, list) else node.setdefault(part, {})
-        except (IndexError, ValueError):
-            raise ScenarioError(f"--grid: {dotted}: no such field ({'.'.join(path[: i + 1])})") from None
-    if isinstance(node, list):
-        try:
-            node[int(last)] = value
-        except (IndexError, ValueError):
-            raise ScenarioError(f"--grid: {dotted}: no such field") from None
-    elif isinstance(node, dict):
-        node[last] = value
-    else:
-        raise ScenarioError(f"--grid: {dotted}: no such field")
-
-
 def configurations(base: Scenario, grid: dict[str, list[Any]]) -> list[dict[str, Any]]:
     """Every combination of the grid values (in grid order), each validated against ``base``."""
     keys = list(grid)
@@ -109,10 +87,13 @@ def scenario_for(base: Scenario, config: dict[str, Any], seed: int) -> Scenario:
     """``base`` with the configuration's fields and ``noise.seed = seed``, re-validated."""
     data = base.model_dump(mode="json")
     for field, value in config.items():
-        _set(data, field, value)
+        try:
+            set_field(data, field, value)
+        except ScenarioError as err:
+            raise ScenarioError(f"--grid: {err}") from None
     data["noise"]["seed"] = seed
     label = ", ".join(f"{k}={v}" for k, v in config.items()) or "base"
-    return from_dict(data, origin=f"{base.name} [{label}]", source_text=base.source_text)
+    return from_dict(data, origin=f"{base.name} [{label}]", source_text=base.source_text, source_dir=base.source_dir)
 
 
 def config_id(config: dict[str, Any]) -> str:
@@ -124,16 +105,16 @@ def task_id(config: dict[str, Any], seed: int) -> str:
     return f"{config_id(config)}-s{seed}"
 
 
-def run_task(base_data: dict[str, Any], source_text: str, config: dict[str, Any], seed: int,
+def run_task(base_data: dict[str, Any], source_text: str, source_dir: str, config: dict[str, Any], seed: int,
              log_dir: str | None = None) -> dict[str, Any]:
     """One task in a worker: the run's summary, flattened, with its task and config ids.
 
     Takes plain data (picklable for any executor). ``log_dir``: also record ``run.mcap`` there.
     """
-    from .recording import McapRecorder
-    from .runner import run
+    from ..io.writer import McapRecorder
+    from ..sim.runner import run
 
-    base = from_dict(base_data, origin="sweep", source_text=source_text)
+    base = from_dict(base_data, origin="sweep", source_text=source_text, source_dir=source_dir)
     sc = scenario_for(base, config, seed)
     row = {"task": task_id(config, seed), "config": config_id(config)}
     row.update({f"grid.{k}": v for k, v in config.items()})
@@ -148,7 +129,7 @@ def run_task(base_data: dict[str, Any], source_text: str, config: dict[str, Any]
         if recorder is not None:
             recorder.close()
         return {**row, "outcome": "invalid", "reason": str(err)}
-    row.update(flatten(summary))
+    row.update(flatten(summary.as_dict()))
     return row
 
 
@@ -262,61 +243,9 @@ def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
 def execute(tasks: list[tuple[dict[str, Any], int]], base: Scenario, *, workers: int, dask: str | None,
             log_dir: str | None, on_row: Callable[[dict[str, Any]], None],
             stop: Callable[[], bool] = lambda: False) -> bool:
-    """Run the tasks; ``on_row`` gets each row as it finishes (in completion order).
-
-    Returns False if ``stop()`` turned true (pending tasks are cancelled, finished rows kept).
-    """
+    """Run the tasks on :func:`~vtol_mj.studies.executor.execute`; ``on_row`` gets each row as it
+    finishes (in completion order). Returns False if ``stop()`` turned true (finished rows kept)."""
     base_data, text = base.model_dump(mode="json"), base.source_text
-    args = [(base_data, text, config, seed, log_dir) for config, seed in tasks]
-    if dask is not None:
-        return _execute_dask(args, dask, workers, on_row, stop)
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_ignore_sigint)
-    try:
-        pending = {pool.submit(run_task, *a) for a in args}
-        while pending:
-            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
-            for f in done:
-                on_row(f.result())
-            if stop():
-                for f in pending:
-                    f.cancel()
-                wait(pending)  # the running ones finish: their rows are kept
-                for f in pending:
-                    if not f.cancelled():
-                        on_row(f.result())
-                return False
-        return True
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _ignore_sigint() -> None:
-    """Workers leave SIGINT to the parent, which stops the sweep cleanly."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _execute_dask(args, address: str, workers: int, on_row, stop) -> bool:
-    from dask.distributed import Client, LocalCluster, as_completed
-
-    cluster = None
-    if address == "local":
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-        client = Client(cluster)
-    else:
-        client = Client(address)
-    try:
-        futures = [client.submit(run_task, *a, pure=False) for a in args]
-        for f in as_completed(futures):
-            on_row(f.result())
-            if stop():
-                client.cancel(futures)
-                return False
-        return True
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+    args = [(base_data, text, base.source_dir, config, seed, log_dir) for config, seed in tasks]
+    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row),
+                            stop=stop)

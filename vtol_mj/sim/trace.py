@@ -7,14 +7,17 @@ process stay light.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .metrics import Summary
 
 
 @dataclass
 class Trace:
-    """Everything a run produced, as arrays; rebuilt from an MCAP log by :mod:`vtol_mj.recording`.
+    """Everything a run produced, as arrays; rebuilt from an MCAP log by :mod:`vtol_mj.io.reader`.
 
     Control rate, one row per MPC sample (``n``), at the sample's start: ``t``, ``xbar``
     (n, 14) true extended state, ``z`` (n, 14) what the MPC read, ``v`` (n, 4), ``u`` (n, 4:
@@ -92,7 +95,7 @@ class Trace:
 
 
 #: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
-#: exact solve (vtol_mj.qcqp.CheckedMpc), or a link of the fallback chain (vtol_mj.fallback).
+#: exact solve (vtol_mj.control.checked.CheckedMpc), or a link of the fallback chain (vtol_mj.control.fallback).
 FALLBACK_KINDS = ("exact", "shifted", "lqr", "hover")
 
 
@@ -105,7 +108,7 @@ class Recorder:
     def sample(self, trace: Trace, k: int, steps: slice) -> None:
         """Called after sample ``k`` and its physics steps ``steps`` are filled in ``trace``."""
 
-    def end(self, summary: dict[str, Any]) -> None:
+    def end(self, summary: Summary) -> None:
         """Called once with the summary, however the run ended."""
 
 

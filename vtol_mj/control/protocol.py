@@ -1,0 +1,95 @@
+"""Fly your own controller: what the harness gives a controller each sample and what it returns.
+
+A controller is a class, named in a scenario as ``controller.solver = "module:Class"`` (an
+installed module, or a ``module.py`` beside the scenario file) or registered under a name in the
+``vtol_mj.controllers`` entry-point group. The harness builds it once, ``Class(context)``, with
+a :class:`Context`, then calls it at every MPC sample with an :class:`Observation` and flies what
+it returns (a length-4 array), according to its class attribute ``output``:
+
+* ``output = "v"`` — the input of the linear-equivalent chains (snap of x, y, z [m/s^4], yaw
+  acceleration [rad/s^2]), held over the sample and turned into thrust and torques at every
+  physics step by the DFL law: the cascade of the paper with your controller in the MPC's place.
+  Its one-step plan is checked like the built-in MPCs' (exact margins, the fallback chain of
+  :mod:`vtol_mj.control.fallback` replaces a non-finite input).
+* ``output = "u"`` — the actuator command ``[thrust N, u2, u3, u4]`` (torques ``d * u_i``),
+  clipped to the actuators' ranges and held over the sample.
+
+Either way the run gets the same clearance metrics at every physics step, the same logs, and a
+place in ``vtol-mj report``, ``bench`` and ``sweep``. See ``scenarios/clipped_lqr.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+from ..model.problem import MpcProblem
+from ..model.safety import Spheres
+from ..model.vehicle import VehiclePreset
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a controller is built from (once per run).
+
+    Attributes
+    ----------
+    problem : MpcProblem
+        The scenario's MPC description: ``delta`` (sample time), ``horizon``, ``A`` and ``B``
+        (the exact discretization of the chains), ``Q``, ``R``, the LQR gain ``K``, input and
+        state bounds, ``safety``, ``gamma`` and the constrained (inflated) spheres.
+    vehicle : VehiclePreset
+        Mass, arm length, inertia and actuator ranges of the controller's model.
+    ctrl_range : ndarray (4, 2)
+        The actuators' ranges as compiled into the MuJoCo model.
+    obstacles : Spheres
+        The real obstacles.
+    """
+
+    problem: MpcProblem
+    vehicle: VehiclePreset
+    ctrl_range: np.ndarray
+    obstacles: Spheres
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a controller receives at each MPC sample.
+
+    Attributes
+    ----------
+    t : float
+        Simulated time [s].
+    x : ndarray (12,)
+        The measured plant state ``[p, (phi, theta, psi), v (world), omega (body)]`` (with the
+        scenario's feedback noise and sensing delay; yaw unwrapped continuously).
+    z : ndarray (14,)
+        ``Phi(xbar)`` of the measured state: the linearizing coordinates (x, y, z to 3rd
+        derivative, psi and psi').
+    z_ref : ndarray (14,)
+        The goal in ``z`` coordinates (every derivative zero).
+    goal : ndarray (3,)
+        The goal position [m].
+    obstacles, constrained : Spheres
+        The real obstacles, and the same enlarged by the vehicle's bounding radius (what a
+        constraint must keep the centre of mass out of).
+    """
+
+    t: float
+    x: np.ndarray
+    z: np.ndarray
+    z_ref: np.ndarray
+    goal: np.ndarray
+    obstacles: Spheres
+    constrained: Spheres
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """A user's controller (module docstring): built as ``Class(context)``, called each sample."""
+
+    output: Literal["v", "u"]
+
+    def __call__(self, obs: Observation) -> np.ndarray: ...

@@ -1,0 +1,1 @@
+"""Run logs: the MCAP channels, the writer process, the reader, the Rerun recording."""

@@ -1,0 +1,149 @@
+"""The channels of a run's MCAP log, named once: topics, schemas, and how a sample is packed.
+
+Channels of ``DIR/run.mcap`` (log time = simulated time):
+
+=====================  =========================  ==========================================
+topic                  schema                     rate and content
+=====================  =========================  ==========================================
+``/vehicle/pose``      ``foxglove.PoseInFrame``   every physics step: CoM position, attitude
+``/scene/obstacles``   ``foxglove.SceneUpdate``   once at t = 0: spheres (real and
+                                                  constrained radius), start and goal
+``/mpc/plan``          ``foxglove.SceneUpdate``   every MPC sample: the predicted path
+``/vtol/control``      ``vtol_mj.ControlSample``  every MPC sample: the full controller record
+                       (JSON Schema)              and the sample's physics steps (controls,
+                                                  contacts)
+``/vtol/run``          ``vtol_mj.RunEvent``       ``begin`` at t = 0 (geometry), ``end`` at the
+                       (JSON Schema)              last step (timing, reason, summary)
+=====================  =========================  ==========================================
+
+Metadata records: ``scenario`` (the file's text), ``config`` (the resolved configuration),
+``versions`` (packages), ``run`` (git commit, seed, recording id).
+
+:class:`McapRecorder` streams a run to a writer process (serialization there costs the
+closed loop almost nothing); the writer ignores SIGINT/SIGTERM and always finalizes the file
+when the run ends, however it ends (or when the run's process dies). The ``.rrd`` is then
+made by the writer from the same records: opened when the run begins (:class:`RrdFile`),
+finished when it ends — the code ``vtol-mj replay`` runs on a finished MCAP, so an old log
+gives the same recording.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..sim.trace import FALLBACK_KINDS
+
+POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
+FRAME = "world"
+PACKAGES = ("mujoco", "dm-control", "numpy", "scipy", "casadi", "osqp", "mcap", "mcap-protobuf-support",
+            "foxglove-schemas-protobuf", "rerun-sdk", "pydantic", "vtol-mj")
+
+#: JSON Schemas of the two typed channels (MCAP ``jsonschema`` encoding).
+CONTROL_SCHEMA = {
+    "title": "vtol_mj.ControlSample",
+    "description": "One MPC sample of the MPC-CBF-DFL cascade and the physics steps it covered.",
+    "type": "object",
+    "properties": {
+        "k": {"type": "integer"}, "t": {"type": "number", "description": "sample time [s]"},
+        "xbar": {"type": "array", "items": {"type": "number"}, "description": "true extended state (14)"},
+        "z": {"type": "array", "items": {"type": "number"}, "description": "z = Phi(xbar) read by the MPC (14)"},
+        "v": {"type": "array", "items": {"type": "number"}, "description": "MPC input, held over the sample (4)"},
+        "u": {"type": "array", "items": {"type": "number"}, "description": "thrust [N], u2..u4 [N] (4)"},
+        "center_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
+        "geometric_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
+        "margin": {"type": "array", "items": {"type": "number"}, "description": "first-stage safety margin [m^2]"},
+        "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
+        "violation": {"type": "number"}, "prediction_error": {"type": ["number", "null"]},
+        "ok": {"type": "boolean"}, "used_slack": {"type": "boolean"}, "status": {"type": "string"},
+        "fallback": {"type": "string", "enum": ["", *FALLBACK_KINDS],
+                     "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain"},
+        "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
+        "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
+        "solve_time": {"type": "number", "description": "[s]"}, "step_time": {"type": "number", "description": "[s]"},
+        "physics_ctrl": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+        "physics_contacts": {"type": "array", "items": {"type": "integer"}},
+    },
+}
+RUN_SCHEMA = {
+    "title": "vtol_mj.RunEvent",
+    "description": "Begin and end of a run.",
+    "type": "object",
+    "properties": {"event": {"type": "string", "enum": ["begin", "end"]}},
+}
+
+
+def to_ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+def tolist(x):
+    """orjson's fallback: arrays it does not take directly (not C-contiguous) as lists."""
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(f"not JSON serializable: {type(x).__name__}")
+
+
+def plain(x):
+    """JSON-ready: arrays to lists, non-finite floats to null."""
+    if isinstance(x, np.ndarray):
+        if x.dtype.kind == "f" and not np.isfinite(x).all():
+            return plain(x.tolist())
+        return x.tolist()
+    if isinstance(x, (list, tuple)):
+        return [plain(v) for v in x]
+    if isinstance(x, dict):
+        return {k: plain(v) for k, v in x.items()}
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def versions() -> dict[str, str]:
+    out = {"python": sys.version.split()[0]}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+#: Control-rate float fields of a sample, in packing order, with their width (o: per obstacle).
+FLOATS = (("t", 1), ("xbar", 14), ("z", 14), ("v", 4), ("u", 4), ("center_clearance", "o"),
+           ("geometric_clearance", "o"), ("margin", "o"), ("slack", "o"), ("violation", 1),
+           ("prediction_error", 1), ("solve_time", 1), ("step_time", 1))
+
+
+def unpack(packed: tuple, o: int) -> dict[str, Any]:
+    """The record of one sample from :meth:`McapRecorder.sample`'s packed form."""
+    floats, physics, plan, (k, ok, used_slack, terminal_cbf, status, iterations, qp_iterations, fallback) = packed
+    rec: dict[str, Any] = {"k": k}
+    at = 0
+    for name, width in FLOATS:
+        n = o if width == "o" else width
+        rec[name] = floats[at] if width == 1 else floats[at : at + n]
+        at += n
+    rec.update(ok=ok, used_slack=used_slack, fallback=fallback, terminal_cbf=terminal_cbf, status=status,
+               iterations=iterations,
+               qp_iterations=qp_iterations, plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8],
+               physics_ctrl=physics[:, 8:12], physics_contacts=physics[:, 12].astype(int))
+    return rec

@@ -1,0 +1,282 @@
+"""The log writer: :class:`McapRecorder` streams a run to a separate writer process, which writes
+``run.mcap`` and, from the same records, ``run.rrd``.
+
+The writer ignores SIGINT/SIGTERM and always finalizes the file when the run ends, however it
+ends (or when the run's process dies). The ``.rrd`` is opened when the run begins
+(:class:`~vtol_mj.io.rerun.RrdFile`) and finished when it ends — the code ``vtol-mj replay``
+runs on a finished MCAP, so an old log gives the same recording.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import uuid
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import orjson
+
+from ..sim.trace import Recorder, Trace
+from .channels import (CONTROL, CONTROL_SCHEMA, FLOATS, FRAME, OBSTACLES, PLAN, POSE, RUN, RUN_SCHEMA, git_commit,
+                       plain, to_ns, tolist, unpack, versions)
+from .reader import trace_of_records
+from .rerun import RrdFile
+
+if TYPE_CHECKING:
+    from ..sim.metrics import Summary
+
+
+class _McapFile:
+    """The MCAP writer proper (runs in the writer process)."""
+
+    def __init__(self, path: Path, begin: dict[str, Any]):
+        from mcap.writer import CompressionType, Writer
+        from mcap_protobuf.schema import register_schema
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+        from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+        self._file = open(path, "wb")
+        self.w = Writer(self._file, compression=CompressionType.ZSTD)
+        self.w.start(profile="", library="vtol-mj")
+        self._pose_msg = PoseInFrame(frame_id=FRAME)
+        self._SceneUpdate = SceneUpdate
+        pose_schema = register_schema(self.w, PoseInFrame)
+        scene_schema = register_schema(self.w, SceneUpdate)
+
+        def json_channel(topic, schema):
+            sid = self.w.register_schema(schema["title"], "jsonschema", json.dumps(schema).encode())
+            return self.w.register_channel(topic, "json", sid)
+
+        self.ch = {
+            POSE: self.w.register_channel(POSE, "protobuf", pose_schema),
+            OBSTACLES: self.w.register_channel(OBSTACLES, "protobuf", scene_schema),
+            PLAN: self.w.register_channel(PLAN, "protobuf", scene_schema),
+            CONTROL: json_channel(CONTROL, CONTROL_SCHEMA),
+            RUN: json_channel(RUN, RUN_SCHEMA),
+        }
+        meta = {**begin["metadata"], "versions": versions()}
+        meta["run"] = {**meta["run"], "git_commit": git_commit()}
+        for name, data in meta.items():
+            self.w.add_metadata(name, data)
+        self._json(RUN, 0.0, {"event": "begin", **begin["event"]})
+        self._obstacles(begin["event"])
+
+    def _add(self, topic: str, t: float, data: bytes) -> None:
+        ns = to_ns(t)
+        self.w.add_message(self.ch[topic], log_time=ns, data=data, publish_time=ns)
+
+    def _json(self, topic: str, t: float, record: dict) -> dict:
+        """Log ``record`` as JSON (orjson: arrays as lists, non-finite numbers as null); returns it."""
+        self._add(topic, t, orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY, default=tolist))
+        return record
+
+    def _obstacles(self, ev: dict) -> None:
+        msg = self._SceneUpdate()
+        ent = msg.entities.add(id="obstacles", frame_id=FRAME)
+        for c, r, rc in zip(ev["obstacle_centers"], ev["obstacle_radii"], ev["constrained_radii"]):
+            for radius, alpha in ((r, 0.8), (rc, 0.15)):
+                s = ent.spheres.add()
+                s.pose.position.x, s.pose.position.y, s.pose.position.z = c
+                s.pose.orientation.w = 1.0
+                s.size.x = s.size.y = s.size.z = 2.0 * radius
+                s.color.r, s.color.g, s.color.b, s.color.a = 0.85, 0.3, 0.2, alpha
+        for p, (r, g, b) in ((ev["goal"], (0.2, 0.8, 0.3)), (ev["start_pose"][:3], (0.3, 0.5, 0.9))):
+            s = ent.spheres.add()
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = p
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = 0.15
+            s.color.r, s.color.g, s.color.b, s.color.a = r, g, b, 1.0
+        self._add(OBSTACLES, 0.0, msg.SerializeToString())
+
+    def sample(self, rec: dict) -> None:
+        m = self._pose_msg
+        stamp, position, q, channel = m.timestamp, m.pose.position, m.pose.orientation, self.ch[POSE]
+        times = np.round(rec.pop("physics_t") * 1e9).astype(np.int64).tolist()
+        for ns, p in zip(times, rec.pop("physics_pose").tolist()):  # plain floats: set fastest
+            stamp.seconds, stamp.nanos = divmod(ns, 1_000_000_000)
+            position.x, position.y, position.z, q.w, q.x, q.y, q.z = p
+            self.w.add_message(channel, log_time=ns, data=m.SerializeToString(), publish_time=ns)
+        plan = self._SceneUpdate()
+        line = plan.entities.add(id="plan", frame_id=FRAME).lines.add(type=0, thickness=0.03, scale_invariant=False)
+        line.pose.orientation.w = 1.0
+        line.color.r, line.color.g, line.color.b, line.color.a = 0.2, 0.6, 1.0, 1.0
+        for p in rec.pop("plan"):
+            line.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
+        plan.entities[0].timestamp.seconds, plan.entities[0].timestamp.nanos = divmod(to_ns(rec["t"]), 1_000_000_000)
+        self._add(PLAN, rec["t"], plan.SerializeToString())
+        return self._json(CONTROL, rec["t"], rec)
+
+    def end(self, t: float, record: dict) -> None:
+        self._json(RUN, t, {"event": "end", **record})
+        self.w.finish()
+        self._file.close()
+
+
+def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
+    """Writer process: the MCAP from the stream on stdin, and the .rrd from the same records.
+
+    Messages are pickled ``(kind, payload)`` pairs: ``begin``, ``sample`` ..., ``end``. The
+    recording is opened at ``begin`` (Rerun's import and first calls run while the run does)
+    and finished from the collected samples at the end. The outcome (an error string or None)
+    is pickled to stdout when both files are done.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when to stop; we always finalize
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    stream = sys.stdin.buffer
+    f, rrd, begin, end, records, t_phys, poses, plans = None, None, None, None, [], [], [], []
+    error = rrd_error = None
+    try:
+        while True:
+            try:
+                kind, payload = pickle.load(stream)
+            except EOFError:
+                break
+            if kind == "begin":
+                begin = payload
+                f = _McapFile(Path(mcap_path), payload)
+                if rrd_path is not None:
+                    try:
+                        rrd = RrdFile(begin["event"], rrd_path)
+                    except Exception as err:  # noqa: BLE001 - the MCAP goes on without it
+                        rrd_error = f"rerun recording: {type(err).__name__}: {err}"
+            elif kind == "sample":
+                payload = unpack(payload, len(begin["event"]["obstacle_radii"]))
+                t_phys.append(payload["physics_t"])
+                poses.append(payload["physics_pose"])
+                plans.append(payload["plan"])
+                records.append(f.sample(payload))
+            elif kind == "end":
+                end = payload
+                break
+    except Exception as err:  # noqa: BLE001 - keep what was written, finalize, report
+        error = f"log writer: {type(err).__name__}: {err}"
+    finally:
+        if f is not None:
+            f.end(float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
+                  end or {"reason": "the run's process ended without an end record"})
+    if rrd is not None:
+        try:
+            if error is not None:
+                raise RuntimeError("the log is incomplete")
+            rrd.finish(trace_of_records(begin["event"], records, np.concatenate(t_phys) if t_phys else np.zeros(0),
+                              np.concatenate(poses) if poses else np.zeros((0, 7)), np.array(plans)))
+        except Exception as err:  # noqa: BLE001
+            rrd_error = f"rerun recording: {type(err).__name__}: {err}"
+            rrd.discard()
+    error = error or rrd_error
+    pickle.dump(error, sys.stdout.buffer)
+    sys.stdout.buffer.flush()
+    # Both files are closed: skip the interpreter's teardown (Rerun's runtime and atexit hooks
+    # cost the run's tail tens of milliseconds, measured).
+    os._exit(0)
+
+
+class McapRecorder(Recorder):
+    """Records a run to ``directory/run.mcap`` (and ``run.rrd`` unless ``rrd=False``).
+
+    The files are written by a separate Python process (``python -m vtol_mj.io.writer``) fed
+    through a pipe, so serialization runs on another core. The run never waits for the writer
+    (e.g. while it is still importing): the pipe is non-blocking and what it cannot take yet is
+    kept and sent at the next sample (a feeder thread instead cost the loop 15 %, measured: its
+    wake-ups hand the GIL back and forth every sample). A failing writer never stops the run:
+    the error is kept in :attr:`error`.
+    """
+
+    def __init__(self, directory: str | Path, *, rrd: bool = True):
+        self.directory = Path(directory)
+        self.mcap_path = self.directory / "run.mcap"
+        self.rrd_path = self.directory / "run.rrd" if rrd else None
+        self.recording_id = str(uuid.uuid4())
+        self.error: str | None = None
+        cmd = [sys.executable, "-m", "vtol_mj.io.writer", str(self.mcap_path)]
+        if rrd:
+            cmd.append(str(self.rrd_path))
+        # One BLAS thread: the writer does no linear algebra, and NumPy's thread pool start-up is CPU
+        # taken from the run.
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
+                                      env=env)
+        self._fd = self._proc.stdin.fileno()
+        if hasattr(fcntl, "F_SETPIPE_SZ"):  # Linux: a larger pipe (1 MiB: about 300 samples) is written less often
+            try:
+                fcntl.fcntl(self._fd, fcntl.F_SETPIPE_SZ, 1 << 20)
+            except OSError:
+                pass
+        os.set_blocking(self._fd, False)
+        self._backlog = bytearray()
+
+    def _push(self) -> None:
+        """Write as much of the backlog as the pipe takes now."""
+        try:
+            while self._backlog:
+                del self._backlog[: os.write(self._fd, self._backlog)]
+        except BlockingIOError:
+            pass
+        except OSError as err:
+            self.error = self.error or f"the log writer stopped ({err})"
+            self._backlog.clear()
+
+    def _send(self, kind: str, payload) -> None:
+        if self.error is None:
+            self._backlog += pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL)
+            self._push()
+
+    def begin(self, info: dict[str, Any]) -> None:
+        sc = info["scenario"]
+        vehicle = info["vehicle"]
+        event = {
+            "recording_id": self.recording_id,
+            "obstacle_centers": sc.spheres.centers, "obstacle_radii": sc.spheres.radii,
+            "constrained_radii": info["constrained"].radii, "inflation": info["inflation"],
+            "bounding_radius": info["scene"].bounding_radius, "goal": list(sc.goal.position),
+            "start_pose": info["start_pose"], "ctrl_range": info["ctrl_range"],
+            "arm_length": vehicle.arm_length, "rotor_radius": vehicle.rotor_radius,
+            "samples": info["samples"], "substeps": info["substeps"], "timestep": sc.physics.timestep,
+        }
+        meta = {  # the writer adds "versions" and the git commit (same environment, off the run's core)
+            "scenario": {"name": sc.name, "text": sc.source_text},
+            "config": {"json": json.dumps(sc.config())},
+            "run": {"seed": str(sc.noise.seed), "recording_id": self.recording_id,
+                    "threads": json.dumps(info.get("threads", []))},
+        }
+        self._send("begin", {"metadata": meta, "event": plain(event)})
+
+    def sample(self, trace: Trace, k: int, steps: slice) -> None:
+        # Packed into three arrays and a tuple: pickling a few arrays costs far less than twenty.
+        floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in FLOATS])
+        physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
+        flags = (k, bool(trace.ok[k]), bool(trace.used_slack[k]), bool(trace.terminal_cbf[k]), trace.status[k],
+                 int(trace.iterations[k]), int(trace.qp_iterations[k]), str(trace.fallback[k]))
+        self._send("sample", (floats, physics, trace.plan_position[k], flags))
+
+    def end(self, summary: Summary) -> None:
+        self._send("end", {"reason": summary.reason, "setup_time_s": summary.setup_time_s,
+                           "wall_time_s": summary.wall_time_s, "summary": summary.as_dict()})
+        self.close()
+
+    def close(self) -> None:
+        """Send what is left, then wait for the writer to finish both files (once)."""
+        if self._proc.returncode is not None:
+            return
+        try:
+            os.set_blocking(self._fd, True)
+            self._push()
+            out, _ = self._proc.communicate(timeout=600)
+            error = pickle.loads(out) if out else "the log writer ended without a report"
+        except (subprocess.TimeoutExpired, pickle.UnpicklingError, EOFError) as err:
+            self._proc.kill()
+            error = f"the log writer did not finish ({type(err).__name__})"
+        except OSError as err:  # the pipe is already closed (close() called twice) or broken
+            error = f"the log writer stopped ({err})"
+        self.error = self.error or error
+
+
+if __name__ == "__main__":  # the log writer process of McapRecorder
+    _writer_main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)

@@ -1,0 +1,87 @@
+"""One controller solution, whatever produced it: the plan the loop flies, checks and logs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .problem import MpcProblem, exact_violation
+from .state import Z_POSITION
+
+
+@dataclass
+class Plan:
+    """One solution of any controller: the cascade's MPC backends, the baselines, a user's controller.
+
+    Attributes
+    ----------
+    v : ndarray (N, 4)
+        The input sequence: for the cascade ``v`` of the chains (snap of x, y, z [m/s^4], yaw
+        acceleration [rad/s^2]); for a direct controller (``nmpc``) the actuator command
+        ``u = [thrust N, u2, u3, u4]``. ``v[0]`` is held over the sample.
+    slack, margin : ndarray (N, n_obs)
+        Slack on the scaled safety rows [m]; exact safety margins of the plan
+        (:func:`~vtol_mj.model.safety.constraint_margin`) [m^2].
+    violation : float
+        Worst exact violation (>= 0) of the safety margins and the state bounds.
+    status : str
+        The solver's word; ``ok`` whether it succeeded.
+    iterations, qp_iterations : int
+        Outer (SCP / IPOPT) and inner (ADMM) iterations.
+    solve_time : float
+        [s].
+    z : ndarray (N+1, 14), optional
+        Predicted chain states from the measured ``z_0`` (the cascade).
+    x : ndarray (N+1, 12), optional
+        Predicted rigid-body states from the measured ``x_0`` (a direct controller).
+    terminal_slack : float
+        Largest slack on the bound and terminal rows.
+    softened : bool
+        The hard problem failed and a softened one was solved (even if its slack came out 0).
+    fallback : str
+        "" for the solver's own plan, else what replaced it
+        (:data:`~vtol_mj.sim.trace.FALLBACK_KINDS`: ``exact``, the checked path's exact solve, or a
+        link of :class:`~vtol_mj.control.fallback.FallbackChain`).
+    """
+
+    v: np.ndarray
+    slack: np.ndarray
+    margin: np.ndarray
+    violation: float
+    status: str
+    iterations: int
+    qp_iterations: int
+    solve_time: float
+    ok: bool
+    z: np.ndarray | None = None
+    x: np.ndarray | None = None
+    terminal_slack: float = 0.0
+    softened: bool = False
+    fallback: str = ""
+
+    @property
+    def used_slack(self) -> bool:
+        """Whether the constraints (safety, bounds or terminal) could only be met with slack."""
+        return bool(self.softened or self.slack.max(initial=0.0) > 0.0 or self.terminal_slack > 0.0)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """The planned path ``p_0..p_N`` (N+1, 3)."""
+        return self.z[:, list(Z_POSITION)] if self.z is not None else self.x[:, :3]
+
+
+def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shift a cascade plan by one sample, extending it with the LQR gain (terminal law)."""
+    v_last = np.clip(-problem.K @ (plan.z[-1] - z_ref), problem.v_min, problem.v_max)
+    z = np.vstack([plan.z[1:], problem.A @ plan.z[-1] + problem.B @ v_last])
+    v = np.vstack([plan.v[1:], v_last])
+    return z, v
+
+
+def one_step_plan(problem: MpcProblem, z0: np.ndarray, v: np.ndarray, **fields) -> Plan:
+    """The plan of a controller that gives one input ``v`` (4,) and no horizon (the CBF-QP filter, a
+    user's ``"v"`` controller): ``z = [z_0, A_d z_0 + B_d v]`` with its exact margins."""
+    z = np.vstack([z0, problem.A @ z0 + problem.B @ v])
+    margin, violation = exact_violation(problem, z)
+    return Plan(v[None, :], np.zeros_like(margin), margin, violation, z=z, **fields)

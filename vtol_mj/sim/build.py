@@ -1,0 +1,78 @@
+"""The one wiring: a validated scenario to its scene, plant, MPC problem and controller.
+
+Used by :func:`vtol_mj.sim.runner.run`, the tests, the report and the bench, so that nothing
+assembles a controller by hand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ..control.cascade import Cascade, Direct
+from ..control.registry import controller_for
+from ..model.dfl import DFL
+from ..model.problem import MpcProblem, build_problem
+from ..model.safety import Spheres
+from ..model.vehicle import PRESETS, VehiclePreset
+from .plant import Plant
+from .scenario import Scenario
+from .scene import Scene, compose
+
+
+@lru_cache(maxsize=8)
+def dfl_for(vehicle: VehiclePreset) -> DFL:
+    """The compiled DFL of a vehicle (derivation and C build take about a second)."""
+    return DFL(vehicle)
+
+
+def scene_for(sc: Scenario) -> Scene:
+    """The MuJoCo scene of a scenario: its vehicle preset and real obstacles."""
+    return compose(PRESETS[sc.vehicle.preset], sc.spheres, timestep=sc.physics.timestep,
+                   floor_height=sc.physics.floor_height, motor_tau=sc.disturbance.motor_tau)
+
+
+def constrained_spheres(sc: Scenario, scene: Scene) -> tuple[float, Spheres]:
+    """The inflation (the vehicle's bounding radius, when ``controller.inflate``) and the spheres the
+    MPC keeps the centre of mass out of."""
+    inflation = scene.bounding_radius if sc.controller.inflate else 0.0
+    return inflation, Spheres(sc.spheres.centers, sc.spheres.radii + inflation)
+
+
+def problem_for(sc: Scenario, scene: Scene | None = None) -> MpcProblem:
+    """The scenario's :class:`~vtol_mj.model.problem.MpcProblem` (obstacles inflated as flown)."""
+    return build_problem(sc.controller.mpc_settings(), constrained_spheres(sc, scene or scene_for(sc))[1])
+
+
+@dataclass(eq=False)
+class Setup:
+    """Everything a run is built from."""
+
+    scenario: Scenario
+    vehicle: VehiclePreset
+    scene: Scene
+    plant: Plant
+    inflation: float
+    problem: MpcProblem
+    controller: Cascade | Direct
+
+
+def build(sc: Scenario) -> Setup:
+    """Scene and plant (with the plant-side mass and inertia mismatch), problem, controller."""
+    vehicle = PRESETS[sc.vehicle.preset]
+    scene = scene_for(sc)
+    plant = Plant(scene)
+    dist = sc.disturbance
+    plant.scale_inertia(1.0 + dist.mass_error_percent / 100.0, 1.0 + dist.inertia_error_percent / 100.0)
+    inflation, constrained = constrained_spheres(sc, scene)
+    problem = build_problem(sc.controller.mpc_settings(), constrained)
+    controller = controller_for(
+        sc.controller.solver, dfl=dfl_for(vehicle), problem=problem, vehicle=vehicle,
+        ctrl_range=plant.ctrl_range(), obstacles=sc.spheres, goal_position=sc.goal.position,
+        goal_yaw=sc.goal.yaw, start_yaw=sc.start.yaw, max_slack=sc.controller.max_slack,
+        search_dir=sc.source_dir or None,
+    )
+    plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
+    return Setup(sc, vehicle, scene, plant, inflation, problem, controller)

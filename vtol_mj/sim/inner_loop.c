@@ -1,0 +1,51 @@
+/* The physics-rate loop of one MPC sample, for vtol_mj.sim.inner.CompiledSubsteps.
+
+   CasADi's C of vtol_step_law (vtol_mj.model.dfl.DFL.step_fn: read the pose into xbar with the
+   yaw unwrapped, the regularity guard, the held DFL law, the thrust integrator) is prepended to
+   this file, which adds only what runs around it: MuJoCo's step and the records. */
+#include <string.h>
+#include <time.h>
+#include <mujoco/mujoco.h>
+
+static double now(void) {
+  struct timespec ts;
+  clock_gettime(CLOCK_MONOTONIC, &ts);
+  return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+/* n physics steps of the cascade. xbar (14, in/out): the controller's extended state (thrust
+   states and unwrapped yaw kept across calls). geom_kind: 1 vehicle, 2 obstacle, else 0.
+   Returns the number of steps done, or -(j + 1) if Abar is singular before step j (not taken;
+   xbar then holds the state read, for the error message). */
+int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int n, double h, const double* v,
+                  double* xbar, const unsigned char* geom_kind, double* w, long long* iw, double* t_out,
+                  double* pose_out, double* qvel_out, double* ctrl_out, long long* contacts_out,
+                  double* law_time) {
+  double out[34], hh = h;
+  const casadi_real* arg[5] = {d->qpos + qa, d->qvel + va, xbar, v, &hh};
+  casadi_real* res[1] = {out};
+  for (int j = 0; j < n; j++) {
+    double t0 = now();
+    vtol_step_law(arg, res, iw, w, 0);
+    if (!(out[32] != 0.0 && out[33] != 0.0)) {
+      memcpy(xbar, out + 4, 14 * sizeof(double));
+      return -(j + 1);
+    }
+    memcpy(xbar, out + 18, 14 * sizeof(double));
+    for (int i = 0; i < 4; i++) d->ctrl[i] = out[i];
+    *law_time += now() - t0;
+    for (int i = 0; i < 4; i++) ctrl_out[4 * j + i] = d->ctrl[i];
+    mj_step(m, d);
+    t_out[j] = d->time;
+    for (int i = 0; i < 7; i++) pose_out[7 * j + i] = d->qpos[qa + i];
+    for (int i = 0; i < 6; i++) qvel_out[6 * j + i] = d->qvel[va + i];
+    long long c = 0;
+    for (int i = 0; i < d->ncon; i++) {
+      int g1 = d->contact[i].geom[0], g2 = d->contact[i].geom[1];
+      if (g1 >= 0 && g2 >= 0 &&
+          ((geom_kind[g1] == 1 && geom_kind[g2] == 2) || (geom_kind[g1] == 2 && geom_kind[g2] == 1))) c++;
+    }
+    contacts_out[j] = c;
+  }
+  return n;
+}

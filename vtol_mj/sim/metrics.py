@@ -1,0 +1,161 @@
+"""What a run measured: the typed :class:`Summary` and :func:`summarize`, which computes it.
+
+Safety is measured at **every physics step**: centre clearance ``||p - c|| - r`` (real radii)
+and geometric clearance (MuJoCo's ``mj_geomDistance`` between the vehicle's collision geoms and
+each obstacle) on every recorded pose, and MuJoCo's vehicle-obstacle contacts counted after each
+step. :func:`summarize` is also what ``vtol-mj replay --summary`` runs on a trace read back from
+a log, so both give the same numbers. ``summary.json`` is :meth:`Summary.as_dict`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from enum import Enum
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..model.vehicle import PRESETS
+from .plant import Plant
+from .scenario import Scenario
+from .trace import FALLBACK_KINDS, Trace
+
+
+class Outcome(str, Enum):
+    """How a run ended, checked in this order: ``aborted`` (a ``reason`` says why), ``collided``
+    (any contact or negative geometric clearance), ``reached`` (``time_to_goal`` exists), ``timeout``."""
+
+    ABORTED = "aborted"
+    COLLIDED = "collided"
+    REACHED = "reached"
+    TIMEOUT = "timeout"
+
+
+@dataclass(frozen=True)
+class TimeStats:
+    """Median, 95th and 99th percentile and maximum of a per-sample time [ms] (None: no sample)."""
+
+    median: float | None
+    p95: float | None
+    p99: float | None
+    max: float | None
+
+    @classmethod
+    def of(cls, seconds: np.ndarray) -> TimeStats:
+        if len(seconds) == 0:
+            return cls(None, None, None, None)
+        ms = 1e3 * np.asarray(seconds)
+        return cls(float(np.median(ms)), float(np.percentile(ms, 95)), float(np.percentile(ms, 99)), float(ms.max()))
+
+
+@dataclass(frozen=True)
+class Summary:
+    """A run's summary; the README's table explains every field (its units and how it is measured)."""
+
+    scenario: str
+    vehicle: str
+    safety: str
+    solver: str
+    horizon: int
+    gamma: float
+    dt: float
+    inflate: bool
+    inflation: float
+    noise_variance: float
+    noise_variances: list[float]
+    disturbance: dict[str, Any]
+    seed: int
+    outcome: Outcome
+    reason: str | None
+    min_center_clearance: float | None
+    min_geometric_clearance: float | None
+    contacts: int
+    final_position_error: float
+    time_to_goal: float | None
+    step_time_ms: TimeStats
+    solve_time_ms: TimeStats
+    max_prediction_error: float
+    max_constraint_violation: float
+    max_slack: float
+    failed_solves: int
+    slack_steps: int
+    fallbacks: int
+    fallback_kinds: dict[str, int]
+    terminal_horizon: int
+    terminal_cbf_failures: int
+    max_thrust: float | None
+    max_torque: list[float] | None
+    saturated_steps: int
+    samples: int
+    physics_steps: int
+    physics_timestep: float
+    simulated_time_s: float
+    setup_time_s: float
+    wall_time_s: float
+    real_time_factor: float | None
+    vtol_mj_version: str = __version__
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain data, the keys of ``summary.json`` (the outcome as its string)."""
+        d = dataclasses.asdict(self)
+        d["outcome"] = self.outcome.value
+        return d
+
+
+def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, inflation: float,
+              setup_time: float, wall_time: float) -> Summary:
+    """The summary of a (possibly truncated) trace."""
+    c, o = sc.controller, sc.spheres.count
+    poses = np.vstack([trace.start_pose, trace.pose])
+    positions, quaternions = poses[:, :3], poses[:, 3:]
+    times = np.concatenate([[0.0], trace.t_physics])
+    goal = np.array(sc.goal.position)
+    final_error = float(np.linalg.norm(positions[-1] - goal))
+    outside = np.flatnonzero(np.linalg.norm(positions - goal, axis=1) > sc.goal.tolerance)
+    time_to_goal = None  # first time within tolerance and staying there until the end
+    if reason is None and len(trace.t_physics) and final_error <= sc.goal.tolerance:
+        time_to_goal = float(times[outside[-1] + 1]) if len(outside) else 0.0
+    min_center = float(plant.center_clearance(positions).min()) if o else None
+    min_geom = float(plant.min_geometric_clearance(positions, quaternions).min()) if o else None
+    lo, hi = plant.ctrl_range().T
+    saturated = int(np.count_nonzero(np.any((trace.ctrl < lo) | (trace.ctrl > hi), axis=1)))
+    contact_steps = int(np.count_nonzero(trace.contacts))
+    d = PRESETS[sc.vehicle.preset].arm_length
+    applied = trace.ctrl[np.all(np.isfinite(trace.ctrl), axis=1)]  # MuJoCo refuses a non-finite control
+    torques = d * np.abs(applied[:, 1:])
+    if reason is not None:
+        outcome = Outcome.ABORTED
+    elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
+        outcome = Outcome.COLLIDED
+    elif time_to_goal is not None:
+        outcome = Outcome.REACHED
+    else:
+        outcome = Outcome.TIMEOUT
+    sim_time = len(trace.t_physics) * sc.physics.timestep
+    pred = trace.prediction_error[np.isfinite(trace.prediction_error)]
+
+    def worst(a):
+        return float(np.max(a, initial=0.0))
+
+    return Summary(
+        scenario=sc.name, vehicle=sc.vehicle.preset, safety=c.safety, solver=c.solver, horizon=c.horizon,
+        gamma=c.gamma, dt=c.dt, inflate=c.inflate, inflation=inflation, noise_variance=sc.noise.variance,
+        noise_variances=sc.noise.variances().tolist(), disturbance=sc.disturbance.model_dump(mode="json"),
+        seed=sc.noise.seed, outcome=outcome, reason=reason, min_center_clearance=min_center,
+        min_geometric_clearance=min_geom, contacts=contact_steps, final_position_error=final_error,
+        time_to_goal=time_to_goal, step_time_ms=TimeStats.of(trace.step_time),
+        solve_time_ms=TimeStats.of(trace.solve_time), max_prediction_error=worst(pred),
+        max_constraint_violation=worst(trace.violation), max_slack=worst(trace.slack),
+        failed_solves=int(np.count_nonzero(~trace.ok)), slack_steps=int(np.count_nonzero(trace.used_slack)),
+        fallbacks=int(np.count_nonzero(trace.fallback != "")),
+        fallback_kinds={kind: int(np.count_nonzero(trace.fallback == kind)) for kind in FALLBACK_KINDS},
+        terminal_horizon=c.terminal_horizon,
+        terminal_cbf_failures=int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
+        max_thrust=float(applied[:, 0].max()) if len(applied) else None,
+        max_torque=torques.max(axis=0).tolist() if len(applied) else None, saturated_steps=saturated,
+        samples=len(trace.t), physics_steps=len(trace.t_physics), physics_timestep=sc.physics.timestep,
+        simulated_time_s=sim_time, setup_time_s=setup_time, wall_time_s=wall_time,
+        real_time_factor=sim_time / wall_time if wall_time > 0 else None,
+    )

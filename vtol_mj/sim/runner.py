@@ -1,0 +1,165 @@
+"""The closed loop: scenario -> (scene, plant, controller) -> a trace and its summary.
+
+The loop owns the timing: ``substeps = dt / timestep`` physics steps per MPC sample. At each
+sample the controller reads the (noisy, possibly delayed) state; at each physics step its
+physics-rate law drives the actuators (:mod:`vtol_mj.sim.inner`). Every pose is kept, so the
+safety metrics of :func:`~vtol_mj.sim.metrics.summarize` are measured at the physics rate.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.dfl import SingularDecouplingError
+from ..model.readout import pose_to_state
+from .build import Setup, build
+from .inner import substeps_for
+from .metrics import Summary, summarize
+from .scenario import Scenario, ScenarioError, with_overrides
+from .threads import single_threaded, thread_settings
+from .trace import Recorder, Trace
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunResult:
+    """A run's summary, its scenario and its :class:`Trace` (whose arrays are also attributes)."""
+
+    summary: Summary
+    scenario: Scenario
+    trace: Trace
+
+    def __getattr__(self, name):
+        trace = self.__dict__.get("trace")
+        if trace is None or name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(trace, name)
+
+
+class _Abort(Exception):
+    pass
+
+
+def _state_at(j: int, tr: Trace, velocity: np.ndarray) -> np.ndarray:
+    """The plant state ``x`` (12) after ``j`` physics steps (before the first: the start, at rest)."""
+    pose, qvel = (tr.pose[j - 1], velocity[j - 1]) if j > 0 else (tr.start_pose, np.zeros(6))
+    return pose_to_state(pose, qvel)
+
+
+def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None,
+        recorder: Recorder | None = None, stop: Callable[[], str | None] | None = None,
+        compiled: bool = True, **overrides) -> RunResult:
+    """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.sim.scenario.OVERRIDES`.
+
+    Raises :class:`~vtol_mj.sim.scenario.ScenarioError` before anything runs if the scenario
+    cannot be flown (e.g. the airframe starts inside an obstacle). Once running, every
+    ending — including Ctrl-C, ``stop()`` returning a reason (checked at every sample; what
+    a signal handler should use, since an exception raised from a handler can land in a
+    finalizer and be lost) and unexpected errors — gives a result with ``outcome``
+    ``aborted`` and a ``reason``, and the recorder is always ended. ``compiled=False`` runs the
+    physics-rate loop in Python (:mod:`vtol_mj.sim.inner`; the same trajectory, slower). Every
+    thread pool is held at one thread for the whole run (:mod:`vtol_mj.sim.threads`).
+    """
+    sc = with_overrides(scenario, **overrides) if overrides else scenario
+    with single_threaded():
+        setup_start = time.perf_counter()
+        setup = build(sc)
+        plant = setup.plant
+        start_pose = plant.pose().copy()
+        for j in range(sc.spheres.count):
+            if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
+                raise ScenarioError(f"start.position: the vehicle's collision geometry intersects obstacles.{j} "
+                                    f"(clearance {g:.3f} m)")
+        recorder = recorder or Recorder()
+        n = int(round(sc.duration / sc.controller.dt))
+        recorder.begin({
+            "scenario": sc, "vehicle": setup.vehicle, "scene": setup.scene, "constrained": setup.problem.spheres,
+            "inflation": setup.inflation, "start_pose": start_pose, "ctrl_range": plant.ctrl_range(), "samples": n,
+            "substeps": sc.substeps, "threads": thread_settings(),
+        })
+        setup_time = time.perf_counter() - setup_start
+        # Libraries loaded during the setup (the solvers' plug-ins) are held at one thread too.
+        with single_threaded():
+            trace, reason, wall = _fly(setup, n, start_pose, recorder, progress, stop, compiled)
+        summary = summarize(sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time,
+                            wall_time=wall)
+        recorder.end(summary)
+        return RunResult(summary, sc, trace)
+
+
+def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progress, stop, compiled: bool):
+    """The closed loop proper: ``n`` samples; returns the (truncated) trace, the abort reason or None,
+    and the loop's wall time."""
+    sc, plant, controller = setup.scenario, setup.plant, setup.controller
+    dist = sc.disturbance
+    h, sub, o = plant.timestep, sc.substeps, sc.spheres.count
+    tr = Trace.empty(n, n * sub, o, controller.N, start_pose)
+    velocity = np.full((n * sub, 6), np.nan)  # qvel after each physics step, for a delayed read
+    substeps = substeps_for(plant, controller, tr, velocity, compiled=compiled)
+    delay = dist.sensing_delay_steps
+    rng = np.random.default_rng(sc.noise.seed)
+    gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
+    sigma = np.sqrt(sc.noise.variances())
+    noisy = bool(np.any(sigma > 0))
+    reason = None
+    k = i = 0  # samples and physics steps completed
+    wall_start = time.perf_counter()
+    try:
+        for k in range(n):
+            if stop is not None and (why := stop()):
+                raise _Abort(why)
+            x = plant.state()
+            if not np.all(np.isfinite(x)):
+                raise _Abort("non-finite state read from MuJoCo")
+            if bad := plant.warnings():
+                raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
+            t_step = time.perf_counter()
+            xb_true = controller.read(x)
+            if k > 0:
+                tr.prediction_error[k] = controller.prediction_error(xb_true)
+            sensed = x if delay == 0 else _state_at(i - delay, tr, velocity)
+            z, plan = controller.sample(sensed + sigma * rng.standard_normal(12) if noisy else sensed, plant.time)
+            mpc_time = time.perf_counter() - t_step
+            pose = plant.pose()
+            tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, z, controller.v
+            tr.center_clearance[k] = plant.center_clearance(pose[:3])
+            tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
+            tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
+            tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
+            tr.used_slack[k], tr.fallback[k] = plan.used_slack, plan.fallback
+            tr.terminal_cbf[k] = controller.terminal_cbf(plan)
+            tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
+            tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.positions
+            i0 = i
+            # Wind, piecewise constant over the sample (the controller does not know it).
+            plant.apply_force(np.asarray(dist.wind_force) + dist.gust_amplitude
+                              * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase))
+            done, dfl_time, singular = substeps(i0, sub, h)
+            i += done
+            if not np.all(np.isfinite(tr.ctrl[i0:i])):
+                raise _Abort(f"non-finite control from the DFL law at t = {plant.time:.3f} s")
+            if singular is not None:
+                raise SingularDecouplingError(singular)
+            tr.u[k] = tr.ctrl[i0]
+            tr.step_time[k] = mpc_time + dfl_time
+            recorder.sample(tr, k, slice(i0, i))
+            if progress is not None:
+                progress(k + 1, n)
+        else:
+            k = n
+        if bad := plant.warnings():
+            raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
+    except (SingularDecouplingError, _Abort) as err:
+        reason = str(err)
+    except KeyboardInterrupt as err:
+        reason = f"interrupted ({err})" if str(err) else "interrupted"
+    except Exception as err:  # noqa: BLE001 - a run always ends with a summary and a closed log
+        log.exception("run aborted by an unexpected error")
+        reason = f"{type(err).__name__}: {err}"
+    return tr.truncated(k, i), reason, time.perf_counter() - wall_start

@@ -1,0 +1,1 @@
+"""Studies over many runs: the paper's report, the benchmark, Monte Carlo sweeps."""
