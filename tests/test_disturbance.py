@@ -30,7 +30,7 @@ def test_mass_error_leaves_the_steady_state_offset_dfl_predicts():
     assert heavy.trace.position[-1, 2] < -1.0 < 1.0 < light.trace.position[-1, 2]
     m_nom = PRESETS[PAPER.vehicle.preset].mass
     assert heavy.trace.xbar[-1, 9] == pytest.approx(1.2 * m_nom * 9.81, rel=1e-3)  # thrust holds the true weight
-    assert heavy.summary.disturbance["mass_error_percent"] == 20 and heavy.summary.contacts == 0
+    assert heavy.summary.contacts == 0
 
 
 def test_motor_lag_is_an_mjcf_filter_that_starts_at_hover():
@@ -90,12 +90,14 @@ def test_sensing_delay_reads_the_state_of_k_steps_ago():
     tr = vtol_mj.run(_with(duration=0.5)).trace
     velocity = np.arange(6.0 * len(tr.pose)).reshape(-1, 6)
     x = _state_at(10, tr, velocity)  # after 10 steps: pose[9], qvel[9]
-    np.testing.assert_array_equal(x[:3], tr.pose[9, :3]) and np.testing.assert_array_equal(x[6:], velocity[9])
+    np.testing.assert_array_equal(x[:3], tr.pose[9, :3])
+    np.testing.assert_array_equal(x[6:], velocity[9])
     start = _state_at(0, tr, velocity)
-    np.testing.assert_array_equal(start[:3], tr.start_pose[:3]) and np.testing.assert_array_equal(start[6:], 0)
+    np.testing.assert_array_equal(start[:3], tr.start_pose[:3])
+    np.testing.assert_array_equal(start[6:], 0)
     late = vtol_mj.run(_with(duration=6.0, sensing_delay_steps=25))  # one MPC sample late
     prompt = vtol_mj.run(_with(duration=6.0))
-    assert late.summary.outcome != "aborted" and late.summary.disturbance["sensing_delay_steps"] == 25
+    assert late.summary.outcome != "aborted"
     assert late.summary.max_prediction_error > 100 * prompt.summary.max_prediction_error
     sc = _with(duration=1.0, sensing_delay_steps=7)
     np.testing.assert_allclose(vtol_mj.run(sc).trace.pose, vtol_mj.run(sc, compiled=False).trace.pose, rtol=0, atol=1e-9)

@@ -6,14 +6,18 @@ import pytest
 
 from vtol_mj.sim.plant import Plant
 from vtol_mj.model.safety import Spheres
-from vtol_mj.sim.scene import ACTUATORS, MODEL_PATH, compose
-from vtol_mj.model.vehicle import PAPER
+from vtol_mj.model.vehicle import ACTUATORS, MODEL_PATH, PAPER
+from vtol_mj.sim.scene import compose
 
 ONE_OBSTACLE = Spheres(np.array([[3.0, 0.0, 0.0]]), np.array([1.0]))
 
 
 def test_model_file_holds_the_paper_preset():
+    """The preset read from the MJCF's text equals what MuJoCo compiles from the same file."""
     m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+    assert m.geom("rotor_fl").size[0] == pytest.approx(PAPER.rotor_radius)
+    tip = m.geom("rotor_fl").pos[:2]
+    assert np.linalg.norm(tip) == pytest.approx(PAPER.arm_length, abs=1e-6)  # the rotors sit at the gear's d
     base = m.body("base").id
     assert m.body_mass[base] == pytest.approx(PAPER.mass)
     np.testing.assert_allclose(m.body_inertia[base], PAPER.inertia)
@@ -45,8 +49,11 @@ def test_compose_writes_each_preset(vehicle):
     assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert m.opt.timestep == 0.002
     assert m.opt.gravity[2] == pytest.approx(-9.81)
-    assert len(scene.vehicle_geoms) == 9  # hull, 4 arms, 4 rotors; the nose is visual only
-    assert m.ngeom == 11  # + the obstacle; no floor unless asked
+    assert len(scene.vehicle_geoms) == 9  # hull, 4 arms, 4 rotors; their visual twins and the nose do not collide
+    assert m.ngeom == 20  # + 10 visual geoms + the obstacle; no floor unless asked
+    for name in ("arm_fl", "rotor_rr"):  # visual twins follow the preset
+        np.testing.assert_allclose(m.geom(f"quadrotor/{name}_visual").pos, m.geom(f"quadrotor/{name}").pos)
+        np.testing.assert_allclose(m.geom(f"quadrotor/{name}_visual").size, m.geom(f"quadrotor/{name}").size)
 
 
 def test_floor_only_on_request():
@@ -84,3 +91,15 @@ def test_stepping_with_noisy_controls_raises_no_warning(vehicle):
         plant.step()
     assert plant.warnings() == []
     assert np.all(np.isfinite(plant.state()))
+
+
+def test_scene_file_opens_with_the_paper_vehicle():
+    """models/scene.xml (for the MuJoCo viewer) compiles, shows the visual twins and steps cleanly."""
+    m = mujoco.MjModel.from_xml_path(str(MODEL_PATH.with_name("scene.xml")))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("start").id)
+    for _ in range(250):
+        mujoco.mj_step(m, d)
+    assert not any(w.number for w in d.warning)
+    visual = [g for g in range(m.ngeom) if m.geom_group[g] == 2 and m.geom_bodyid[g] == m.body("base").id]
+    assert len(visual) == 10 and np.linalg.norm(d.qpos[:3] - [7, 7, 1]) < 1e-3

@@ -10,7 +10,8 @@ from vtol_mj.model.state import goal_state
 from vtol_mj.model.dfl import linear_equivalent
 from vtol_mj.model.state import Z_POSITION
 from vtol_mj.control.osqp_mpc import OsqpMpc
-from vtol_mj.model.problem import MpcSettings, build_problem, discretize, terminal_cbf_holds, terminal_constraints
+from vtol_mj.model.problem import (MpcSettings, build_problem, cost, discretize, terminal_cbf_holds,
+                                   terminal_constraints)
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
 
 DT = 0.05
@@ -172,3 +173,20 @@ def test_tie_break_for_a_goal_straight_above():
     d = out - s.centers[0]
     assert np.linalg.norm(d) == pytest.approx(3.0)
     assert d[1] == 0.0 and d[0] == pytest.approx(-3.0 * np.sin(np.deg2rad(5.0)))  # (z, x) turned about +y
+
+
+@pytest.mark.parametrize("terminal_horizon", [0, 5])
+def test_the_qp_minimizes_the_cost(terminal_horizon):
+    """OSQP's condensed objective ``V' H V / 2 + q' V`` is ``cost / 2`` plus a constant, at random V."""
+    pr = build_problem(MpcSettings(dt=DT, horizon=12, safety="cbf", gamma=0.1, terminal_horizon=terminal_horizon),
+                       Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42])))
+    mpc = OsqpMpc(pr)
+    rng = np.random.default_rng(11)
+    z0, z_ref = rng.normal(size=14), goal_state(rng.normal(size=3), 0.3)
+    q = mpc.linear_cost(z0, z_ref)
+    offsets = []
+    for _ in range(5):
+        v = rng.normal(0, 5, (pr.horizon, 4))
+        qp = 0.5 * v.ravel() @ mpc.H @ v.ravel() + q @ v.ravel()
+        offsets.append(cost(pr, mpc.predict(z0, v), v, z_ref) - 2 * qp)
+    np.testing.assert_allclose(offsets, offsets[0], rtol=1e-9, atol=1e-9 * abs(offsets[0]))

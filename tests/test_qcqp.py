@@ -196,3 +196,23 @@ def test_checked_path_falls_back_to_the_exact_solve():
     assert plan.violation < 1e-6 and strict.fast.previous is plan
     ref = IpoptMpc(pr).solve(START, ORIGIN, ORIGIN[P])
     np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=1e-5)
+
+
+def test_the_exact_nlp_minimizes_the_cost():
+    """The IPOPT problem's objective is :func:`cost` (slacks at zero), at random states and inputs."""
+    import casadi as ca
+
+    from vtol_mj.control.ipopt_mpc import exact_nlp
+    from vtol_mj.model.problem import cost
+
+    pr = problem("cbf")
+    N, o = pr.horizon, pr.spheres.count
+    nlp, bounds = exact_nlp(pr)
+    f = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
+    rng = np.random.default_rng(12)
+    n_slack = len(bounds["lbx"]) - N * (14 + 4)
+    for _ in range(5):
+        z, v, z_ref = rng.normal(size=(N + 1, 14)), rng.normal(0, 5, (N, 4)), goal_state(rng.normal(size=3), 0.1)
+        x = np.concatenate([z[1:].ravel(), v.ravel(), np.zeros(n_slack)])
+        p = np.concatenate([z[0], z_ref, np.zeros(N * o), np.zeros(3 * N * o), np.zeros(N * o)])
+        assert float(f(x, p)) == pytest.approx(cost(pr, z, v, z_ref), rel=1e-12)

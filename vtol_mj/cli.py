@@ -203,22 +203,25 @@ def _cmd_report(args) -> int:
 def _cmd_bench(args) -> int:
     from tqdm import tqdm
 
-    from .sim.scenario import ScenarioError, load_scenario
+    from .sim.scenario import ScenarioError, load_scenario, with_overrides
     from .studies import bench
 
     try:
         scenario = load_scenario(args.scenario)
+        extra = tuple(m.strip() for m in (args.controllers or "").split(",") if m.strip())
+        for name in extra:
+            with_overrides(scenario, origin="--controllers", solver=name)
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    rows = bench.rows_to_run(args.quick)
+    rows = bench.rows_to_run(args.quick, extra)
     with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(rows) + 1, unit="run", desc="bench",
                                                      file=sys.stderr, disable=None, leave=False) as bar:
         def progress(label: str) -> None:
             bar.update(1)
             bar.set_postfix_str(label)
 
-        result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, progress=progress)
+        result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, extra=extra, progress=progress)
     print(json.dumps(result, indent=2) if args.json else bench.table(result))
     return 0
 
@@ -338,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, "
                                                         "osqp at N = 40 and with 16 obstacles)")
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
+    b.add_argument("--controllers", metavar="NAME,...",
+                   help="also bench these controllers (module:Class or entry points; a module.py beside the scenario)")
     b.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
     b.set_defaults(func=_cmd_bench)
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")

@@ -138,6 +138,8 @@ class OsqpMpc:
         self._GtQ = self.Gamma.T @ Qb
         H = self._GtQ @ self.Gamma + np.kron(np.eye(N), pr.R)
         H[np.abs(H) < 1e-14 * np.abs(H).max()] = 0.0  # the axes are decoupled: keep H block-sparse
+        #: The QP's Hessian in V: ``V' H V / 2 + q' V`` is the cost (model.problem.cost) / 2 + const.
+        self.H = H
         bounded = [(k, i) for k in range(N) for i in pr.bounded]
         self._Phi_b = np.array([self.Phi_N[k, i] for k, i in bounded])
         Gamma_b = np.array([Gamma[k, i].ravel() for k, i in bounded])
@@ -164,6 +166,10 @@ class OsqpMpc:
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
         return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
+
+    def linear_cost(self, z0: np.ndarray, z_ref: np.ndarray) -> np.ndarray:
+        """``q = Gamma' Qb (Phi_N z_0 - z_ref)``, the QP's linear cost in V."""
+        return self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, self.N))
 
     def _linearize(self, z0: np.ndarray, z_bar: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Safety rows expanded about ``z_bar`` (N+1, 14): coefficients (pattern order) and lower bounds.
@@ -204,7 +210,7 @@ class OsqpMpc:
         pr, N, m = self.problem, self.N, N_V
         v_bar = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, m))
         z_bar = self.predict(z0, v_bar)
-        q_v = self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, N))
+        q_v = self.linear_cost(z0, z_ref)
         zb = self._Phi_b @ z0
         _, t_lo, t_hi = terminal_constraints(pr, z_ref)
         zt = self._T @ (self.Phi_N[-1] @ z0)

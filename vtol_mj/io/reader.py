@@ -72,7 +72,8 @@ def read_log(path: str | Path) -> RunLog:
         raise LogError(f"{path}: not a vtol-mj run log (no begin record or configuration)")
     from ..sim.scenario import from_dict
 
-    sc = from_dict(json.loads(meta["config"]["json"]), f"{path}: config", meta["scenario"].get("text", ""))
+    sc = from_dict(json.loads(meta["config"]["json"]), f"{path}: config", meta["scenario"].get("text", ""),
+                   meta["scenario"].get("dir", ""))
     try:
         trace = trace_of_records(begin, records, np.array(t_phys), np.array(poses).reshape(-1, 7), np.array(plans))
     except (KeyError, TypeError, ValueError) as err:

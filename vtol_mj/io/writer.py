@@ -241,7 +241,7 @@ class McapRecorder(Recorder):
             "samples": info["samples"], "substeps": info["substeps"], "timestep": sc.physics.timestep,
         }
         meta = {  # the writer adds "versions" and the git commit (same environment, off the run's core)
-            "scenario": {"name": sc.name, "text": sc.source_text},
+            "scenario": {"name": sc.name, "text": sc.source_text, "dir": sc.source_dir},
             "config": {"json": json.dumps(sc.config())},
             "run": {"seed": str(sc.noise.seed), "recording_id": self.recording_id,
                     "threads": json.dumps(info.get("threads", []))},

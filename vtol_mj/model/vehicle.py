@@ -1,14 +1,16 @@
 """Vehicle presets: mass, geometry, inertia and actuator ranges of the quadrotor.
 
 One frozen dataclass per preset; every field carries its unit and its source.
-The MJCF in ``models/quadrotor.xml`` holds the ``paper`` preset; the scene
-composer (:mod:`vtol_mj.scene`) writes any other preset into the model, and
-``tests/test_model.py`` checks the compiled MuJoCo model against the preset.
+The ``paper`` preset is read from ``models/quadrotor.xml`` (its numbers are written there
+only); the scene composer (:mod:`vtol_mj.sim.scene`) writes any preset into the model, and
+``tests/test_model.py`` checks the compiled MuJoCo model against the presets.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -64,17 +66,41 @@ class VehiclePreset:
         return np.array([self.thrust_range, *self.torque_input_range], dtype=float)
 
 
-PAPER = VehiclePreset(
-    name="paper",
-    mass=0.7,
-    arm_length=0.3,
-    inertia=(1.241, 1.241, 1.241),
-    # The paper prints no actuator limits. Thrust up to 4 m g; torque inputs wide
-    # enough (tau = 0.3 m * 100 N = 30 N m) that its large inertia can still tilt.
-    thrust_range=(0.0, 4.0 * 0.7 * GRAVITY),
-    torque_input_range=((-100.0, 100.0), (-100.0, 100.0), (-100.0, 100.0)),
-    rotor_radius=0.12,
-    source="Ali, Hashim, Shen, ACC 2024, Sec. V: m, d and Ix = Iy = Iz as printed; "
+#: The project's MJCF model; it holds the ``paper`` preset's numbers (the one place they are written).
+MODEL_PATH = Path(__file__).resolve().parents[2] / "models" / "quadrotor.xml"
+#: Actuator names of the model, in input order: u1 (thrust), u2, u3, u4.
+ACTUATORS = ("thrust", "roll", "pitch", "yaw")
+
+
+def preset_from_mjcf(path: Path, name: str, source: str) -> VehiclePreset:
+    """A preset read from the project's MJCF: the base body's ``<inertial>`` (mass, principal
+    inertia), the actuators' ``ctrlrange`` and torque gear (the arm length ``d``), the rotor radius
+    of the ``rotor`` geom class. ``tests/test_model.py`` checks it against MuJoCo's compiled model."""
+    root = ElementTree.parse(path).getroot()
+    inertial = root.find(".//body[@name='base']/inertial")
+    rotor = root.find(".//default[@class='rotor']/geom")
+    actuators = {a.get("name"): a for a in root.iterfind("actuator/general")}
+    if inertial is None or rotor is None or set(ACTUATORS) - set(actuators):
+        raise ValueError(f"{path}: not the vtol-mj quadrotor model (base inertial, rotor class, actuators)")
+
+    def floats(element, attribute: str) -> list[float]:
+        return [float(v) for v in element.get(attribute).split()]
+
+    ranges = [floats(actuators[a], "ctrlrange") for a in ACTUATORS]
+    return VehiclePreset(
+        name=name, mass=float(inertial.get("mass")), arm_length=floats(actuators["roll"], "gear")[3],
+        inertia=tuple(floats(inertial, "diaginertia")),  # type: ignore[arg-type]
+        thrust_range=tuple(ranges[0]),  # type: ignore[arg-type]
+        torque_input_range=tuple(tuple(r) for r in ranges[1:]),  # type: ignore[arg-type]
+        rotor_radius=floats(rotor, "size")[0], source=source,
+    )
+
+
+# The paper prints no actuator limits: the model's thrust goes up to 4 m g, and its torque inputs are
+# wide enough (tau = 0.3 m * 100 N = 30 N m) that the paper's large inertia can still tilt.
+PAPER = preset_from_mjcf(
+    MODEL_PATH, "paper",
+    "models/quadrotor.xml: Ali, Hashim, Shen, ACC 2024, Sec. V: m, d and Ix = Iy = Iz as printed; "
     "limits and rotor size are ours (the paper gives none).",
 )
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 # vtol-mj never renders: tell dm_control not to probe for an OpenGL backend (headless machines).
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -20,25 +19,27 @@ import numpy as np  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
 from ..model.safety import Spheres
-from ..model.vehicle import GRAVITY, VehiclePreset
+from ..model.vehicle import ACTUATORS, GRAVITY, MODEL_PATH, VehiclePreset
 
-MODEL_PATH = Path(__file__).resolve().parents[2] / "models" / "quadrotor.xml"
 PREFIX = "quadrotor"
-ACTUATORS = ("thrust", "roll", "pitch", "yaw")
 ROTORS = ("fl", "rl", "rr", "fr")
-_ROTOR_ANGLES = np.deg2rad([45.0, 135.0, 225.0, 315.0])
 
 
 def _apply_preset(model: mjcf.RootElement, vehicle: VehiclePreset) -> None:
+    """Write a preset into the model: mass and inertia, each arm and rotor (collision geom and its
+    visual twin) moved to the arm length along the arm's own direction in the file, gears, ranges."""
     base = model.find("body", "base")
     base.inertial.mass = vehicle.mass
     base.inertial.diaginertia = list(vehicle.inertia)
-    for name, angle in zip(ROTORS, _ROTOR_ANGLES):
-        tip = vehicle.arm_length * np.array([np.cos(angle), np.sin(angle)])
-        model.find("geom", f"arm_{name}").fromto = [0, 0, 0, tip[0], tip[1], 0]
-        rotor = model.find("geom", f"rotor_{name}")
-        rotor.pos = [tip[0], tip[1], rotor.pos[2]]
-        rotor.size = [vehicle.rotor_radius, rotor.dclass.geom.size[1] if rotor.size is None else rotor.size[1]]
+    for name in ROTORS:
+        for suffix in ("", "_visual"):
+            arm = model.find("geom", f"arm_{name}{suffix}")
+            direction = np.asarray(arm.fromto[3:5], dtype=float)
+            tip = vehicle.arm_length * direction / np.linalg.norm(direction)
+            arm.fromto = [0, 0, 0, tip[0], tip[1], 0]
+            rotor = model.find("geom", f"rotor_{name}{suffix}")
+            rotor.pos = [tip[0], tip[1], rotor.pos[2]]
+            rotor.size = [vehicle.rotor_radius, rotor.dclass.geom.size[1] if rotor.size is None else rotor.size[1]]
     for i, (name, rng) in enumerate(zip(ACTUATORS, vehicle.ctrl_range)):
         act = model.find("actuator", name)
         act.ctrlrange = list(rng)

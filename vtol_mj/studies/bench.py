@@ -53,18 +53,23 @@ def obstacle_field(base: Scenario, count: int) -> Scenario:
         extra.append({"center": c.round(6).tolist(), "radius": 0.3})
     data["obstacles"] = data["obstacles"][:1] + extra
     data["name"] = f"{base.name}-{count}obs"
-    return from_dict(data, origin=f"{base.name} with {count} obstacles")
+    return from_dict(data, f"{base.name} with {count} obstacles", base.source_text, base.source_dir)
 
 
-def rows_to_run(quick: bool) -> list[tuple[str, int, int]]:
-    """(method, horizon, obstacles) in run order; ``cbf-qp`` once per obstacle count (N = 20 nominal)."""
+#: Methods without a horizon of their own: one row per obstacle count (at the nominal N = 20).
+SINGLE_STEP = ("cbf-qp",)
+
+
+def rows_to_run(quick: bool, extra: tuple[str, ...] = ()) -> list[tuple[str, int, int]]:
+    """(method, horizon, obstacles) in run order; ``cbf-qp`` and the ``extra`` methods (a user's
+    controllers, by name) once per obstacle count (N = 20 nominal; with ``quick``, one obstacle)."""
     if quick:
-        return list(QUICK)
+        return list(QUICK) + [(m, 20, 1) for m in extra]
     rows = []
     for o in OBSTACLE_COUNTS:
         for n in HORIZONS:
-            rows += [(m, n, o) for m in METHODS if m != "cbf-qp"]
-        rows.append(("cbf-qp", 20, o))
+            rows += [(m, n, o) for m in METHODS if m not in SINGLE_STEP]
+        rows += [(m, 20, o) for m in (*SINGLE_STEP, *extra)]
     return rows
 
 
@@ -82,7 +87,8 @@ def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[s
     s, tr = result.summary, result.trace
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
-        "method": method, "horizon": None if method == "cbf-qp" else horizon, "obstacles": obstacles,
+        "method": method, "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
+        "obstacles": obstacles,
         "outcome": s.outcome.value, "step_ms": asdict(s.step_time_ms), "solve_ms": asdict(s.solve_time_ms),
         "real_time_factor": s.real_time_factor, "path_length": path_length(positions),
         "min_center_clearance": s.min_center_clearance, "fallbacks": s.fallbacks,
@@ -149,12 +155,12 @@ def machine() -> dict[str, Any]:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "packages": versions}
 
 
-def bench(base: Scenario, *, quick: bool, recording_dir: str,
+def bench(base: Scenario, *, quick: bool, recording_dir: str, extra: tuple[str, ...] = (),
           progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Every row of the bench, the ratios, the growth figures, the recording row and the machine;
     ``progress(label)`` after each run."""
     rows = []
-    for method, horizon, obstacles in rows_to_run(quick):
+    for method, horizon, obstacles in rows_to_run(quick, extra):
         rows.append(measure(base, method, horizon, obstacles))
         if progress is not None:
             progress(f"{method} N={horizon} obstacles={obstacles}: {rows[-1]['outcome']}")
