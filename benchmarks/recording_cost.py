@@ -51,8 +51,11 @@ def in_process(scenario, recorder_factory) -> float:
 def end_to_end(scenario_path: str, mode: str) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         args = ["run", scenario_path, "--out", tmp, "--json"] + (["--no-rrd"] if mode == "mcap" else [])
-        cmd = [sys.executable, "-c", UNRECORDED_CLI, *args] if mode == "none" else \
-            [sys.executable, "-m", "vtol_mj.cli", *args]
+        cmd = (
+            [sys.executable, "-c", UNRECORDED_CLI, *args]
+            if mode == "none"
+            else [sys.executable, "-m", "vtol_mj.cli", *args]
+        )
         t0 = time.perf_counter()
         subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         return time.perf_counter() - t0
@@ -65,8 +68,10 @@ def report(title: str, times: dict[str, list[float]]) -> None:
     for mode, label in (("none", "no recording"), ("mcap", "MCAP (--no-rrd)"), ("rrd", "MCAP + RRD")):
         ratios = [100 * (t / t0 - 1) for t, t0 in zip(times[mode], times["none"])]
         q1, q2, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
-        print(f"  {label:18s} {statistics.median(times[mode]):16.3f} {statistics.median(ratios):8.1f}%  "
-              f"{q1:6.1f}% ..{q3:5.1f}%")
+        print(
+            f"  {label:18s} {statistics.median(times[mode]):16.3f} {statistics.median(ratios):8.1f}%  "
+            f"{q1:6.1f}% ..{q3:5.1f}%"
+        )
 
 
 def main() -> None:
@@ -79,8 +84,11 @@ def main() -> None:
     except vtol_mj.ScenarioError as err:
         sys.exit(f"recording_cost: {err}")
     vtol_mj.run(sc, duration=1.0)  # warm the DFL build cache
-    factories = {"none": lambda d: None, "mcap": lambda d: McapRecorder(d, rrd=False),
-                 "rrd": lambda d: McapRecorder(d, rrd=True)}
+    factories = {
+        "none": lambda d: None,
+        "mcap": lambda d: McapRecorder(d, rrd=False),
+        "rrd": lambda d: McapRecorder(d, rrd=True),
+    }
     warm = {mode: [] for mode in factories}
     cold = {mode: [] for mode in factories}
     for _ in range(args.repeat):  # each round runs every mode once, so drift affects all alike

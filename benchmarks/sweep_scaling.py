@@ -17,8 +17,23 @@ TIMING = ("step_time_ms", "solve_time_ms", "setup_time_s", "wall_time_s", "real_
 
 
 def sweep(scenario: str, seeds: str, duration: float, workers: int, out: Path) -> tuple[float, list[dict]]:
-    cmd = [sys.executable, "-m", "vtol_mj.cli", "sweep", scenario, "--grid", "noise_var=0.05",
-           "--grid", f"duration={duration}", "--seeds", seeds, "--workers", str(workers), "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vtol_mj.cli",
+        "sweep",
+        scenario,
+        "--grid",
+        "noise_var=0.05",
+        "--grid",
+        f"duration={duration}",
+        "--seeds",
+        seeds,
+        "--workers",
+        str(workers),
+        "--out",
+        str(out),
+    ]
     t0 = time.perf_counter()
     done = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t0

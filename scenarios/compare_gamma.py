@@ -21,8 +21,10 @@ def main() -> None:
         s = result.summary
         closest = int(np.argmin(result.center_clearance.min(axis=1)))
         ttg = "-" if s.time_to_goal is None else f"{s.time_to_goal:.2f} s"
-        print(f"{gamma:6.2f} {s.outcome.value:>8} {s.min_center_clearance:7.3f}m {s.min_geometric_clearance:9.3f}m "
-              f"{ttg:>13}  t = {result.t[closest]:.2f} s, p = {np.round(result.xbar[closest, :3], 2)}")
+        print(
+            f"{gamma:6.2f} {s.outcome.value:>8} {s.min_center_clearance:7.3f}m {s.min_geometric_clearance:9.3f}m "
+            f"{ttg:>13}  t = {result.t[closest]:.2f} s, p = {np.round(result.xbar[closest, :3], 2)}"
+        )
 
 
 if __name__ == "__main__":

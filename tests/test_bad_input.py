@@ -15,17 +15,46 @@ from hypothesis import strategies as st
 
 from vtol_mj.sim.scenario import Scenario, ScenarioError, from_dict
 
-BASE = {"name": "t", "duration": 5.0, "start": {"position": [7, 7, 0]}, "goal": {"position": [0, 0, 0]},
-        "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
-        "controller": {"gamma": 0.1, "horizon": 20, "dt": 0.05, "safety": "cbf", "solver": "osqp"},
-        "noise": {"variance": 0.0, "seed": 0}, "physics": {"timestep": 0.002}}
-PATHS = [("name",), ("duration",), ("start", "position"), ("start", "yaw"), ("goal", "position"), ("goal", "tolerance"),
-         ("obstacles",), ("obstacles", 0, "center"), ("obstacles", 0, "radius"), ("controller", "gamma"),
-         ("controller", "horizon"), ("controller", "dt"), ("controller", "safety"), ("controller", "solver"),
-         ("controller", "q_chain"), ("controller", "acc_max"), ("noise", "variance"), ("noise", "seed"),
-         ("physics", "timestep"), ("vehicle", "preset"), ("controller",), ("typo_key",), ("controller", "gama")]
+BASE = {
+    "name": "t",
+    "duration": 5.0,
+    "start": {"position": [7, 7, 0]},
+    "goal": {"position": [0, 0, 0]},
+    "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
+    "controller": {"gamma": 0.1, "horizon": 20, "dt": 0.05, "safety": "cbf", "solver": "osqp"},
+    "noise": {"variance": 0.0, "seed": 0},
+    "physics": {"timestep": 0.002},
+}
+PATHS = [
+    ("name",),
+    ("duration",),
+    ("start", "position"),
+    ("start", "yaw"),
+    ("goal", "position"),
+    ("goal", "tolerance"),
+    ("obstacles",),
+    ("obstacles", 0, "center"),
+    ("obstacles", 0, "radius"),
+    ("controller", "gamma"),
+    ("controller", "horizon"),
+    ("controller", "dt"),
+    ("controller", "safety"),
+    ("controller", "solver"),
+    ("controller", "q_chain"),
+    ("controller", "acc_max"),
+    ("noise", "variance"),
+    ("noise", "seed"),
+    ("physics", "timestep"),
+    ("vehicle", "preset"),
+    ("controller",),
+    ("typo_key",),
+    ("controller", "gama"),
+]
 VALUES = st.one_of(
-    st.none(), st.booleans(), st.integers(-10**6, 10**6), st.text(max_size=8),
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.text(max_size=8),
     st.floats(allow_nan=True, allow_infinity=True),
     st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), max_size=5),
     st.dictionaries(st.text(max_size=5), st.integers(), max_size=2),
@@ -69,11 +98,32 @@ def _apply(data, path, value):
     return data
 
 
-TOML_NOISE = st.text(alphabet=st.sampled_from(list("[]{}=\"'.,#\n -_0123456789abcdefnamedurationstartgoal")),
-                     max_size=80)
-ARGS = st.lists(st.sampled_from(["--gamma", "--horizon", "--safety", "--solver", "--noise-var", "--seed",
-                                 "--duration", "-1", "0", "nan", "inf", "x", "1e309", "cbf", "ipopt", "--bogus"]),
-                max_size=4)
+TOML_NOISE = st.text(
+    alphabet=st.sampled_from(list("[]{}=\"'.,#\n -_0123456789abcdefnamedurationstartgoal")), max_size=80
+)
+ARGS = st.lists(
+    st.sampled_from(
+        [
+            "--gamma",
+            "--horizon",
+            "--safety",
+            "--solver",
+            "--noise-var",
+            "--seed",
+            "--duration",
+            "-1",
+            "0",
+            "nan",
+            "inf",
+            "x",
+            "1e309",
+            "cbf",
+            "ipopt",
+            "--bogus",
+        ]
+    ),
+    max_size=4,
+)
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -81,8 +131,13 @@ ARGS = st.lists(st.sampled_from(["--gamma", "--horizon", "--safety", "--solver",
 def test_cli_never_tracebacks_on_malformed_files_and_arguments(tmp_path_factory, text, args):
     d = tmp_path_factory.mktemp("bad")
     (d / "s.toml").write_text(text)
-    r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "run", "s.toml", *args, "--duration", "0.2"],
-                       cwd=d, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", "run", "s.toml", *args, "--duration", "0.2"],
+        cwd=d,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert "Traceback" not in r.stderr
     if r.returncode == 2:
         assert len(r.stderr.strip().splitlines()) == 1 and not (d / "logs").exists()

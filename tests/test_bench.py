@@ -8,13 +8,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vtol_mj.studies import bench
 from vtol_mj.sim.scenario import load_scenario, with_overrides
+from vtol_mj.studies import bench
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_scenario(ROOT / "scenarios" / "paper.toml")
-KEYS = {"method", "horizon", "obstacles", "step_ms", "solve_ms", "real_time_factor", "path_length",
-        "min_center_clearance", "ratios"}
+KEYS = {
+    "method",
+    "horizon",
+    "obstacles",
+    "step_ms",
+    "solve_ms",
+    "real_time_factor",
+    "path_length",
+    "min_center_clearance",
+    "ratios",
+}
 
 
 @pytest.mark.parametrize("count", bench.OBSTACLE_COUNTS)
@@ -34,17 +43,34 @@ def test_path_length_of_a_polyline():
 
 
 def _row(method, n, o, median, clearance):
-    return {"method": method, "horizon": n, "obstacles": o, "step_ms": {"median": median},
-            "min_center_clearance": clearance}
+    return {
+        "method": method,
+        "horizon": n,
+        "obstacles": o,
+        "step_ms": {"median": median},
+        "min_center_clearance": clearance,
+    }
 
 
 def test_ratios_are_taken_at_the_same_horizon_and_obstacle_count():
-    rows = [_row("osqp", 20, 1, 0.5, 0.80), _row("ipopt", 20, 1, 10.0, 0.81), _row("nmpc", 20, 1, 50.0, 1.0),
-            _row("osqp", 40, 1, 1.0, 0.9), _row("ipopt", 40, 1, 30.0, 0.9), _row("cbf-qp", None, 1, 0.25, 0.7),
-            _row("osqp", 20, 16, 2.0, 0.5)]
+    rows = [
+        _row("osqp", 20, 1, 0.5, 0.80),
+        _row("ipopt", 20, 1, 10.0, 0.81),
+        _row("nmpc", 20, 1, 50.0, 1.0),
+        _row("osqp", 40, 1, 1.0, 0.9),
+        _row("ipopt", 40, 1, 30.0, 0.9),
+        _row("cbf-qp", None, 1, 0.25, 0.7),
+        _row("osqp", 20, 16, 2.0, 0.5),
+    ]
     bench.add_ratios(rows)
-    assert rows[0]["ratios"] == pytest.approx({"speedup_vs_ipopt": 20.0, "clearance_minus_ipopt": -0.01,
-                                               "speedup_vs_nmpc": 100.0, "clearance_minus_nmpc": -0.2})
+    assert rows[0]["ratios"] == pytest.approx(
+        {
+            "speedup_vs_ipopt": 20.0,
+            "clearance_minus_ipopt": -0.01,
+            "speedup_vs_nmpc": 100.0,
+            "clearance_minus_nmpc": -0.2,
+        }
+    )
     assert rows[3]["ratios"] == pytest.approx({"speedup_vs_ipopt": 30.0, "clearance_minus_ipopt": 0.0})
     assert rows[5]["ratios"]["speedup_vs_ipopt"] == pytest.approx(40.0)  # cbf-qp against N = 20
     assert "speedup_vs_ipopt" not in rows[1]["ratios"] and rows[6]["ratios"] == {}
@@ -60,8 +86,14 @@ def test_one_real_row_and_the_table():
     assert row["solve_ms"]["median"] <= row["step_ms"]["median"]  # the step includes the DFL law
     assert 0 < row["path_length"] < 10 and row["real_time_factor"] > 0
     bench.add_ratios([row])
-    result = {"machine": bench.machine(), "scenario": "paper", "quick": True, "rows": [row], "growth": {},
-              "recording": {"real_time_factor": 20.0, "wall_time_s": 1.0, "simulated_time_s": 20.0}}
+    result = {
+        "machine": bench.machine(),
+        "scenario": "paper",
+        "quick": True,
+        "rows": [row],
+        "growth": {},
+        "recording": {"real_time_factor": 20.0, "wall_time_s": 1.0, "simulated_time_s": 20.0},
+    }
     text = bench.table(result)
     assert "| osqp | 10 | 4 |" in text and result["machine"]["cores"] >= 1 and "mujoco" in text
     json.dumps(result)  # plain data
@@ -77,6 +109,9 @@ def test_quick_set_holds_what_the_issue_names():
 def test_bench_rejects_a_bad_scenario_with_one_line(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nduration = -1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n')
-    p = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "bench", "--quick", "--scenario", str(bad)],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", "bench", "--quick", "--scenario", str(bad)],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "duration" in p.stderr and not p.stdout

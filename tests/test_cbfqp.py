@@ -9,12 +9,11 @@ import pytest
 
 from vtol_mj.control import cbfqp
 from vtol_mj.control.cbfqp import CbfQp, barrier_derivatives, default_pole, hocbf, tie_broken_nominal
-from vtol_mj.model.state import goal_state
 from vtol_mj.model.dfl import linear_equivalent
-from vtol_mj.model.state import N_Z, Z_POSITION
 from vtol_mj.model.problem import build_problem, discretize
-from vtol_mj.sim.build import problem_for, scene_for
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin
+from vtol_mj.model.state import N_Z, Z_POSITION, goal_state
+from vtol_mj.sim.build import problem_for, scene_for
 from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"

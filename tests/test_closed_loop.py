@@ -88,8 +88,14 @@ def test_other_scenarios_are_safe(name):
 
 
 def test_yaw_is_tracked_across_pi():
-    sc = from_dict({"name": "yaw", "duration": 8.0, "start": {"position": [0, 0, 0], "yaw": 3.0},
-                    "goal": {"position": [1, 0, 0.5], "yaw": -3.0}})
+    sc = from_dict(
+        {
+            "name": "yaw",
+            "duration": 8.0,
+            "start": {"position": [0, 0, 0], "yaw": 3.0},
+            "goal": {"position": [1, 0, 0.5], "yaw": -3.0},
+        }
+    )
     r = vtol_mj.run(sc)
     assert r.summary.outcome == "reached"
     assert r.xbar[-1, 5] == pytest.approx(-3.0 + 2 * np.pi, abs=1e-3)  # the short way round
@@ -99,10 +105,21 @@ def test_singular_decoupling_aborts_with_a_reason():
     """Commanding a drop faster than free fall drives the thrust to zero: a clear abort.
 
     (An acceleration bound above g on z lets the MPC command it.)"""
-    sc = from_dict({"name": "drop", "duration": 6.0, "start": {"position": [0, 0, 0]},
-                    "goal": {"position": [0, 0, -40]},
-                    "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1], "acc_max": [6, 6, 30],
-                                   "position_min": [-100, -100, -100]}})
+    sc = from_dict(
+        {
+            "name": "drop",
+            "duration": 6.0,
+            "start": {"position": [0, 0, 0]},
+            "goal": {"position": [0, 0, -40]},
+            "controller": {
+                "snap_max": 2000,
+                "q_chain": [100, 1, 0.01, 0.0001],
+                "r": [1e-6, 0.1],
+                "acc_max": [6, 6, 30],
+                "position_min": [-100, -100, -100],
+            },
+        }
+    )
     s = vtol_mj.run(sc).summary
     assert s.outcome == "aborted" and "thrust" in s.reason
     assert s.samples < 120
@@ -110,9 +127,26 @@ def test_singular_decoupling_aborts_with_a_reason():
 
 def test_cli_run_json_matches_summary_file(tmp_path):
     env = dict(os.environ, MPLBACKEND="Agg")
-    r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "run", str(ROOT / "scenarios" / "paper.toml"),
-                        "--duration", "3", "--gamma", "0.2", "--out", str(tmp_path / "out"), "--json"],
-                       capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vtol_mj.cli",
+            "run",
+            str(ROOT / "scenarios" / "paper.toml"),
+            "--duration",
+            "3",
+            "--gamma",
+            "0.2",
+            "--out",
+            str(tmp_path / "out"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 1, r.stderr  # 3 s is too short to reach the goal: completed, not reached
     printed = json.loads(r.stdout)
     assert printed == json.loads((tmp_path / "out" / "summary.json").read_text())
@@ -120,9 +154,18 @@ def test_cli_run_json_matches_summary_file(tmp_path):
 
 
 def test_example_script_runs():
-    r = subprocess.run([sys.executable, str(ROOT / "scenarios" / "compare_gamma.py"),
-                        str(ROOT / "scenarios" / "paper.toml"), "0.05", "0.3"],
-                       capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "scenarios" / "compare_gamma.py"),
+            str(ROOT / "scenarios" / "paper.toml"),
+            "0.05",
+            "0.3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     rows = [line.split() for line in r.stdout.splitlines()[1:]]
     clearances = [float(row[2].rstrip("m")) for row in rows]
@@ -132,15 +175,29 @@ def test_example_script_runs():
 
 def test_obstacle_straight_above_is_passed():
     """Tie-break for a goal straight above an obstacle on the vertical line."""
-    sc = from_dict({"name": "climb", "duration": 12.0, "start": {"position": [0, 0, 0]},
-                    "goal": {"position": [0, 0, 6]}, "obstacles": [{"center": [0, 0, 3], "radius": 1.0}]})
+    sc = from_dict(
+        {
+            "name": "climb",
+            "duration": 12.0,
+            "start": {"position": [0, 0, 0]},
+            "goal": {"position": [0, 0, 6]},
+            "obstacles": [{"center": [0, 0, 3], "radius": 1.0}],
+        }
+    )
     s = vtol_mj.run(sc).summary
     assert s.outcome == "reached" and s.contacts == 0 and s.min_geometric_clearance > 0
 
 
 def test_airframe_inside_an_obstacle_at_the_start_is_refused():
-    sc = from_dict({"name": "tight", "duration": 2.0, "start": {"position": [7, 7, 0]},
-                    "goal": {"position": [0, 0, 0]}, "obstacles": [{"center": [6.0, 6.0, 0], "radius": 1.2}]})
+    sc = from_dict(
+        {
+            "name": "tight",
+            "duration": 2.0,
+            "start": {"position": [7, 7, 0]},
+            "goal": {"position": [0, 0, 0]},
+            "obstacles": [{"center": [6.0, 6.0, 0], "radius": 1.2}],
+        }
+    )
     with pytest.raises(vtol_mj.ScenarioError, match="start.position: the vehicle's collision geometry intersects"):
         vtol_mj.run(sc)
 
@@ -151,17 +208,29 @@ def test_compiled_inner_loop_flies_the_python_loop_exactly():
     sc = with_overrides(vtol_mj.load_scenario(ROOT / "scenarios" / "paper.toml"), duration=2.0)
     fast, slow = vtol_mj.run(sc), vtol_mj.run(sc, compiled=False)
     for name in ("pose", "ctrl", "t_physics", "xbar", "contacts"):
-        np.testing.assert_allclose(getattr(fast.trace, name), getattr(slow.trace, name), rtol=0, atol=1e-9,
-                                   err_msg=name)
+        np.testing.assert_allclose(
+            getattr(fast.trace, name), getattr(slow.trace, name), rtol=0, atol=1e-9, err_msg=name
+        )
     assert fast.summary.min_center_clearance == pytest.approx(slow.summary.min_center_clearance, abs=1e-9)
 
 
 def test_both_loops_stop_at_the_same_singular_step():
     """The compiled and the Python loop stop at the same physics step, with the same reason."""
-    sc = from_dict({"name": "drop", "duration": 6.0, "start": {"position": [0, 0, 0]},
-                    "goal": {"position": [0, 0, -40]},
-                    "controller": {"snap_max": 2000, "q_chain": [100, 1, 0.01, 0.0001], "r": [1e-6, 0.1],
-                                   "acc_max": [6, 6, 30], "position_min": [-100, -100, -100]}})
+    sc = from_dict(
+        {
+            "name": "drop",
+            "duration": 6.0,
+            "start": {"position": [0, 0, 0]},
+            "goal": {"position": [0, 0, -40]},
+            "controller": {
+                "snap_max": 2000,
+                "q_chain": [100, 1, 0.01, 0.0001],
+                "r": [1e-6, 0.1],
+                "acc_max": [6, 6, 30],
+                "position_min": [-100, -100, -100],
+            },
+        }
+    )
     fast, slow = (vtol_mj.run(sc, compiled=c).summary for c in (True, False))
     assert fast.outcome == slow.outcome == "aborted" and "thrust" in fast.reason
     assert fast.reason == slow.reason and fast.physics_steps == slow.physics_steps > 0

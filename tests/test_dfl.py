@@ -1,18 +1,19 @@
 """The DFL is exact: derived by AD, checked against the linear chain and closed forms."""
 
 import math
+
 import casadi as ca
 import numpy as np
 import pytest
+from conftest import random_xbar
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
 
-from conftest import random_xbar
 from vtol_mj.model import dynamics
 from vtol_mj.model.dfl import SingularDecouplingError, lie_derivative, linear_equivalent
-from vtol_mj.model.state import RELATIVE_DEGREE, Z_OUTPUT
 from vtol_mj.model.readout import pose_to_state, unwrap
+from vtol_mj.model.state import RELATIVE_DEGREE, Z_OUTPUT
 
 
 def test_rotation_is_zyx_and_orthonormal():
@@ -67,7 +68,7 @@ def test_relative_degree(dfls, vehicle):
     x = terms.model.x
     rng = np.random.default_rng(3)
     pts = random_xbar(rng, vehicle, 10)
-    for idx, r, start in zip((0, 1, 2, 5), RELATIVE_DEGREE, Z_OUTPUT):
+    for _idx, r, start in zip((0, 1, 2, 5), RELATIVE_DEGREE, Z_OUTPUT):
         for rho in range(r - 1):
             LgLf = ca.Function("LgLf", [x], [ca.mtimes(ca.jacobian(terms.Phi[start + rho], x), terms.model.G)])
             for p in pts:

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import vtol_mj
+from vtol_mj.model.vehicle import PRESETS
 from vtol_mj.sim.build import scene_for
 from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario
-from vtol_mj.model.vehicle import PRESETS
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = load_scenario(ROOT / "scenarios" / "paper.toml")
@@ -47,8 +47,9 @@ def test_motor_lag_is_an_mjcf_filter_that_starts_at_hover():
 def test_wind_pushes_the_vehicle_and_gusts_are_seeded():
     calm, windy = vtol_mj.run(_with(duration=10.0)), vtol_mj.run(_with(duration=10.0, wind_force=[0, 0.5, 0]))
     assert windy.trace.position[-1, 1] - calm.trace.position[-1, 1] > 0.2  # blown along +y, not corrected
-    a, b, c = (vtol_mj.run(_with(duration=2.0, gust_amplitude=0.5, noise={"variance": 0.0, "seed": s}))
-               for s in (1, 1, 2))
+    a, b, c = (
+        vtol_mj.run(_with(duration=2.0, gust_amplitude=0.5, noise={"variance": 0.0, "seed": s})) for s in (1, 1, 2)
+    )
     np.testing.assert_array_equal(a.trace.pose, b.trace.pose)
     assert np.abs(a.trace.pose - c.trace.pose).max() > 1e-4
 
@@ -59,8 +60,16 @@ def test_compiled_and_python_loops_agree_under_disturbances():
     np.testing.assert_allclose(fast.trace.pose, slow.trace.pose, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("field, value", [("motor_tau", -0.1), ("mass_error_percent", -95), ("gust_period", 0),
-                                          ("wind_force", [0, 1]), ("inertia_error_percent", float("inf"))])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("motor_tau", -0.1),
+        ("mass_error_percent", -95),
+        ("gust_period", 0),
+        ("wind_force", [0, 1]),
+        ("inertia_error_percent", float("inf")),
+    ],
+)
 def test_bad_disturbances_are_named(field, value):
     with pytest.raises(ScenarioError, match=f"disturbance.{field}"):
         _with(**{field: value})
@@ -69,8 +78,10 @@ def test_bad_disturbances_are_named(field, value):
 def test_noise_per_signal_group():
     """Group variances replace ``variance`` per group; all groups equal to it is the same run."""
     sc = _with(duration=1.0, noise={"variance": 0.05, "seed": 4})
-    same = _with(duration=1.0, noise={"variance": 0.0, "position": 0.05, "attitude": 0.05, "velocity": 0.05,
-                                      "rates": 0.05, "seed": 4})
+    same = _with(
+        duration=1.0,
+        noise={"variance": 0.0, "position": 0.05, "attitude": 0.05, "velocity": 0.05, "rates": 0.05, "seed": 4},
+    )
     np.testing.assert_array_equal(sc.noise.variances(), same.noise.variances())
     np.testing.assert_array_equal(vtol_mj.run(sc).trace.pose, vtol_mj.run(same).trace.pose)
     pos_only = _with(duration=1.0, noise={"position": 0.01, "seed": 4})
@@ -100,4 +111,6 @@ def test_sensing_delay_reads_the_state_of_k_steps_ago():
     assert late.summary.outcome != "aborted"
     assert late.summary.max_prediction_error > 100 * prompt.summary.max_prediction_error
     sc = _with(duration=1.0, sensing_delay_steps=7)
-    np.testing.assert_allclose(vtol_mj.run(sc).trace.pose, vtol_mj.run(sc, compiled=False).trace.pose, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        vtol_mj.run(sc).trace.pose, vtol_mj.run(sc, compiled=False).trace.pose, rtol=0, atol=1e-9
+    )

@@ -9,14 +9,13 @@ from test_mpc import problem
 
 import vtol_mj
 from vtol_mj.control import registry
-from vtol_mj.model.state import goal_state
-from vtol_mj.model.state import Z_OUTPUT, Z_POSITION
 from vtol_mj.control.fallback import FallbackChain, at_rest, rollout
 from vtol_mj.control.osqp_mpc import OsqpMpc
-from vtol_mj.model.problem import meets_constraints
 from vtol_mj.io.reader import read_log
 from vtol_mj.io.writer import McapRecorder
+from vtol_mj.model.problem import meets_constraints
 from vtol_mj.model.safety import constraint_margin
+from vtol_mj.model.state import Z_OUTPUT, Z_POSITION, goal_state
 from vtol_mj.sim.trace import FALLBACK_KINDS as KINDS
 
 P = list(Z_POSITION)

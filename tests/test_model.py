@@ -4,9 +4,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from vtol_mj.sim.plant import Plant
 from vtol_mj.model.safety import Spheres
 from vtol_mj.model.vehicle import ACTUATORS, MODEL_PATH, PAPER
+from vtol_mj.sim.plant import Plant
 from vtol_mj.sim.scene import compose
 
 ONE_OBSTACLE = Spheres(np.array([[3.0, 0.0, 0.0]]), np.array([1.0]))
@@ -32,8 +32,12 @@ def test_model_file_holds_the_paper_preset():
 
 def test_every_element_is_named():
     m = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
-    for kind, count in ((mujoco.mjtObj.mjOBJ_GEOM, m.ngeom), (mujoco.mjtObj.mjOBJ_SITE, m.nsite),
-                        (mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu), (mujoco.mjtObj.mjOBJ_JOINT, m.njnt)):
+    for kind, count in (
+        (mujoco.mjtObj.mjOBJ_GEOM, m.ngeom),
+        (mujoco.mjtObj.mjOBJ_SITE, m.nsite),
+        (mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu),
+        (mujoco.mjtObj.mjOBJ_JOINT, m.njnt),
+    ):
         for i in range(count):
             assert mujoco.mj_id2name(m, kind, i), (kind, i)
 

@@ -6,13 +6,11 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from vtol_mj.model.state import goal_state
-from vtol_mj.model.dfl import linear_equivalent
-from vtol_mj.model.state import Z_POSITION
 from vtol_mj.control.osqp_mpc import OsqpMpc
-from vtol_mj.model.problem import (MpcSettings, build_problem, cost, discretize, terminal_cbf_holds,
-                                   terminal_constraints)
+from vtol_mj.model.dfl import linear_equivalent
+from vtol_mj.model.problem import MpcSettings, build_problem, cost, discretize, terminal_cbf_holds, terminal_constraints
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+from vtol_mj.model.state import Z_POSITION, goal_state
 
 DT = 0.05
 
@@ -61,8 +59,17 @@ def test_terminal_ingredients():
 
 def test_terminal_constraints_rows():
     """lo <= T z_N <= hi holds exactly when the terminal law keeps inputs and outputs in bounds."""
-    settings = MpcSettings(dt=DT, horizon=10, safety="cbf", gamma=0.1, yaw_min=-7, yaw_max=7, acc_max=None,
-                           slack_penalty=1e4, terminal_horizon=5)
+    settings = MpcSettings(
+        dt=DT,
+        horizon=10,
+        safety="cbf",
+        gamma=0.1,
+        yaw_min=-7,
+        yaw_max=7,
+        acc_max=None,
+        slack_penalty=1e4,
+        terminal_horizon=5,
+    )
     pr = build_problem(settings, Spheres(np.zeros((0, 3)), np.zeros(0)))
     z_ref = goal_state([1.0, -2.0, 3.0], 0.5)
     T, lo, hi = terminal_constraints(pr, z_ref)
@@ -75,7 +82,9 @@ def test_terminal_constraints_rows():
         for _ in range(6):
             v = -pr.K @ e
             y = (e + z_ref)[[0, 4, 8, 12]]
-            inside &= bool(np.all(v >= pr.v_min) and np.all(v <= pr.v_max) and np.all(y >= pr.z_lo) and np.all(y <= pr.z_hi))
+            inside &= bool(
+                np.all(v >= pr.v_min) and np.all(v <= pr.v_max) and np.all(y >= pr.z_lo) and np.all(y <= pr.z_hi)
+            )
             e = pr.A_K @ e
         assert inside == bool(np.all(T @ zN >= lo - 1e-9) and np.all(T @ zN <= hi + 1e-9))
         seen.add(inside)
@@ -149,7 +158,7 @@ def test_qp_safety_rows_are_the_linearized_constraints(safety):
     data[qp.safe_idx] = coef
     A = sp.csc_matrix((data, qp.A.indices, qp.A.indptr), shape=qp.A.shape)
     v = v_bar + 1e-4 * rng.normal(size=v_bar.shape)
-    rows = A[qp.row_safe:] @ v.ravel() - lower
+    rows = A[qp.row_safe :] @ v.ravel() - lower
     z = mpc.predict(z0, v)
     pts = z_bar[:, list(Z_POSITION)]
     a = 2 * np.linalg.norm(pts[1:] - pr.spheres.centers, axis=1)
@@ -178,8 +187,10 @@ def test_tie_break_for_a_goal_straight_above():
 @pytest.mark.parametrize("terminal_horizon", [0, 5])
 def test_the_qp_minimizes_the_cost(terminal_horizon):
     """OSQP's condensed objective ``V' H V / 2 + q' V`` is ``cost / 2`` plus a constant, at random V."""
-    pr = build_problem(MpcSettings(dt=DT, horizon=12, safety="cbf", gamma=0.1, terminal_horizon=terminal_horizon),
-                       Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42])))
+    pr = build_problem(
+        MpcSettings(dt=DT, horizon=12, safety="cbf", gamma=0.1, terminal_horizon=terminal_horizon),
+        Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42])),
+    )
     mpc = OsqpMpc(pr)
     rng = np.random.default_rng(11)
     z0, z_ref = rng.normal(size=14), goal_state(rng.normal(size=3), 0.3)

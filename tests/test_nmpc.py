@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from vtol_mj.model.dynamics import rigid_body
-from vtol_mj.sim.build import problem_for
 from vtol_mj.control.nmpc import SUCCESS, Nmpc
+from vtol_mj.model.dynamics import rigid_body
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin
-from vtol_mj.sim.scenario import load_scenario, with_overrides
 from vtol_mj.model.vehicle import GRAVITY, PRESETS
+from vtol_mj.sim.build import problem_for
+from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 SCENARIO = load_scenario(Path(__file__).parents[1] / "scenarios" / "paper.toml")
 PAPER = PRESETS["paper"]
@@ -46,11 +46,14 @@ def test_rk4_step_matches_accurate_integration(vehicle):
     model = rigid_body(vehicle)
     f = ca.Function("f", [model.x, model.u], [model.rhs()])
     delta = SCENARIO.controller.dt
-    ref = solve_ivp(lambda t, y: np.asarray(f(y, u)).ravel(), (0.0, delta), x, method="DOP853",
-                    rtol=1e-13, atol=1e-13).y[:, -1]
+    ref = solve_ivp(
+        lambda t, y: np.asarray(f(y, u)).ravel(), (0.0, delta), x, method="DOP853", rtol=1e-13, atol=1e-13
+    ).y[:, -1]
     assert np.abs(ref - x).max() > 0.5  # a non-trivial step
-    err = [np.abs(np.asarray(Nmpc(vehicle, pr, vehicle.ctrl_range, rk4_steps=s).step(x, u)).ravel() - ref).max()
-           for s in (1, 2)]
+    err = [
+        np.abs(np.asarray(Nmpc(vehicle, pr, vehicle.ctrl_range, rk4_steps=s).step(x, u)).ravel() - ref).max()
+        for s in (1, 2)
+    ]
     assert err[0] < 5e-5
     assert 12.0 < err[0] / err[1] < 20.0
 

@@ -3,11 +3,11 @@
 import mujoco
 import numpy as np
 import pytest
+from conftest import random_xbar
 from scipy.spatial.transform import Rotation
 
-from conftest import random_xbar
-from vtol_mj.sim.plant import Plant
 from vtol_mj.model.safety import Spheres
+from vtol_mj.sim.plant import Plant
 from vtol_mj.sim.scene import compose
 
 

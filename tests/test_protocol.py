@@ -20,8 +20,9 @@ EXAMPLE = ROOT / "scenarios" / "paper-waypoint.toml"
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=900)
+    return subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=900
+    )
 
 
 def test_the_example_flies_the_paper_task_through_the_cli(tmp_path):
@@ -39,7 +40,8 @@ def test_the_example_flies_the_paper_task_through_the_cli(tmp_path):
 def test_a_direct_controller_drives_the_actuators(tmp_path):
     """An ``output = "u"`` controller (hover thrust, a PD on attitude and height) from a module beside the
     scenario: flown by the harness, clipped to the actuator ranges, measured like the others."""
-    (tmp_path / "hold.py").write_text(textwrap.dedent('''
+    (tmp_path / "hold.py").write_text(
+        textwrap.dedent("""
         import numpy as np
 
         class Hold:
@@ -54,21 +56,37 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
                 x = obs.x
                 thrust = self.m * (9.81 - 4.0 * (x[2] - 1.0) - 3.0 * x[8])
                 return np.array([thrust, *(-(20.0 * x[3:6] + 5.0 * x[9:12]) / self.d)])
-        '''))
-    sc = from_dict({"name": "hold", "duration": 2.0, "start": {"position": [0, 0, 1]},
-                    "goal": {"position": [0, 0, 1]}, "obstacles": [{"center": [3, 0, 1], "radius": 1}],
-                    "controller": {"solver": "hold:Hold"}}, source_dir=str(tmp_path))
+        """)
+    )
+    sc = from_dict(
+        {
+            "name": "hold",
+            "duration": 2.0,
+            "start": {"position": [0, 0, 1]},
+            "goal": {"position": [0, 0, 1]},
+            "obstacles": [{"center": [3, 0, 1], "radius": 1}],
+            "controller": {"solver": "hold:Hold"},
+        },
+        source_dir=str(tmp_path),
+    )
     r = vtol_mj.run(sc)
     assert r.summary.outcome == "reached" and r.summary.contacts == 0
     assert r.summary.min_center_clearance == pytest.approx(2.0, abs=1e-3)
     assert np.all(np.isnan(r.trace.v)) and r.summary.samples == 40
 
 
-@pytest.mark.parametrize("name, match", [("nope", "neither a built-in"), ("missing_module:X", "cannot import"),
-                                         ("waypoint_lqr:Missing", "has no class")])
+@pytest.mark.parametrize(
+    "name, match",
+    [("nope", "neither a built-in"), ("missing_module:X", "cannot import"), ("waypoint_lqr:Missing", "has no class")],
+)
 def test_a_bad_controller_name_is_one_line(name, match):
-    data = {"name": "x", "duration": 1.0, "start": {"position": [0, 0, 0]}, "goal": {"position": [1, 0, 0]},
-            "controller": {"solver": name}}
+    data = {
+        "name": "x",
+        "duration": 1.0,
+        "start": {"position": [0, 0, 0]},
+        "goal": {"position": [1, 0, 0]},
+        "controller": {"solver": name},
+    }
     with pytest.raises(ScenarioError, match=match) as err:
         from_dict(data, "x.toml", source_dir=str(EXAMPLE.parent))
     assert "\n" not in str(err.value) and "controller.solver" in str(err.value)
@@ -81,8 +99,21 @@ def test_bad_name_on_the_command_line_exits_2(tmp_path):
 
 
 def test_the_example_in_a_sweep_and_the_bench_by_name(tmp_path):
-    r = _cli("sweep", str(EXAMPLE), "--grid", "solver=osqp,waypoint_lqr:WaypointLqr", "--grid", "duration=1.0",
-             "--seeds", "0:1", "--out", "s", "--workers", "2", cwd=tmp_path)
+    r = _cli(
+        "sweep",
+        str(EXAMPLE),
+        "--grid",
+        "solver=osqp,waypoint_lqr:WaypointLqr",
+        "--grid",
+        "duration=1.0",
+        "--seeds",
+        "0:1",
+        "--out",
+        "s",
+        "--workers",
+        "2",
+        cwd=tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     rows = [json.loads(x) for x in (tmp_path / "s" / "runs.jsonl").read_text().splitlines()]
     assert sorted(row["solver"] for row in rows) == ["osqp", "waypoint_lqr:WaypointLqr"]

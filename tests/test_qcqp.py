@@ -7,13 +7,12 @@ import pytest
 import scipy.linalg
 from test_mpc import problem
 
-from vtol_mj.model.state import goal_state
-from vtol_mj.model.state import Z_POSITION
-from vtol_mj.control.osqp_mpc import OsqpMpc
-from vtol_mj.model.problem import meets_constraints, prediction_matrices
 from vtol_mj.control.checked import CheckedMpc
 from vtol_mj.control.ipopt_mpc import IpoptMpc
+from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.model.problem import meets_constraints, prediction_matrices
 from vtol_mj.model.safety import Spheres, tie_broken_points
+from vtol_mj.model.state import Z_POSITION, goal_state
 
 P = list(Z_POSITION)
 START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)
@@ -23,8 +22,7 @@ CENTER, REAL_RADIUS, RADIUS = np.array([3.5, 3.5, 0.0]), 1.0, 1.42
 def cost(pr, z, v, z_ref):
     """``sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_k |v_k|_R^2``."""
     e = z[1:] - z_ref
-    return (np.einsum("ki,ij,kj->", e[:-1], pr.Q, e[:-1]) + e[-1] @ pr.Qbar @ e[-1]
-            + np.einsum("ki,ij,kj->", v, pr.R, v))
+    return np.einsum("ki,ij,kj->", e[:-1], pr.Q, e[:-1]) + e[-1] @ pr.Qbar @ e[-1] + np.einsum("ki,ij,kj->", v, pr.R, v)
 
 
 def osqp_sequence(pr, n, start=START):
@@ -42,8 +40,11 @@ def osqp_sequence(pr, n, start=START):
 
 
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
-@pytest.mark.parametrize("spheres", [Spheres(np.array([[90.0, 90.0, 90.0]]), np.array([1.0])),
-                                     Spheres(np.zeros((0, 3)), np.zeros(0))], ids=["far", "none"])
+@pytest.mark.parametrize(
+    "spheres",
+    [Spheres(np.array([[90.0, 90.0, 90.0]]), np.array([1.0])), Spheres(np.zeros((0, 3)), np.zeros(0))],
+    ids=["far", "none"],
+)
 def test_unconstrained_plan_is_the_condensed_optimum(safety, spheres):
     """Inactive safety: the plan solves ``(Gamma' Qb Gamma + Rb) V = -Gamma' Qb (Phi_N z_0 - z_ref)``.
 
@@ -98,8 +99,12 @@ def test_exact_constraints_and_agreement_with_osqp(safety):
         plan, ref = mpc.solve(states[k], ORIGIN, ORIGIN[P]), plans[k]
         assert plan.ok, k
         cold_guess = mpc.predict(states[k], np.zeros((pr.horizon, 4)))[1:, P]
-        if ref.violation < 1e-6 and ref.slack.max() == 0.0 and not _head_on(pr, ref.z[1:, P]) \
-                and not _head_on(pr, cold_guess):
+        if (
+            ref.violation < 1e-6
+            and ref.slack.max() == 0.0
+            and not _head_on(pr, ref.z[1:, P])
+            and not _head_on(pr, cold_guess)
+        ):
             assert plan.violation < 1e-6 and np.all(plan.slack < 1e-8), k
             assert cost(pr, plan.z, plan.v, ORIGIN) <= cost(pr, ref.z, ref.v, ORIGIN) * (1 + 1e-6), k
             np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=2e-3)

@@ -25,8 +25,9 @@ RERUN = Path(sys.executable).with_name("rerun")
 
 
 def _cli(*args, **kw):
-    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], capture_output=True, text=True,
-                          timeout=600, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", *args], capture_output=True, text=True, timeout=600, **kw
+    )
 
 
 class JsonDecoderFactory(McapDecoderFactory):
@@ -58,7 +59,7 @@ def test_every_channel_decodes_with_the_standard_reader(run_dir, summary):
     counts, schemas, poses, obstacles = {}, {}, [], None
     with open(run_dir / "run.mcap", "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
-        for schema, channel, message, decoded in reader.iter_decoded_messages():
+        for schema, channel, _message, decoded in reader.iter_decoded_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             schemas[channel.topic] = (schema.name, schema.encoding, channel.message_encoding)
             if channel.topic == POSE:
@@ -75,8 +76,13 @@ def test_every_channel_decodes_with_the_standard_reader(run_dir, summary):
         CONTROL: ("vtol_mj.ControlSample", "jsonschema", "json"),
         RUN: ("vtol_mj.RunEvent", "jsonschema", "json"),
     }
-    assert counts == {POSE: summary["physics_steps"], CONTROL: summary["samples"], PLAN: summary["samples"],
-                      OBSTACLES: 1, RUN: 2}
+    assert counts == {
+        POSE: summary["physics_steps"],
+        CONTROL: summary["samples"],
+        PLAN: summary["samples"],
+        OBSTACLES: 1,
+        RUN: 2,
+    }
     # The minimum centre clearance from the logged poses and the logged sphere equals the summary's.
     sphere = obstacles.entities[0].spheres[0]
     c = np.array([sphere.pose.position.x, sphere.pose.position.y, sphere.pose.position.z])
@@ -90,7 +96,7 @@ def test_pose_channel_decodes_with_the_foxglove_schema_package(run_dir):
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 
     with open(run_dir / "run.mcap", "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages(topics=[POSE]):
+        for _, _channel, message in make_reader(f).iter_messages(topics=[POSE]):
             pose = PoseInFrame.FromString(message.data)
             q = pose.pose.orientation
             assert abs(q.w**2 + q.x**2 + q.y**2 + q.z**2 - 1) < 1e-9
@@ -170,8 +176,12 @@ def test_an_exception_mid_run_leaves_a_finalized_log(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
-    proc = subprocess.Popen([sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--duration", "300",
-                             "--out", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--duration", "300", "--out", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 120
     while time.time() < deadline and not (tmp_path / "run.mcap").exists():
         time.sleep(0.1)

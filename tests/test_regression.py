@@ -5,9 +5,8 @@ Goldens in ``tests/golden/clearance.json`` come from real runs (``python tests/g
 :data:`golden.TOLERANCE` (1 cm, justified there).
 """
 
-import pytest
-
 import golden
+import pytest
 
 GOLDEN = golden.load()
 

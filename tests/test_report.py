@@ -7,15 +7,33 @@ import sys
 
 import pytest
 
-KEYS = {"name", "safety", "solver", "horizon", "gamma", "noise_variance", "seed", "min_center_clearance",
-        "min_geometric_clearance", "contacts", "deviation_onset_s", "time_to_goal", "final_position_error",
-        "solve_time_ms"}
+KEYS = {
+    "name",
+    "safety",
+    "solver",
+    "horizon",
+    "gamma",
+    "noise_variance",
+    "seed",
+    "min_center_clearance",
+    "min_geometric_clearance",
+    "contacts",
+    "deviation_onset_s",
+    "time_to_goal",
+    "final_position_error",
+    "solve_time_ms",
+}
 
 
 def _report(tmp_path, solvers):
     out = tmp_path / "report"
-    r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "report", "--solvers", solvers, "--out", str(out)],
-                       capture_output=True, text=True, timeout=1800, env={**os.environ, "MPLBACKEND": "Agg"})
+    r = subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", "report", "--solvers", solvers, "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        env={**os.environ, "MPLBACKEND": "Agg"},
+    )
     assert r.returncode == 0, r.stderr
     return out, json.loads((out / "report.json").read_text())
 
@@ -51,8 +69,12 @@ def test_acceptance_claims(osqp_report):
 
 def test_bad_arguments_exit_2(tmp_path):
     for args in (["--solvers", "cplex"], ["--workers", "0"], ["--scenario", str(tmp_path / "missing.toml")]):
-        r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "report", *args, "--out", str(tmp_path / "o")],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "vtol_mj.cli", "report", *args, "--out", str(tmp_path / "o")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
         assert not (tmp_path / "o").exists()
 

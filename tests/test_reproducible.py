@@ -14,8 +14,23 @@ TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "so
 
 
 def _summary(tmp_path: Path, name: str, **env: str) -> dict:
-    cmd = [sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--noise-var", "0.05", "--seed", "3",
-           "--duration", "6", "--json", "--no-rrd", "--out", str(tmp_path / name)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "vtol_mj.cli",
+        "run",
+        str(PAPER),
+        "--noise-var",
+        "0.05",
+        "--seed",
+        "3",
+        "--duration",
+        "6",
+        "--json",
+        "--no-rrd",
+        "--out",
+        str(tmp_path / name),
+    ]
     base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     p = subprocess.run(cmd, capture_output=True, text=True, env={**base, **env, "MPLBACKEND": "Agg"}, timeout=600)
     assert p.returncode in (0, 1), p.stderr

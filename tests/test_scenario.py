@@ -11,8 +11,13 @@ from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario, with_o
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
-BASE = {"name": "t", "duration": 5.0, "start": {"position": [7, 7, 0]}, "goal": {"position": [0, 0, 0]},
-        "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}]}
+BASE = {
+    "name": "t",
+    "duration": 5.0,
+    "start": {"position": [7, 7, 0]},
+    "goal": {"position": [0, 0, 0]},
+    "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
+}
 
 
 def _with(path, value):
@@ -83,19 +88,27 @@ def test_overrides_are_validated():
 
 
 def _cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 @pytest.mark.parametrize(
     "text, args",
     [
-        ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n[controller]\nhorizon = -3\n", []),
+        (
+            "name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n"
+            "[controller]\nhorizon = -3\n",
+            [],
+        ),
         ("name = 'x'\nduration = \n", []),
         ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n", ["--gamma", "0"]),
         ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n", ["--horizon", "x"]),
-        ("name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [5, 0, 0]\n"
-         "[[obstacles]]\ncenter = [1.1, 0, 0]\nradius = 1.0\n", []),
+        (
+            "name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [5, 0, 0]\n"
+            "[[obstacles]]\ncenter = [1.1, 0, 0]\nradius = 1.0\n",
+            [],
+        ),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, text, args):

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from scipy.stats import binomtest
 
-from vtol_mj.studies import sweep
 from vtol_mj.sim.scenario import ScenarioError, load_scenario
+from vtol_mj.studies import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
@@ -22,15 +22,22 @@ QUICK = ["--grid", "duration=1.0", "--grid", "noise_var=0.05"]
 
 
 def _cli(*args, cwd, **kw):
-    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600, **kw)
+    return subprocess.run(
+        [sys.executable, "-m", "vtol_mj.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=600, **kw
+    )
 
 
 def test_grid_keys_values_and_seeds():
-    grid = sweep.parse_grid(["gamma=0.05,0.1", "horizon=10,20", "safety=cbf,ed", "obstacles.0.radius=1.5",
-                             "noise_var=0.05"])
-    assert grid == {"controller.gamma": [0.05, 0.1], "controller.horizon": [10, 20],
-                    "controller.safety": ["cbf", "ed"], "obstacles.0.radius": [1.5], "noise.variance": [0.05]}
+    grid = sweep.parse_grid(
+        ["gamma=0.05,0.1", "horizon=10,20", "safety=cbf,ed", "obstacles.0.radius=1.5", "noise_var=0.05"]
+    )
+    assert grid == {
+        "controller.gamma": [0.05, 0.1],
+        "controller.horizon": [10, 20],
+        "controller.safety": ["cbf", "ed"],
+        "obstacles.0.radius": [1.5],
+        "noise.variance": [0.05],
+    }
     assert sweep.parse_seeds("0:100") == range(0, 100) and sweep.parse_seeds("7") == range(7, 8)
     configs = sweep.configurations(load_scenario(PAPER), grid)
     assert len(configs) == 8 and configs[-1]["controller.safety"] == "ed"
@@ -38,16 +45,19 @@ def test_grid_keys_values_and_seeds():
     assert sc.obstacles[0].radius == 1.5 and sc.noise.seed == 3 and sc.controller.horizon == 20
 
 
-@pytest.mark.parametrize("specs, seeds, message", [
-    (["gamma"], "0:1", "--grid: 'gamma': expected KEY=V1,V2"),
-    (["gamma=0.1,"], "0:1", "empty value"),
-    (["gamma=0.1", "controller.gamma=0.2"], "0:1", "given twice"),
-    (["gamma=2"], "0:1", "controller.gamma"),
-    (["obstacles.3.radius=1"], "0:1", "obstacles.3.radius: no such field"),
-    (["controller.gama=0.1"], "0:1", "did you mean 'gamma'"),
-    ([], "5:2", "--seeds"),
-    ([], "a:b", "--seeds"),
-])
+@pytest.mark.parametrize(
+    "specs, seeds, message",
+    [
+        (["gamma"], "0:1", "--grid: 'gamma': expected KEY=V1,V2"),
+        (["gamma=0.1,"], "0:1", "empty value"),
+        (["gamma=0.1", "controller.gamma=0.2"], "0:1", "given twice"),
+        (["gamma=2"], "0:1", "controller.gamma"),
+        (["obstacles.3.radius=1"], "0:1", "obstacles.3.radius: no such field"),
+        (["controller.gama=0.1"], "0:1", "did you mean 'gamma'"),
+        ([], "5:2", "--seeds"),
+        ([], "a:b", "--seeds"),
+    ],
+)
 def test_bad_grid_and_seeds_are_named(specs, seeds, message):
     with pytest.raises(ScenarioError) as info:
         sweep.configurations(load_scenario(PAPER), sweep.parse_grid(specs))
@@ -58,13 +68,33 @@ def test_bad_grid_and_seeds_are_named(specs, seeds, message):
 def test_aggregate_counts_and_the_exact_upper_bound():
     configs = [{"controller.gamma": 0.1}, {"controller.gamma": 0.3}]
     a, b = (sweep.config_id(c) for c in configs)
-    rows = ([{"config": a, "outcome": "reached", "contacts": 0, "min_center_clearance": 0.8 + 0.01 * i,
-              "min_geometric_clearance": 0.4, "step_time_ms.median": 1.0, "step_time_ms.p95": 2.0,
-              "step_time_ms.p99": 3.0 + i, "step_time_ms.max": 4.0} for i in range(8)]
-            + [{"config": b, "outcome": o, "contacts": c, "min_center_clearance": 0.2,
-                "min_geometric_clearance": -0.01 if o == "collided" else 0.1, "step_time_ms.median": 1.0,
-                "step_time_ms.p95": 2.0, "step_time_ms.p99": 3.0, "step_time_ms.max": 4.0}
-               for o, c in [("collided", 3), ("reached", 0), ("timeout", 0), ("invalid", None)]])
+    rows = [
+        {
+            "config": a,
+            "outcome": "reached",
+            "contacts": 0,
+            "min_center_clearance": 0.8 + 0.01 * i,
+            "min_geometric_clearance": 0.4,
+            "step_time_ms.median": 1.0,
+            "step_time_ms.p95": 2.0,
+            "step_time_ms.p99": 3.0 + i,
+            "step_time_ms.max": 4.0,
+        }
+        for i in range(8)
+    ] + [
+        {
+            "config": b,
+            "outcome": o,
+            "contacts": c,
+            "min_center_clearance": 0.2,
+            "min_geometric_clearance": -0.01 if o == "collided" else 0.1,
+            "step_time_ms.median": 1.0,
+            "step_time_ms.p95": 2.0,
+            "step_time_ms.p99": 3.0,
+            "step_time_ms.max": 4.0,
+        }
+        for o, c in [("collided", 3), ("reached", 0), ("timeout", 0), ("invalid", None)]
+    ]
     rows[-1] = {"config": b, "outcome": "invalid", "reason": "start.position: ..."}
     first, second = sweep.aggregate(rows, configs)
     assert first["runs"] == 8 and first["collided"] == 0 and first["success_rate"] == 1.0
@@ -117,8 +147,20 @@ def test_resume_runs_only_the_missing_tasks(tmp_path):
 
 
 def test_sigint_stops_a_sweep_keeping_finished_rows(tmp_path):
-    args = [sys.executable, "-m", "vtol_mj.cli", "sweep", str(PAPER), "--seeds", "0:40", *QUICK, "--out", "s",
-            "--workers", "2"]
+    args = [
+        sys.executable,
+        "-m",
+        "vtol_mj.cli",
+        "sweep",
+        str(PAPER),
+        "--seeds",
+        "0:40",
+        *QUICK,
+        "--out",
+        "s",
+        "--workers",
+        "2",
+    ]
     p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     journal = tmp_path / "s" / "runs.jsonl"
     deadline = time.monotonic() + 120
@@ -133,8 +175,7 @@ def test_sigint_stops_a_sweep_keeping_finished_rows(tmp_path):
 
 
 def test_bad_sweep_input_exits_2_and_writes_nothing(tmp_path):
-    for args in (["--grid", "gamma=5"], ["--seeds", "3:1"], ["--grid", "nonsense"], ["--workers", "0"],
-                 ["--resume"]):
+    for args in (["--grid", "gamma=5"], ["--seeds", "3:1"], ["--grid", "nonsense"], ["--workers", "0"], ["--resume"]):
         r = _cli("sweep", str(PAPER), *args, cwd=tmp_path)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr, args
     assert not (tmp_path / "logs").exists()

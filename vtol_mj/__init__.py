@@ -13,13 +13,34 @@ Layers, each importing only from the ones above it in this list:
 
 __version__ = "0.1.0"
 
-__all__ = ["Context", "Controller", "Observation", "Outcome", "RunResult", "Scenario", "ScenarioError", "Summary",
-           "__version__", "build", "load_scenario", "run"]
+__all__ = [
+    "Context",
+    "Controller",
+    "Observation",
+    "Outcome",
+    "RunResult",
+    "Scenario",
+    "ScenarioError",
+    "Summary",
+    "__version__",
+    "build",
+    "load_scenario",
+    "run",
+]
 
-_LAZY = {"RunResult": "sim.runner", "run": "sim.runner", "build": "sim.build", "Scenario": "sim.scenario",
-         "ScenarioError": "sim.scenario", "load_scenario": "sim.scenario", "Summary": "sim.metrics",
-         "Outcome": "sim.metrics", "Observation": "control.protocol", "Context": "control.protocol",
-         "Controller": "control.protocol"}
+_LAZY = {
+    "RunResult": "sim.runner",
+    "run": "sim.runner",
+    "build": "sim.build",
+    "Scenario": "sim.scenario",
+    "ScenarioError": "sim.scenario",
+    "load_scenario": "sim.scenario",
+    "Summary": "sim.metrics",
+    "Outcome": "sim.metrics",
+    "Observation": "control.protocol",
+    "Context": "control.protocol",
+    "Controller": "control.protocol",
+}
 
 
 def __getattr__(name):

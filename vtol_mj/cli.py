@@ -92,18 +92,25 @@ def _cmd_run(args) -> int:
     try:
         scenario = load_scenario(args.scenario)
         scenario = with_overrides(
-            scenario, origin="command line", safety=args.safety, solver=args.solver, horizon=args.horizon,
-            gamma=args.gamma, noise_var=args.noise_var, seed=args.seed, duration=args.duration,
+            scenario,
+            origin="command line",
+            safety=args.safety,
+            solver=args.solver,
+            horizon=args.horizon,
+            gamma=args.gamma,
+            noise_var=args.noise_var,
+            seed=args.seed,
+            duration=args.duration,
         )
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
     if (out := _out_dir(args.out, scenario.name)) is None:
         return 2
-    created = out  # the top-most folder this run creates, removed again if the scenario is refused
-    while not created.parent.exists():
-        created = created.parent
-    created = created if not created.exists() else None
+    top = out  # the top-most folder this run creates, removed again if the scenario is refused
+    while not top.parent.exists():
+        top = top.parent
+    created = top if not top.exists() else None
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -120,8 +127,14 @@ def _cmd_run(args) -> int:
     from .sim.runner import run
 
     try:
-        with tqdm(total=int(round(scenario.duration / scenario.controller.dt)), unit="sample", desc=scenario.name,
-                  file=sys.stderr, disable=None, leave=False) as bar:
+        with tqdm(
+            total=int(round(scenario.duration / scenario.controller.dt)),
+            unit="sample",
+            desc=scenario.name,
+            file=sys.stderr,
+            disable=None,
+            leave=False,
+        ) as bar:
             result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder, stop=stop)
     except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
         recorder.close()
@@ -215,8 +228,11 @@ def _cmd_bench(args) -> int:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
     rows = bench.rows_to_run(args.quick, extra)
-    with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(rows) + 1, unit="run", desc="bench",
-                                                     file=sys.stderr, disable=None, leave=False) as bar:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        tqdm(total=len(rows) + 1, unit="run", desc="bench", file=sys.stderr, disable=None, leave=False) as bar,
+    ):
+
         def progress(label: str) -> None:
             bar.update(1)
             bar.set_postfix_str(label)
@@ -273,17 +289,25 @@ def _cmd_sweep(args) -> int:
     stop = _StopOnSignal()
     runs = sweep.Journal(journal_path)
     workers = args.workers or os.cpu_count() or 1
-    with tqdm(total=total, initial=total - len(tasks), unit="run", desc=f"sweep {base.name}", file=sys.stderr,
-              disable=None) as bar:
+    with tqdm(
+        total=total, initial=total - len(tasks), unit="run", desc=f"sweep {base.name}", file=sys.stderr, disable=None
+    ) as bar:
+
         def on_row(row):
             runs.append(row)
             rows.append(row)
             bar.update(1)
 
         try:
-            complete = sweep.execute(tasks, base, workers=workers, dask=args.dask,
-                                     log_dir=str(out / "logs") if args.keep_logs else None,
-                                     on_row=on_row, stop=lambda: stop.signal is not None)
+            complete = sweep.execute(
+                tasks,
+                base,
+                workers=workers,
+                dask=args.dask,
+                log_dir=str(out / "logs") if args.keep_logs else None,
+                on_row=on_row,
+                stop=lambda: stop.signal is not None,
+            )
         except OSError as err:
             print(f"vtol-mj: --dask: cannot reach {args.dask}: {err}", file=sys.stderr)
             complete = False
@@ -296,13 +320,17 @@ def _cmd_sweep(args) -> int:
     sweep.write_aggregate(out, table)
     for a in table:
         label = ", ".join(f"{k}={a[k]}" for k in grid) or "base"
-        print(f"{label}: {a['runs']} runs, collided {a['collided']} (rate {a['collision_rate']:.3f}, 95% upper "
-              f"{a['collision_rate_upper95']:.3f}), reached {a['success_rate']:.0%}, min clearance "
-              f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})")
+        print(
+            f"{label}: {a['runs']} runs, collided {a['collided']} (rate {a['collision_rate']:.3f}, 95% upper "
+            f"{a['collision_rate_upper95']:.3f}), reached {a['success_rate']:.0%}, min clearance "
+            f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})"
+        )
     print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
     if not complete:
-        print(f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
-              file=sys.stderr)
+        print(
+            f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 
@@ -336,21 +364,34 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
     q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     q.set_defaults(func=_cmd_report)
-    b = sub.add_parser("bench", help="time osqp, ipopt, nmpc and cbf-qp side by side at N = 10, 20, 40 and 1, 4, 16 "
-                                     "obstacles; print the table and the ratios")
-    b.add_argument("--quick", action="store_true", help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, "
-                                                        "osqp at N = 40 and with 16 obstacles)")
+    b = sub.add_parser(
+        "bench",
+        help="time osqp, ipopt, nmpc and cbf-qp side by side at N = 10, 20, 40 and 1, 4, 16 "
+        "obstacles; print the table and the ratios",
+    )
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, osqp at N = 40 and with 16 obstacles)",
+    )
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
-    b.add_argument("--controllers", metavar="NAME,...",
-                   help="also bench these controllers (module:Class or entry points; a module.py beside the scenario)")
+    b.add_argument(
+        "--controllers",
+        metavar="NAME,...",
+        help="also bench these controllers (module:Class or entry points; a module.py beside the scenario)",
+    )
     b.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
     b.set_defaults(func=_cmd_bench)
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
     w.add_argument("scenario", help="base scenario TOML file")
-    w.add_argument("--grid", action="append", metavar="KEY=V1,V2",
-                   help="gamma, horizon, safety, solver, noise_var, seed, duration, terminal_horizon, or a dotted "
-                        "scenario field "
-                        "(controller.gamma, obstacles.0.radius); repeat for more keys")
+    w.add_argument(
+        "--grid",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="gamma, horizon, safety, solver, noise_var, seed, duration, terminal_horizon, or a dotted "
+        "scenario field "
+        "(controller.gamma, obstacles.0.radius); repeat for more keys",
+    )
     w.add_argument("--seeds", default="0:1", help="half-open range A:B of noise.seed (default 0:1)")
     w.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
     w.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")

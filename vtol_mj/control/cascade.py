@@ -33,8 +33,17 @@ class _Loop:
     #: "v": the planner's input goes to the DFL law; "u": straight to the actuators.
     output = "v"
 
-    def __init__(self, dfl: DFL, planner: Planner, problem: MpcProblem, obstacles: Spheres, goal_position,
-                 goal_yaw: float, start_yaw: float, stages: int):
+    def __init__(
+        self,
+        dfl: DFL,
+        planner: Planner,
+        problem: MpcProblem,
+        obstacles: Spheres,
+        goal_position,
+        goal_yaw: float,
+        start_yaw: float,
+        stages: int,
+    ):
         self.dfl, self.planner, self.problem, self.obstacles = dfl, planner, problem, obstacles
         # Yaw is tracked continuously: aim at the goal heading nearest the start heading.
         self.z_ref = goal_state(goal_position, unwrap(goal_yaw, start_yaw))
@@ -55,8 +64,15 @@ class _Loop:
     def observe(self, x_measured: np.ndarray, t: float) -> Observation:
         """What a planner is given at a sample: the measured state, its ``z``, the goal, the obstacles."""
         xb = extend_state(x_measured, self.xbar)
-        return Observation(t=t, x=xb[XBAR_OF_X], z=self.dfl.Phi(xb), z_ref=self.z_ref, goal=self.goal,
-                           obstacles=self.obstacles, constrained=self.problem.spheres)
+        return Observation(
+            t=t,
+            x=xb[XBAR_OF_X],
+            z=self.dfl.Phi(xb),
+            z_ref=self.z_ref,
+            goal=self.goal,
+            obstacles=self.obstacles,
+            constrained=self.problem.spheres,
+        )
 
 
 class Cascade(_Loop):

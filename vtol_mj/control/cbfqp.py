@@ -22,8 +22,8 @@ Each sample solves, for the measured ``z`` held over the sample::
     v_nom = clip(-K (z - z_ref), v_min, v_max)        (the MPC's LQR gain)
 
 and, only when that QP is infeasible, the same QP with one free slack per obstacle row under
-``slack_penalty / 2 * s^2`` (the box stays hard), as :class:`~vtol_mj.mpc.OsqpMpc` does. The
-state bounds of :class:`~vtol_mj.mpc.MpcProblem` are not constraints of the filter; the returned
+``slack_penalty / 2 * s^2`` (the box stays hard), as :class:`~vtol_mj.control.osqp_mpc.OsqpMpc` does. The
+state bounds of :class:`~vtol_mj.model.problem.MpcProblem` are not constraints of the filter; the returned
 plan reports their violation. ``psi_4 >= 0`` is imposed at the sample instants with ``v`` held
 in between: the guarantee above is the continuous-time one.
 
@@ -31,7 +31,7 @@ in between: the guarantee above is the continuous-time one.
 are parallel: the filter only brakes along the line, and the vehicle stalls on the barrier in
 front of the obstacle (a saddle; measured on the paper's task: stuck for good on the line, 21 s
 to the goal from 1 um off it). :func:`tie_broken_nominal` turns ``v_nom`` by at most
-:data:`~vtol_mj.safety.TIE_BREAK_ANGLE` where it points at an obstacle's centre, so the vehicle
+:data:`~vtol_mj.model.safety.TIE_BREAK_ANGLE` where it points at an obstacle's centre, so the vehicle
 passes on the side the MPC's tie-break takes. Only the objective changes; the constraint stays exact.
 """
 
@@ -49,6 +49,7 @@ from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
 from ..model.safety import TIE_BREAK_ANGLE, Spheres
 from ..model.state import N_V, Z_CHAIN, Z_POSITION
+
 _SOLVED = ("solved", "solved inaccurate")
 #: OSQP's eps_abs = eps_rel.
 _EPS = 1e-8
@@ -68,12 +69,14 @@ def barrier_derivatives(z: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np
     """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3)."""
     p, p1, p2, p3 = z[Z_CHAIN]
     d = p - spheres.centers  # (o, 3)
-    H = np.stack([
-        np.einsum("oi,oi->o", d, d) - spheres.radii**2,
-        2.0 * d @ p1,
-        2.0 * (p1 @ p1 + d @ p2),
-        2.0 * (3.0 * p1 @ p2 + d @ p3),
-    ])
+    H = np.stack(
+        [
+            np.einsum("oi,oi->o", d, d) - spheres.radii**2,
+            2.0 * d @ p1,
+            2.0 * (p1 @ p1 + d @ p2),
+            2.0 * (3.0 * p1 @ p2 + d @ p3),
+        ]
+    )
     drift = np.full(spheres.count, 2.0 * (3.0 * p2 @ p2 + 4.0 * p1 @ p3))
     return H, drift, 2.0 * d
 
@@ -94,12 +97,13 @@ def hocbf(z: np.ndarray, v: np.ndarray, spheres: Spheres, pole: float) -> np.nda
     return grad @ v[:3] + offset
 
 
-def tie_broken_nominal(v: np.ndarray, p: np.ndarray, spheres: Spheres, goal: np.ndarray,
-                       v_min: np.ndarray, v_max: np.ndarray) -> np.ndarray:
+def tie_broken_nominal(
+    v: np.ndarray, p: np.ndarray, spheres: Spheres, goal: np.ndarray, v_min: np.ndarray, v_max: np.ndarray
+) -> np.ndarray:
     """The nominal input ``v`` (4,) at the position ``p`` (3,), turned off a head-on course.
 
-    Where the snap ``v_xyz`` points within :data:`~vtol_mj.safety.TIE_BREAK_ANGLE` of an obstacle's
-    centre (bearings in the plane of :func:`~vtol_mj.safety.tie_broken_points`: normal to world z,
+    Where the snap ``v_xyz`` points within :data:`~vtol_mj.model.safety.TIE_BREAK_ANGLE` of an obstacle's
+    centre (bearings in the plane of :func:`~vtol_mj.model.safety.tie_broken_points`: normal to world z,
     or to world y when the goal lies straight above or below the obstacle), it is turned about that
     axis onto the bearing ``-TIE_BREAK_ANGLE`` from the centre. That moves the vehicle round the
     obstacle in the positive sense, the side the MPC's tie-break passes on. A turned snap that
@@ -132,8 +136,9 @@ class _FilterQP:
     ``n_j . v_xyz (+ s_j) >= lower_j`` per obstacle, whose 3 coefficients are updated in place.
     """
 
-    def __init__(self, o: int, v_min: np.ndarray, v_max: np.ndarray, *, slack_weight: float | None,
-                 eps: float, max_iter: int):
+    def __init__(
+        self, o: int, v_min: np.ndarray, v_max: np.ndarray, *, slack_weight: float | None, eps: float, max_iter: int
+    ):
         ns = o if slack_weight is not None else 0
         # CSC by hand: columns v_x, v_y, v_z hold (box row, o safety rows); v_psi its box row; each slack its row.
         indices = [r for a in range(3) for r in (a, *range(N_V, N_V + o))] + [3] + list(range(N_V, N_V + ns))
@@ -148,8 +153,19 @@ class _FilterQP:
         self.solver = osqp.OSQP()
         # No polishing: OSQP 1.x prints "Polishing not needed" at every solve with an empty active
         # set, whatever `verbose` says (osqp/osqp#785).
-        self.solver.setup(P, self.q, A, self.l, self.u, verbose=False, eps_abs=eps, eps_rel=eps,
-                          max_iter=max_iter, polishing=False, warm_starting=True)
+        self.solver.setup(
+            P,
+            self.q,
+            A,
+            self.l,
+            self.u,
+            verbose=False,
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=max_iter,
+            polishing=False,
+            warm_starting=True,
+        )
 
     def solve(self, v_nom: np.ndarray, coef: np.ndarray, lower: np.ndarray):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
@@ -172,8 +188,8 @@ class CbfQp:
     (:func:`tie_broken_nominal`) and ``a`` = ``pole`` or :func:`default_pole`. Each safety row is
     divided by ``2 |d|`` to read ``d/|d| . s >= lower`` in m/s^4 (the unit of the slack), and
     raised by ``backoff`` (OSQP's primal tolerance, below 1e-6 m/s^4), so that a solution within
-    OSQP's tolerance meets ``psi_4 >= 0`` exactly. Same interface as :class:`~vtol_mj.mpc.OsqpMpc`;
-    ``solve`` returns a one-step :class:`~vtol_mj.mpc.Plan` whose margins are the MPC's exact
+    OSQP's tolerance meets ``psi_4 >= 0`` exactly. Same interface as :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`;
+    ``solve`` returns a one-step :class:`~vtol_mj.model.plan.Plan` whose margins are the MPC's exact
     discrete ones (``problem.safety``, ``gamma``) of ``z_0, A_d z_0 + B_d v``.
     """
 
@@ -188,9 +204,12 @@ class CbfQp:
         self.o = o = problem.spheres.count
         # OSQP stops at |A x - z|_inf <= eps (1 + max(|A x|, |z|)), and |n . s| <= sqrt(3) |v|_inf.
         self.backoff = _EPS * (1.0 + 2.0 * float(np.max(np.abs([problem.v_min, problem.v_max]))))
-        kw = {"eps": _EPS, "max_iter": 4000}
-        self.hard = _FilterQP(o, problem.v_min, problem.v_max, slack_weight=None, **kw)
-        self.soft = _FilterQP(o, problem.v_min, problem.v_max, slack_weight=problem.slack_penalty, **kw) if o else None
+        self.hard = _FilterQP(o, problem.v_min, problem.v_max, slack_weight=None, eps=_EPS, max_iter=4000)
+        self.soft = (
+            _FilterQP(o, problem.v_min, problem.v_max, slack_weight=problem.slack_penalty, eps=_EPS, max_iter=4000)
+            if o
+            else None
+        )
 
     def nominal(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``v_nom = clip(-K (z0 - z_ref), v_min, v_max)``, turned off a head-on course."""
@@ -204,7 +223,7 @@ class CbfQp:
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Filter the nominal input at the measured ``z0`` (14,) towards ``z_ref``; ``goal`` sets the tie-break."""
         t0 = time.perf_counter()
-        pr, o = self.problem, self.o
+        pr, _o = self.problem, self.o
         v_nom = self.nominal(z0, z_ref, goal)
         grad, offset = hocbf_row(z0, pr.spheres, self.pole)
         scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=1), 1e-9)
@@ -216,8 +235,16 @@ class CbfQp:
             qp_iters, soft = qp_iters + res.info.iter, True
         ok = res.info.status in _SOLVED
         v = res.x[:N_V].copy() if ok else v_nom  # no QP solved: the nominal input, flagged not ok
-        plan = one_step_plan(pr, z0, v, status=res.info.status, iterations=1, qp_iterations=int(qp_iters),
-                             solve_time=time.perf_counter() - t0, ok=ok)
+        plan = one_step_plan(
+            pr,
+            z0,
+            v,
+            status=res.info.status,
+            iterations=1,
+            qp_iterations=int(qp_iters),
+            solve_time=time.perf_counter() - t0,
+            ok=ok,
+        )
         if ok and soft:
             plan.slack[0] = np.abs(res.x[N_V:])
         return plan

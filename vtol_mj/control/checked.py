@@ -13,11 +13,11 @@ from .osqp_mpc import OsqpMpc
 
 
 class CheckedMpc:
-    """The fast path, checked: :class:`~vtol_mj.mpc.OsqpMpc`, and the exact QCQP when its plan fails.
+    """The fast path, checked: :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`, and the exact QCQP when its plan fails.
 
     Every OSQP plan is checked against the exact constraints
-    (:func:`~vtol_mj.mpc.meets_constraints`); when no QP solved, or the plan misses them by more
-    than ``verify_tol`` (:data:`~vtol_mj.mpc.VERIFY_TOL` by default: an inaccurate plan, or one that
+    (:func:`~vtol_mj.model.problem.meets_constraints`); when no QP solved, or the plan misses them by more
+    than ``verify_tol`` (:data:`~vtol_mj.model.problem.VERIFY_TOL` by default: an inaccurate plan, or one that
     needed slack without OSQP proving its hard QP infeasible — a hard QP that merely ran out of
     iterations proves nothing), the sample is solved again by
     :class:`IpoptMpc`, primal-warm-started from the same shifted plan, and its plan (marked
@@ -44,8 +44,10 @@ class CheckedMpc:
         t0 = time.perf_counter()
         shifted_from = self.fast.previous
         plan = self.fast.solve(z0, z_ref, goal)
-        if plan.ok and (meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
-                        or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)):
+        if plan.ok and (
+            meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
+            or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)
+        ):
             return plan
         self.exact.warm_start(shifted_from)
         exact = self.exact.solve(z0, z_ref, goal)

@@ -33,8 +33,9 @@ from ..model.state import Z_OUTPUT, Z_POSITION
 P = list(Z_POSITION)
 
 
-def rollout(problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray,
-            N: int) -> tuple[np.ndarray, np.ndarray]:
+def rollout(
+    problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray, N: int
+) -> tuple[np.ndarray, np.ndarray]:
     """States ``z_0..z_N`` and inputs ``v_0..v_{N-1}``: ``v_head`` first, then the terminal law
     ``v = clip(-K (z - z_ref), v_min, v_max)``."""
     z = np.empty((N + 1, len(z0)))
@@ -68,8 +69,7 @@ class FallbackChain:
 
     def rejects(self, plan: Plan) -> bool:
         """Whether the solver's plan is rejected: a failed solve or too much slack."""
-        return (not plan.ok or not np.all(np.isfinite(plan.v))
-                or float(plan.slack.max(initial=0.0)) > self.max_slack)
+        return not plan.ok or not np.all(np.isfinite(plan.v)) or float(plan.slack.max(initial=0.0)) > self.max_slack
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """The solver's plan, or the first acceptable link of the chain."""
@@ -79,16 +79,27 @@ class FallbackChain:
             self._accepted, self._age = plan, 0
             return plan
         pr = self.problem
-        candidates = []
+        candidates: list[tuple[str, np.ndarray, np.ndarray]] = []
         if self._accepted is not None and self._age < self.N:
-            candidates.append(("shifted", self._accepted.v[self._age:], z_ref))
-        candidates += [("lqr", (), z_ref), ("hover", (), at_rest(z0))]
+            candidates.append(("shifted", self._accepted.v[self._age :], z_ref))
+        candidates += [("lqr", np.zeros((0, 4)), z_ref), ("hover", np.zeros((0, 4)), at_rest(z0))]
         for kind, v_head, target in candidates:
             z, v = rollout(pr, z0, v_head, target, self.N)
             if kind == "hover" or meets_constraints(pr, z, constraint_margin(z[:, P], pr.spheres, "ed", pr.gamma)):
                 break
         margin, violation = exact_violation(pr, z)
-        fallback = Plan(v, np.zeros_like(margin), margin, violation, plan.status, plan.iterations,
-                        plan.qp_iterations, plan.solve_time, plan.ok, z=z, fallback=kind)
+        fallback = Plan(
+            v,
+            np.zeros_like(margin),
+            margin,
+            violation,
+            plan.status,
+            plan.iterations,
+            plan.qp_iterations,
+            plan.solve_time,
+            plan.ok,
+            z=z,
+            fallback=kind,
+        )
         self.mpc.warm_start(fallback)  # the solver's next linearization follows what is flown
         return fallback

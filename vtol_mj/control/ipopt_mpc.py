@@ -1,7 +1,7 @@
-"""The exact MPC of :class:`~vtol_mj.mpc.MpcProblem` as a QCQP on IPOPT (through CasADi).
+"""The exact MPC of :class:`~vtol_mj.model.problem.MpcProblem` as a QCQP on IPOPT (through CasADi).
 
-Unlike :class:`~vtol_mj.mpc.OsqpMpc`, ``H`` is not linearized: the safety rows are the
-exact quadratic margins of :func:`~vtol_mj.safety.constraint_margin`. As in OsqpMpc, the
+Unlike :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`, ``H`` is not linearized: the safety rows are the
+exact quadratic margins of :func:`~vtol_mj.model.safety.constraint_margin`. As in OsqpMpc, the
 problem is first solved hard (every slack pinned at 0); only if that fails is it solved with
 one slack per safety, bound and terminal row under ``slack_penalty / 2 * s^2``, so both
 backends relax an infeasible problem the same way (an L1 penalty here made the two part by up
@@ -32,12 +32,13 @@ On the obstacle-goal line (the paper's start (7, 7, 0), goal at the origin, obst
 brakes in front of the obstacle: IPOPT returns it from every initial guess tried (OsqpMpc's
 plans, the plan turned by up to 45 deg, random input sequences), and the closed loop stalls
 until rounding breaks the symmetry. IPOPT solves that problem as posed; ``goal`` (which
-:class:`~vtol_mj.mpc.OsqpMpc` uses for its tie-break) is ignored.
+:class:`~vtol_mj.control.osqp_mpc.OsqpMpc` uses for its tie-break) is ignored.
 """
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -56,7 +57,7 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
 
     Parameters ``(z_0, z_ref, W, G, h0)``: ``W`` (N*o) selects, per safety row, the exact
     ``H(p_{k+1})`` (0) or its expansion ``G . p_{k+1} + h0`` about the tie-broken point (1; see
-    :func:`~vtol_mj.safety.tie_broken_points`), a conservative row used only for head-on
+    :func:`~vtol_mj.model.safety.tie_broken_points`), a conservative row used only for head-on
     encounters. Returns CasADi's NLP dict and the bounds ``lbx, ubx, lbg, ubg``. Rows of ``g``:
     dynamics (= 0); scaled safety rows + slack (>= 0); bounded states +/- slack; terminal rows
     +/- slack (eqs. 45-2, 47). Every slack is >= 0, in the cost as ``slack_penalty / 2 * s^2``.
@@ -74,8 +75,11 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     e = ca.vec(Z - ca.repmat(z_ref, 1, N))
     Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
     slacks = ca.vertcat(s_safe, s_bound, s_term)
-    cost = (ca.bilin(ca.DM(Qb), e, e) + ca.bilin(ca.DM(np.kron(np.eye(N), pr.R)), ca.vec(V), ca.vec(V))
-            + 0.5 * pr.slack_penalty * ca.sumsqr(slacks))
+    cost = (
+        ca.bilin(ca.DM(Qb), e, e)
+        + ca.bilin(ca.DM(np.kron(np.eye(N), pr.R)), ca.vec(V), ca.vec(V))
+        + 0.5 * pr.slack_penalty * ca.sumsqr(slacks)
+    )
     path = np.array([[z0[i] for i in Z_POSITION]] + [[Z[i, k] for i in Z_POSITION] for k in range(N)], dtype=object)
     rows = []
     if o:
@@ -96,7 +100,9 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
         lbx=np.concatenate([np.full(N * N_Z, -inf), np.tile(pr.v_min, N), np.zeros(N * (o + nb) + nt)]),
         ubx=np.concatenate([np.full(N * N_Z, inf), np.tile(pr.v_max, N), np.full(N * (o + nb) + nt, inf)]),
         lbg=np.concatenate([np.zeros(N * N_Z), np.zeros(N * o), lo_b, np.full(N * nb, -inf), t_lo, np.full(nt, -inf)]),
-        ubg=np.concatenate([np.zeros(N * N_Z), np.full(N * o, inf), np.full(N * nb, inf), hi_b, np.full(nt, inf), t_hi]),
+        ubg=np.concatenate(
+            [np.zeros(N * N_Z), np.full(N * o, inf), np.full(N * nb, inf), hi_b, np.full(nt, inf), t_hi]
+        ),
     )
     nlp = {"x": ca.vertcat(ca.vec(Z), ca.vec(V), slacks), "p": ca.vertcat(z0, z_ref, W, G, h0), "f": cost, "g": g}
     return nlp, bounds
@@ -123,8 +129,9 @@ class IpoptMpc:
 
     """
 
-    def __init__(self, problem: MpcProblem, *, tol: float = 1e-10, max_iter: int = 500,
-                 ipopt_options: dict | None = None):
+    def __init__(
+        self, problem: MpcProblem, *, tol: float = 1e-10, max_iter: int = 500, ipopt_options: dict | None = None
+    ):
         self.problem = problem
         self.N, self.o = problem.horizon, problem.spheres.count
         self._n_extra = self.N * len(problem.bounded) + len(terminal_constraints(problem, np.zeros(N_Z))[0])
@@ -132,16 +139,29 @@ class IpoptMpc:
         self.Gamma = Gamma.reshape(self.N * N_Z, self.N * N_V)
         nlp, self._bounds = exact_nlp(problem)
         n_slack = self.N * self.o + self._n_extra
-        self._hard = {**self._bounds, "ubx": np.concatenate([self._bounds["ubx"][:-n_slack], np.zeros(n_slack)])
-                      if n_slack else self._bounds["ubx"]}
-        ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
-                 "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
-                 "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "mu_init": 1e-6}
+        self._hard = {
+            **self._bounds,
+            "ubx": np.concatenate([self._bounds["ubx"][:-n_slack], np.zeros(n_slack)])
+            if n_slack
+            else self._bounds["ubx"],
+        }
+        ipopt: dict[str, Any] = {
+            "print_level": 0,
+            "sb": "yes",
+            "tol": tol,
+            "max_iter": max_iter,
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+            "warm_start_slack_bound_push": 1e-6,
+            "mu_init": 1e-6,
+        }
         ipopt.update(ipopt_options or {})
         self._solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         # The hard attempt gives up early: an infeasible problem is handed to the softened one.
-        self._hard_solver = ca.nlpsol("ipopt_mpc_hard", "ipopt", nlp,
-                                      {"print_time": False, "ipopt": {**ipopt, "max_iter": min(max_iter, 60)}})
+        self._hard_solver = ca.nlpsol(
+            "ipopt_mpc_hard", "ipopt", nlp, {"print_time": False, "ipopt": {**ipopt, "max_iter": min(max_iter, 60)}}
+        )
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -155,7 +175,7 @@ class IpoptMpc:
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,); ``goal`` sets the
-        head-on tie-break, as in :class:`~vtol_mj.mpc.OsqpMpc`."""
+        head-on tie-break, as in :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`."""
         t0 = time.perf_counter()
         pr, N, o = self.problem, self.N, self.o
         v_guess = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, N_V))
@@ -199,7 +219,18 @@ class IpoptMpc:
             terminal_slack = 0.0
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(v, slack, margin, violation, stats["return_status"], 1, iterations,
-                    time.perf_counter() - t0, ok, z=z, terminal_slack=terminal_slack)
+        plan = Plan(
+            v,
+            slack,
+            margin,
+            violation,
+            stats["return_status"],
+            1,
+            iterations,
+            time.perf_counter() - t0,
+            ok,
+            z=z,
+            terminal_slack=terminal_slack,
+        )
         self.previous = plan
         return plan

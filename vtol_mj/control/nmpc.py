@@ -1,7 +1,7 @@
 """Baseline: nonlinear MPC with a discrete-time CBF on the full 12-state rigid-body model (NMPC-DCBF).
 
 The competitor of the DFL + linear MPC cascade: no linearization, the optimizer sees the
-rigid body of :func:`~vtol_mj.dynamics.rigid_body` itself. Multiple shooting with RK4, on
+rigid body of :func:`~vtol_mj.model.dynamics.rigid_body` itself. Multiple shooting with RK4, on
 IPOPT through CasADi (exact Hessian)::
 
     min   sum_{k=1}^{N-1} |x_k - x_ref|_Qx^2 + |x_N - x_ref|_Qf^2 + sum_{k=0}^{N-1} |u_k - u_hover|_Ru^2
@@ -13,7 +13,7 @@ IPOPT through CasADi (exact Hessian)::
                                                                           ed: H(p_{k+1}); k = 0..N-1)
 
 with ``x_ref = (p_goal, 0, 0, psi_goal, 0, ..., 0)``, ``u_hover = (m g, 0, 0, 0)`` and ``H`` of
-:func:`~vtol_mj.safety.barrier`. ``RK4`` takes ``rk4_steps`` classical RK4 sub-steps of
+:func:`~vtol_mj.model.safety.barrier`. ``RK4`` takes ``rk4_steps`` classical RK4 sub-steps of
 ``delta / rk4_steps``, the input held (zero-order hold, as MuJoCo applies ``ctrl``).
 
 Weights (:func:`weights`): the linear MPC's ``Q`` and ``R`` mapped through the hover linearization
@@ -33,7 +33,7 @@ The tilt bound 1.2 rad (69 deg) keeps the prediction away from the ZYX Euler sin
 ``|theta| = pi/2`` (``W(eta)^-1`` has ``1 / cos(theta)``); it stands in for the linear MPC's
 acceleration bound, which has no state here (``problem.bounded`` beyond x, y, z, psi is ignored).
 
-As :class:`~vtol_mj.qcqp.IpoptMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
+As :class:`~vtol_mj.control.ipopt_mpc.IpoptMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
 parameters; each solve is first attempted hard (slacks pinned at 0), and only if that fails with
 the slacks free; it is warm started from the previous solution shifted by one sample (the last
 stage extended by one more RK4 step under the last input), primal and dual, with
@@ -43,6 +43,7 @@ stage extended by one more RK4 step under the last input), primal and dual, with
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -80,10 +81,22 @@ def weights(vehicle: VehiclePreset, problem: MpcProblem) -> tuple[np.ndarray, np
     g2, d, m = GRAVITY**2, vehicle.arm_length, vehicle.mass
     Ix, Iy, Iz = vehicle.inertia
     # Chains: x at z[0:4], y at z[4:8], z at z[8:12] (position, velocity, acceleration, jerk); psi at z[12:14].
-    Qx = np.array([q[0], q[4], q[8],                  # p
-                   q[6] * g2, q[2] * g2, q[12],       # phi (a_y), theta (a_x), psi
-                   q[1], q[5], q[9],                  # v
-                   q[7] * g2, q[3] * g2, q[13]])      # p (jerk y), q (jerk x), r (yaw rate)
+    Qx = np.array(
+        [
+            q[0],
+            q[4],
+            q[8],  # p
+            q[6] * g2,
+            q[2] * g2,
+            q[12],  # phi (a_y), theta (a_x), psi
+            q[1],
+            q[5],
+            q[9],  # v
+            q[7] * g2,
+            q[3] * g2,
+            q[13],
+        ]
+    )  # p (jerk y), q (jerk x), r (yaw rate)
     Ru = np.array([q[10] / m**2, r[1] * (GRAVITY * d / Ix) ** 2, r[0] * (GRAVITY * d / Iy) ** 2, r[3] * (d / Iz) ** 2])
     return Qx, Ru
 
@@ -114,8 +127,17 @@ class Nmpc:
         Further IPOPT options (without the ``ipopt.`` prefix), overriding the defaults.
     """
 
-    def __init__(self, vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray, *, rk4_steps: int = 1,
-                 tol: float = 1e-6, max_iter: int = 100, ipopt_options: dict | None = None):
+    def __init__(
+        self,
+        vehicle: VehiclePreset,
+        problem: MpcProblem,
+        ctrl_range: np.ndarray,
+        *,
+        rk4_steps: int = 1,
+        tol: float = 1e-6,
+        max_iter: int = 100,
+        ipopt_options: dict | None = None,
+    ):
         self.vehicle, self.problem = vehicle, problem
         self.N, self.o = N, o = problem.horizon, problem.spheres.count
         self.delta = problem.delta
@@ -128,8 +150,9 @@ class Nmpc:
 
         x_sym, u_sym = ca.SX.sym("x", N_X), ca.SX.sym("u", N_U)
         x_next = self.step(x_sym, u_sym)
-        self._linearization = ca.Function("AB", [x_sym, u_sym],
-                                          [ca.jacobian(x_next, x_sym), ca.jacobian(x_next, u_sym)])
+        self._linearization = ca.Function(
+            "AB", [x_sym, u_sym], [ca.jacobian(x_next, x_sym), ca.jacobian(x_next, u_sym)]
+        )
         self.Qx, self.Ru = weights(vehicle, problem)
         self._terminal: tuple[float, np.ndarray] | None = None  # (goal yaw, Qf) of the last goal
 
@@ -138,15 +161,27 @@ class Nmpc:
         X, U, s = ca.SX.sym("X", N_X, N), ca.SX.sym("U", N_U, N), ca.SX.sym("s", N * o)
         x_ref = ca.vertcat(p_goal, 0, 0, psi_goal, ca.SX.zeros(6))
         E, D = X - ca.repmat(x_ref, 1, N), U - ca.repmat(ca.DM(self.u_hover), 1, N)
-        cost = (ca.sum2(ca.mtimes(ca.DM(self.Qx).T, E[:, :-1] ** 2)) + ca.bilin(P, E[:, -1], E[:, -1])
-                + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2)) + 0.5 * problem.slack_penalty * ca.sumsqr(s))
+        cost = (
+            ca.sum2(ca.mtimes(ca.DM(self.Qx).T, E[:, :-1] ** 2))
+            + ca.bilin(P, E[:, -1], E[:, -1])
+            + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2))
+            + 0.5 * problem.slack_penalty * ca.sumsqr(s)
+        )
         dynamics = X - self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)
         path = np.array([[x0[i] for i in range(3)]] + [[X[i, k] for i in range(3)] for k in range(N)], dtype=object)
         H = barrier(path, problem.spheres)  # (N+1, o) of SX: p_0..p_N
-        rows = [condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma) / (2.0 * problem.spheres.radii[j])
-                + s[k * o + j] for k in range(N) for j in range(o)]
-        nlp = {"x": ca.vertcat(ca.vec(X), ca.vec(U), s), "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)), "f": cost,
-               "g": ca.vertcat(ca.vec(dynamics), *rows)}
+        rows = [
+            condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma) / (2.0 * problem.spheres.radii[j])
+            + s[k * o + j]
+            for k in range(N)
+            for j in range(o)
+        ]
+        nlp = {
+            "x": ca.vertcat(ca.vec(X), ca.vec(U), s),
+            "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)),
+            "f": cost,
+            "g": ca.vertcat(ca.vec(dynamics), *rows),
+        }
 
         x_lo, x_hi = np.full(N_X, -np.inf), np.full(N_X, np.inf)
         x_lo[list(X_OUTPUT)], x_hi[list(X_OUTPUT)] = problem.z_lo[:4], problem.z_hi[:4]
@@ -156,9 +191,18 @@ class Nmpc:
         g_bounds = {"lbg": np.zeros(N * (N_X + o)), "ubg": np.concatenate([np.zeros(N * N_X), np.full(N * o, np.inf)])}
         self._soft = dict(lbx=lbx, ubx=ubx, **g_bounds)
         self._hard = dict(lbx=lbx, ubx=np.concatenate([ubx[: N * (N_X + N_U)], np.zeros(N * o)]), **g_bounds)
-        ipopt = {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter,
-                 "hessian_approximation": "exact", "warm_start_init_point": "yes", "warm_start_bound_push": 1e-6,
-                 "warm_start_mult_bound_push": 1e-6, "warm_start_slack_bound_push": 1e-6, "mu_init": 1e-6}
+        ipopt: dict[str, Any] = {
+            "print_level": 0,
+            "sb": "yes",
+            "tol": tol,
+            "max_iter": max_iter,
+            "hessian_approximation": "exact",
+            "warm_start_init_point": "yes",
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+            "warm_start_slack_bound_push": 1e-6,
+            "mu_init": 1e-6,
+        }
         ipopt.update(ipopt_options or {})
         self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         self._multipliers: dict[str, np.ndarray] = {}
@@ -217,8 +261,19 @@ class Nmpc:
         out = x[1:, list(X_OUTPUT)]
         bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
         violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
-        plan = Plan(u, slack, margin, violation, stats["return_status"], iterations, 0,
-                    time.perf_counter() - t0, ok, x=x, softened=used_slack)
+        plan = Plan(
+            u,
+            slack,
+            margin,
+            violation,
+            stats["return_status"],
+            iterations,
+            0,
+            time.perf_counter() - t0,
+            ok,
+            x=x,
+            softened=used_slack,
+        )
         self.previous = plan
         return plan
 

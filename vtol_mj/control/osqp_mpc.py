@@ -12,8 +12,14 @@ import scipy.sparse as sp
 from osqp.interface import SolverStatus
 
 from ..model.plan import Plan, shift
-from ..model.problem import (VERIFY_TOL, MpcProblem, exact_violation, meets_constraints, prediction_matrices,
-                             terminal_constraints)
+from ..model.problem import (
+    VERIFY_TOL,
+    MpcProblem,
+    exact_violation,
+    meets_constraints,
+    prediction_matrices,
+    terminal_constraints,
+)
 from ..model.safety import barrier, linearize_barrier, tie_broken_points
 from ..model.state import N_V, N_Z, Z_POSITION
 
@@ -32,8 +38,17 @@ class _CondensedQP:
     ``s = 0`` with a zero multiplier.
     """
 
-    def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, slack_weight: float | None,
-                 eps: float, max_iter: int):
+    def __init__(
+        self,
+        H: np.ndarray,
+        linear: np.ndarray,
+        N: int,
+        o: int,
+        *,
+        slack_weight: float | None,
+        eps: float,
+        max_iter: int,
+    ):
         m = N_V
         nv = N * m
         soft = slack_weight is not None
@@ -48,10 +63,12 @@ class _CondensedQP:
             cols += list(nz)
             vals += list(g[nz])
             if soft:
-                rows.append(row), cols.append(nv + self.n_safe + r), vals.append(1.0)
+                rows.append(row)
+                cols.append(nv + self.n_safe + r)
+                vals.append(1.0)
             row += 1
         self.row_safe = row
-        safe_coo = []
+        safe_coo: list[int] = []
         for k in range(N):
             vcols = [j * m + a for j in range(k + 1) for a in range(3)]
             for j in range(o):
@@ -60,18 +77,20 @@ class _CondensedQP:
                 cols += vcols
                 vals += [1.0] * len(vcols)
                 if self.n_safe:
-                    rows.append(row), cols.append(nv + k * o + j), vals.append(1.0)
+                    rows.append(row)
+                    cols.append(nv + k * o + j)
+                    vals.append(1.0)
                 row += 1
-        rows, cols, vals = np.array(rows), np.array(cols), np.array(vals)
-        order = np.lexsort((rows, cols))  # CSC order: by column, then row
-        self.A_data = vals[order]
-        A = sp.csc_matrix((self.A_data, (rows[order], cols[order])), shape=(row, nv + ns))
-        if not (np.array_equal(A.indices, rows[order]) and A.nnz == len(vals)):
+        r_, c_, v_ = np.array(rows), np.array(cols), np.array(vals)
+        order = np.lexsort((r_, c_))  # CSC order: by column, then row
+        self.A_data = v_[order]
+        A = sp.csc_matrix((self.A_data, (r_[order], c_[order])), shape=(row, nv + ns))
+        if not (np.array_equal(A.indices, r_[order]) and A.nnz == len(v_)):
             raise RuntimeError("OSQP constraint pattern is not in canonical CSC order")
         self.A = A
-        position = np.empty(len(order), dtype=int)
+        position = np.empty(len(order), dtype=np.int64)
         position[order] = np.arange(len(order))
-        self.safe_idx = position[np.array(safe_coo, dtype=int)]  # safety coefficients in A.data
+        self.safe_idx = position[np.array(safe_coo, dtype=np.int64)]  # safety coefficients in A.data
         self.q = np.zeros(nv + ns)
         self.l = np.full(row, -np.inf)
         self.u = np.full(row, np.inf)
@@ -80,9 +99,20 @@ class _CondensedQP:
         # Termination is checked every 5 iterations (OSQP's default is 25): a warm-started solve
         # often converges in a few. No polishing: OSQP 1.0 prints on every polish without an
         # active set (osqp/osqp#785) and the exact check of the plan catches an inaccurate one.
-        self.solver.setup(sp.triu(sp.block_diag(blocks, format="csc"), format="csc"), self.q, A, self.l, self.u,
-                          verbose=False, eps_abs=eps, eps_rel=eps, max_iter=max_iter, polishing=False,
-                          warm_starting=True, check_termination=5)
+        self.solver.setup(
+            sp.triu(sp.block_diag(blocks, format="csc"), format="csc"),
+            self.q,
+            A,
+            self.l,
+            self.u,
+            verbose=False,
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=max_iter,
+            polishing=False,
+            warm_starting=True,
+            check_termination=5,
+        )
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
@@ -123,9 +153,17 @@ class OsqpMpc:
     warm-started from the previous iterate (the shifted plan at the first).
     """
 
-    def __init__(self, problem: MpcProblem, *, scp_tol: float = 1e-4, scp_max_iter: int = 10,
-                 eps: float = 1e-6, max_qp_iter: int = 4000, qp_budget: int = QP_BUDGET,
-                 verify_tol: float = VERIFY_TOL):
+    def __init__(
+        self,
+        problem: MpcProblem,
+        *,
+        scp_tol: float = 1e-4,
+        scp_max_iter: int = 10,
+        eps: float = 1e-6,
+        max_qp_iter: int = 4000,
+        qp_budget: int = QP_BUDGET,
+        verify_tol: float = VERIFY_TOL,
+    ):
         self.problem = pr = problem
         self.scp_tol, self.scp_max_iter, self.verify_tol = scp_tol, scp_max_iter, verify_tol
         self.max_qp_iter, self.qp_budget = max_qp_iter, qp_budget
@@ -155,10 +193,9 @@ class OsqpMpc:
                 r += [k * o + j] * len(vcols)
                 c += vcols
         self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
-        kw = dict(eps=eps, max_iter=max_qp_iter)
-        self.free = _CondensedQP(H, linear, N, 0, slack_weight=None, **kw) if o else None
-        self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, **kw)
-        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, **kw)
+        self.free = _CondensedQP(H, linear, N, 0, slack_weight=None, eps=eps, max_iter=max_qp_iter) if o else None
+        self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, eps=eps, max_iter=max_qp_iter)
+        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, eps=eps, max_iter=max_qp_iter)
         self.previous: Plan | None = None
         #: The last solve's final hard QP was proven infeasible by OSQP (its slack is the problem's own).
         self.certified_infeasible = False
@@ -214,7 +251,12 @@ class OsqpMpc:
         zb = self._Phi_b @ z0
         _, t_lo, t_hi = terminal_constraints(pr, z_ref)
         zt = self._T @ (self.Phi_N[-1] @ z0)
-        fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, t_lo - zt]), np.concatenate([self._hi_b - zb, t_hi - zt]))
+        fixed = (
+            q_v,
+            *self._box,
+            np.concatenate([self._lo_b - zb, t_lo - zt]),
+            np.concatenate([self._hi_b - zb, t_hi - zt]),
+        )
         status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
         self.certified_infeasible = False
         terminal_slack = 0.0
@@ -229,12 +271,27 @@ class OsqpMpc:
                 z = self.predict(z0, v)
                 margin, violation = exact_violation(pr, z)
                 p = z[1:, list(Z_POSITION)]
-                if (np.all(margin >= 0.0) and meets_constraints(pr, z, margin, self.verify_tol)
-                        and np.array_equal(tie_broken_points(p, pr.spheres, goal), np.repeat(p[:, None], self.o, 1))):
-                    return self._keep(Plan(v, slack, margin, violation, "solved (safety inactive)", 0,
-                                           int(qp_iters), time.perf_counter() - t0, True, z=z))
+                if (
+                    np.all(margin >= 0.0)
+                    and meets_constraints(pr, z, margin, self.verify_tol)
+                    and np.array_equal(tie_broken_points(p, pr.spheres, goal), np.repeat(p[:, None], self.o, 1))
+                ):
+                    return self._keep(
+                        Plan(
+                            v,
+                            slack,
+                            margin,
+                            violation,
+                            "solved (safety inactive)",
+                            0,
+                            int(qp_iters),
+                            time.perf_counter() - t0,
+                            True,
+                            z=z,
+                        )
+                    )
             v = None
-        for it in range(1, self.scp_max_iter + 1):
+        for it in range(1, self.scp_max_iter + 1):  # noqa: B007 - the count is the plan's
             coef, lower = self._linearize(z0, z_bar, goal)
             left = min(self.max_qp_iter, self.qp_budget - qp_iters)
             res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel(), left)
@@ -265,8 +322,21 @@ class OsqpMpc:
             v = v_bar
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        return self._keep(Plan(v, slack, margin, violation, status, it, int(qp_iters), time.perf_counter() - t0,
-                               ok, z=z, terminal_slack=terminal_slack))
+        return self._keep(
+            Plan(
+                v,
+                slack,
+                margin,
+                violation,
+                status,
+                it,
+                int(qp_iters),
+                time.perf_counter() - t0,
+                ok,
+                z=z,
+                terminal_slack=terminal_slack,
+            )
+        )
 
     def _keep(self, plan: Plan) -> Plan:
         self.previous = plan

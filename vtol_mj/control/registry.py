@@ -14,10 +14,9 @@ import sys
 import time
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-
-from typing import TYPE_CHECKING, Any
 
 from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
@@ -76,8 +75,10 @@ def resolve(name: str, search_dir: str | Path | None = None) -> type:
             return ep.load()
     module_name, sep, attr = name.partition(":")
     if not sep or not module_name or not attr:
-        raise ValueError(f"{name!r} is neither a built-in controller ({', '.join(BUILTIN)}), an entry point of "
-                         f"{ENTRY_POINTS}, nor 'module:Class'")
+        raise ValueError(
+            f"{name!r} is neither a built-in controller ({', '.join(BUILTIN)}), an entry point of "
+            f"{ENTRY_POINTS}, nor 'module:Class'"
+        )
     path = Path(search_dir or ".") / (module_name.replace(".", "/") + ".py")
     key = f"vtol_mj_user.{path.resolve()}"
     try:
@@ -90,7 +91,7 @@ def resolve(name: str, search_dir: str | Path | None = None) -> type:
             spec.loader.exec_module(module)  # type: ignore[union-attr]
         else:
             module = importlib.import_module(module_name)
-    except Exception as err:  # noqa: BLE001 - any failure of the user's module is one line
+    except Exception as err:
         sys.modules.pop(key, None)
         raise ValueError(f"cannot import {module_name!r} ({type(err).__name__}: {err})") from None
     cls = getattr(module, attr, None)
@@ -123,8 +124,16 @@ class UserChain:
         t0 = time.perf_counter()
         v = np.asarray(self.controller(self.obs), dtype=float).reshape(4)
         ok = bool(np.all(np.isfinite(v)))
-        return one_step_plan(self.problem, z0, v, status="user" if ok else "non-finite input", iterations=0,
-                             qp_iterations=0, solve_time=time.perf_counter() - t0, ok=ok)
+        return one_step_plan(
+            self.problem,
+            z0,
+            v,
+            status="user" if ok else "non-finite input",
+            iterations=0,
+            qp_iterations=0,
+            solve_time=time.perf_counter() - t0,
+            ok=ok,
+        )
 
 
 def _user_direct(controller, problem: MpcProblem):
@@ -134,25 +143,52 @@ def _user_direct(controller, problem: MpcProblem):
         x = np.vstack([obs.x, obs.x])  # no prediction: the measured state, held
         margin = constraint_margin(x[:, :3], problem.spheres, problem.safety, problem.gamma)
         ok = bool(np.all(np.isfinite(u)))
-        return Plan(u, np.zeros_like(margin), margin, 0.0, "user" if ok else "non-finite input", 0, 0,
-                    time.perf_counter() - t0, ok, x=x)
+        return Plan(
+            u,
+            np.zeros_like(margin),
+            margin,
+            0.0,
+            "user" if ok else "non-finite input",
+            0,
+            0,
+            time.perf_counter() - t0,
+            ok,
+            x=x,
+        )
 
     return plan
 
 
-def controller_for(name: str, *, dfl: DFL, problem: MpcProblem, vehicle: VehiclePreset, ctrl_range: np.ndarray,
-                   obstacles: Spheres, goal_position, goal_yaw: float, start_yaw: float, max_slack: float,
-                   search_dir: str | Path | None = None) -> Cascade | Direct:
+def controller_for(
+    name: str,
+    *,
+    dfl: DFL,
+    problem: MpcProblem,
+    vehicle: VehiclePreset,
+    ctrl_range: np.ndarray,
+    obstacles: Spheres,
+    goal_position,
+    goal_yaw: float,
+    start_yaw: float,
+    max_slack: float,
+    search_dir: str | Path | None = None,
+) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``."""
     from .cascade import Cascade, Direct
     from .fallback import FallbackChain
 
-    common = dict(problem=problem, obstacles=obstacles, goal_position=goal_position, goal_yaw=goal_yaw,
-                  start_yaw=start_yaw)
+    common = dict(
+        problem=problem, obstacles=obstacles, goal_position=goal_position, goal_yaw=goal_yaw, start_yaw=start_yaw
+    )
     if name in DIRECT:
         nmpc = DIRECT[name](vehicle, problem, ctrl_range)
-        return Direct(dfl, lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW]), ctrl_range=ctrl_range,
-                      stages=nmpc.N, **common)
+        return Direct(
+            dfl,
+            lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW]),
+            ctrl_range=ctrl_range,
+            stages=nmpc.N,
+            **common,
+        )
     if name in BACKENDS:
         chain = FallbackChain(BACKENDS[name](problem), max_slack)
         return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, **common)

@@ -42,8 +42,20 @@ from ..sim.trace import FALLBACK_KINDS
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
 FRAME = "world"
-PACKAGES = ("mujoco", "dm-control", "numpy", "scipy", "casadi", "osqp", "mcap", "mcap-protobuf-support",
-            "foxglove-schemas-protobuf", "rerun-sdk", "pydantic", "vtol-mj")
+PACKAGES = (
+    "mujoco",
+    "dm-control",
+    "numpy",
+    "scipy",
+    "casadi",
+    "osqp",
+    "mcap",
+    "mcap-protobuf-support",
+    "foxglove-schemas-protobuf",
+    "rerun-sdk",
+    "pydantic",
+    "vtol-mj",
+)
 
 #: JSON Schemas of the two typed channels (MCAP ``jsonschema`` encoding).
 CONTROL_SCHEMA = {
@@ -51,7 +63,8 @@ CONTROL_SCHEMA = {
     "description": "One MPC sample of the MPC-CBF-DFL cascade and the physics steps it covered.",
     "type": "object",
     "properties": {
-        "k": {"type": "integer"}, "t": {"type": "number", "description": "sample time [s]"},
+        "k": {"type": "integer"},
+        "t": {"type": "number", "description": "sample time [s]"},
         "xbar": {"type": "array", "items": {"type": "number"}, "description": "true extended state (14)"},
         "z": {"type": "array", "items": {"type": "number"}, "description": "z = Phi(xbar) read by the MPC (14)"},
         "v": {"type": "array", "items": {"type": "number"}, "description": "MPC input, held over the sample (4)"},
@@ -60,13 +73,21 @@ CONTROL_SCHEMA = {
         "geometric_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
         "margin": {"type": "array", "items": {"type": "number"}, "description": "first-stage safety margin [m^2]"},
         "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
-        "violation": {"type": "number"}, "prediction_error": {"type": ["number", "null"]},
-        "ok": {"type": "boolean"}, "used_slack": {"type": "boolean"}, "status": {"type": "string"},
-        "fallback": {"type": "string", "enum": ["", *FALLBACK_KINDS],
-                     "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain"},
+        "violation": {"type": "number"},
+        "prediction_error": {"type": ["number", "null"]},
+        "ok": {"type": "boolean"},
+        "used_slack": {"type": "boolean"},
+        "status": {"type": "string"},
+        "fallback": {
+            "type": "string",
+            "enum": ["", *FALLBACK_KINDS],
+            "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain",
+        },
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
-        "iterations": {"type": "integer"}, "qp_iterations": {"type": "integer"},
-        "solve_time": {"type": "number", "description": "[s]"}, "step_time": {"type": "number", "description": "[s]"},
+        "iterations": {"type": "integer"},
+        "qp_iterations": {"type": "integer"},
+        "solve_time": {"type": "number", "description": "[s]"},
+        "step_time": {"type": "number", "description": "[s]"},
         "physics_ctrl": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
         "physics_contacts": {"type": "array", "items": {"type": "integer"}},
     },
@@ -111,8 +132,9 @@ def plain(x):
 
 def git_commit() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=5)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5
+        )
         return out.stdout.strip() if out.returncode == 0 else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
@@ -127,10 +149,23 @@ def versions() -> dict[str, str]:
             out[name] = "not installed"
     return out
 
+
 #: Control-rate float fields of a sample, in packing order, with their width (o: per obstacle).
-FLOATS = (("t", 1), ("xbar", 14), ("z", 14), ("v", 4), ("u", 4), ("center_clearance", "o"),
-           ("geometric_clearance", "o"), ("margin", "o"), ("slack", "o"), ("violation", 1),
-           ("prediction_error", 1), ("solve_time", 1), ("step_time", 1))
+FLOATS = (
+    ("t", 1),
+    ("xbar", 14),
+    ("z", 14),
+    ("v", 4),
+    ("u", 4),
+    ("center_clearance", "o"),
+    ("geometric_clearance", "o"),
+    ("margin", "o"),
+    ("slack", "o"),
+    ("violation", 1),
+    ("prediction_error", 1),
+    ("solve_time", 1),
+    ("step_time", 1),
+)
 
 
 def unpack(packed: tuple, o: int) -> dict[str, Any]:
@@ -139,11 +174,21 @@ def unpack(packed: tuple, o: int) -> dict[str, Any]:
     rec: dict[str, Any] = {"k": k}
     at = 0
     for name, width in FLOATS:
-        n = o if width == "o" else width
+        n = o if width == "o" else int(width)
         rec[name] = floats[at] if width == 1 else floats[at : at + n]
         at += n
-    rec.update(ok=ok, used_slack=used_slack, fallback=fallback, terminal_cbf=terminal_cbf, status=status,
-               iterations=iterations,
-               qp_iterations=qp_iterations, plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8],
-               physics_ctrl=physics[:, 8:12], physics_contacts=physics[:, 12].astype(int))
+    rec.update(
+        ok=ok,
+        used_slack=used_slack,
+        fallback=fallback,
+        terminal_cbf=terminal_cbf,
+        status=status,
+        iterations=iterations,
+        qp_iterations=qp_iterations,
+        plan=plan,
+        physics_t=physics[:, 0],
+        physics_pose=physics[:, 1:8],
+        physics_ctrl=physics[:, 8:12],
+        physics_contacts=physics[:, 12].astype(int),
+    )
     return rec

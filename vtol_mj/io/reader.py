@@ -21,7 +21,7 @@ if TYPE_CHECKING:
 class RunLog:
     """A run read back from its MCAP: the scenario, the begin and end records, the trace."""
 
-    scenario: Any  # vtol_mj.scenario.Scenario
+    scenario: Any  # vtol_mj.sim.scenario.Scenario
     begin: dict[str, Any]
     end: dict[str, Any] | None
     trace: Trace
@@ -50,7 +50,7 @@ def read_log(path: str | Path) -> RunLog:
                 meta[record.name] = dict(record.metadata)
             f.seek(0)
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for schema, channel, message in reader.iter_messages(log_time_order=True):
+            for _schema, channel, message in reader.iter_messages(log_time_order=True):
                 counts[channel.topic] = counts.get(channel.topic, 0) + 1
                 if channel.topic == POSE:
                     pose = _decode_pose(message.data)
@@ -72,8 +72,12 @@ def read_log(path: str | Path) -> RunLog:
         raise LogError(f"{path}: not a vtol-mj run log (no begin record or configuration)")
     from ..sim.scenario import from_dict
 
-    sc = from_dict(json.loads(meta["config"]["json"]), f"{path}: config", meta["scenario"].get("text", ""),
-                   meta["scenario"].get("dir", ""))
+    sc = from_dict(
+        json.loads(meta["config"]["json"]),
+        f"{path}: config",
+        meta["scenario"].get("text", ""),
+        meta["scenario"].get("dir", ""),
+    )
     try:
         trace = trace_of_records(begin, records, np.array(t_phys), np.array(poses).reshape(-1, 7), np.array(plans))
     except (KeyError, TypeError, ValueError) as err:
@@ -102,8 +106,11 @@ def _fallback(record: dict) -> str:
     return ("exact" if value else "") if isinstance(value, bool) else value
 
 
-def trace_of_records(begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray) -> Trace:
+def trace_of_records(
+    begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray
+) -> Trace:
     """A :class:`Trace` from the logged records, poses and planned paths."""
+
     def col(name, shape=None, dtype=float, default=None):
         vals = [np.nan if r.get(name, default) is None else r.get(name, default) for r in records]
         a = np.array(vals, dtype=dtype)
@@ -115,16 +122,32 @@ def trace_of_records(begin: dict, records: list[dict], t_phys: np.ndarray, poses
     m = len(ctrl)
     plan_position = plans[: len(records)] if plans.ndim == 3 else np.zeros((len(records), 1, 3))
     return Trace(
-        t=col("t"), xbar=col("xbar", (14,)), z=col("z", (14,)), v=col("v", (4,)), u=col("u", (4,)),
-        center_clearance=col("center_clearance", (o,)), geometric_clearance=col("geometric_clearance", (o,)),
-        margin=col("margin", (o,)), slack=col("slack", (o,)), violation=col("violation"),
-        prediction_error=col("prediction_error"), ok=col("ok", dtype=bool), used_slack=col("used_slack", dtype=bool, default=False),
+        t=col("t"),
+        xbar=col("xbar", (14,)),
+        z=col("z", (14,)),
+        v=col("v", (4,)),
+        u=col("u", (4,)),
+        center_clearance=col("center_clearance", (o,)),
+        geometric_clearance=col("geometric_clearance", (o,)),
+        margin=col("margin", (o,)),
+        slack=col("slack", (o,)),
+        violation=col("violation"),
+        prediction_error=col("prediction_error"),
+        ok=col("ok", dtype=bool),
+        used_slack=col("used_slack", dtype=bool, default=False),
         fallback=np.array([_fallback(r) for r in records], dtype="<U8"),
-        terminal_cbf=col("terminal_cbf", dtype=bool, default=True), status=[r["status"] for r in records],
-        iterations=col("iterations", dtype=int), qp_iterations=col("qp_iterations", dtype=int),
-        solve_time=col("solve_time"), step_time=col("step_time"), plan_position=plan_position,
-        t_physics=t_phys[:m], pose=poses[:m], ctrl=np.array(ctrl, dtype=float).reshape(m, 4),
-        contacts=np.array(contacts, dtype=int), start_pose=np.array(begin["start_pose"], dtype=float),
+        terminal_cbf=col("terminal_cbf", dtype=bool, default=True),
+        status=[r["status"] for r in records],
+        iterations=col("iterations", dtype=int),
+        qp_iterations=col("qp_iterations", dtype=int),
+        solve_time=col("solve_time"),
+        step_time=col("step_time"),
+        plan_position=plan_position,
+        t_physics=t_phys[:m],
+        pose=poses[:m],
+        ctrl=np.array(ctrl, dtype=float).reshape(m, 4),
+        contacts=np.array(contacts, dtype=int),
+        start_pose=np.array(begin["start_pose"], dtype=float),
     )
 
 
@@ -135,5 +158,12 @@ def summary_from_log(log: RunLog) -> Summary:
     from ..sim.plant import Plant
 
     end = log.end or {"reason": "the log ends without an end record", "setup_time_s": 0.0, "wall_time_s": 0.0}
-    return summarize(log.scenario, Plant(scene_for(log.scenario)), log.trace, reason=end["reason"],
-                     inflation=log.begin["inflation"], setup_time=end["setup_time_s"], wall_time=end["wall_time_s"])
+    return summarize(
+        log.scenario,
+        Plant(scene_for(log.scenario)),
+        log.trace,
+        reason=end["reason"],
+        inflation=log.begin["inflation"],
+        setup_time=end["setup_time_s"],
+        wall_time=end["wall_time_s"],
+    )

@@ -48,24 +48,47 @@ class RrdFile:
         rec.save(self.tmp, default_blueprint=blueprint())
         self.centers, self.radii, inflated = (
             np.array(b[k], dtype=float).reshape(-1, *s)
-            for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ())))
+            for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ()))
+        )
         if len(self.radii):
-            rec.log("world/obstacles", rr.Ellipsoids3D(centers=self.centers, radii=self.radii,
-                                                      colors=[217, 77, 51, 220], fill_mode="solid"), static=True)
-            rec.log("world/obstacles_constrained", rr.Ellipsoids3D(centers=self.centers, radii=inflated,
-                                                                  colors=[217, 77, 51, 90]), static=True)
+            rec.log(
+                "world/obstacles",
+                rr.Ellipsoids3D(centers=self.centers, radii=self.radii, colors=[217, 77, 51, 220], fill_mode="solid"),
+                static=True,
+            )
+            rec.log(
+                "world/obstacles_constrained",
+                rr.Ellipsoids3D(centers=self.centers, radii=inflated, colors=[217, 77, 51, 90]),
+                static=True,
+            )
         rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
-        rec.log("world/start", rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230],
-                                           labels=["start"]), static=True)
+        rec.log(
+            "world/start",
+            rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230], labels=["start"]),
+            static=True,
+        )
         d, rr_ = b["arm_length"], b["rotor_radius"]
         tips = d / math.sqrt(2.0) * np.array([[1, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
-        rec.log("world/vehicle/arms", rr.LineStrips3D([[t, -t] for t in tips[:2]], radii=0.012, colors=[40, 40, 40]),
-                static=True)
-        rec.log("world/vehicle/rotors", rr.Ellipsoids3D(centers=tips + [0, 0, 0.02],
-                                                       half_sizes=[[rr_, rr_, 0.005]] * 4,
-                                                       colors=[150, 150, 165, 160], fill_mode="solid"), static=True)
-        rec.log("world/vehicle/hull", rr.Boxes3D(half_sizes=[0.08, 0.06, 0.035], colors=[64, 77, 89],
-                                                 fill_mode="solid"), static=True)
+        rec.log(
+            "world/vehicle/arms",
+            rr.LineStrips3D([[t, -t] for t in tips[:2]], radii=0.012, colors=[40, 40, 40]),
+            static=True,
+        )
+        rec.log(
+            "world/vehicle/rotors",
+            rr.Ellipsoids3D(
+                centers=tips + [0, 0, 0.02],
+                half_sizes=[[rr_, rr_, 0.005]] * 4,
+                colors=[150, 150, 165, 160],
+                fill_mode="solid",
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/vehicle/hull",
+            rr.Boxes3D(half_sizes=[0.08, 0.06, 0.035], colors=[64, 77, 89], fill_mode="solid"),
+            static=True,
+        )
 
     def finish(self, trace: Trace) -> None:
         """Log the trace as columns, close the recording and move it into place."""
@@ -74,26 +97,40 @@ class RrdFile:
         rec, tr, d = self.rec, trace, self.begin["arm_length"]
         poses = np.vstack([tr.start_pose, tr.pose])
         t_phys = np.concatenate([[0.0], tr.t_physics])
-        rec.send_columns("world/vehicle", indexes=[rr.TimeColumn("sim_time", duration=t_phys)],
-                         columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]))
+        rec.send_columns(
+            "world/vehicle",
+            indexes=[rr.TimeColumn("sim_time", duration=t_phys)],
+            columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]),
+        )
         n = len(tr.t)
         if n:
             samples = [rr.TimeColumn("sim_time", duration=tr.t)]
-            rec.send_columns("world/plan", indexes=samples,
-                             columns=rr.LineStrips3D.columns(strips=list(tr.plan_position), colors=[[51, 153, 255]] * n,
-                                                              radii=[0.02] * n).partition([1] * n))
+            rec.send_columns(
+                "world/plan",
+                indexes=samples,
+                columns=rr.LineStrips3D.columns(
+                    strips=list(tr.plan_position), colors=[[51, 153, 255]] * n, radii=[0.02] * n
+                ).partition([1] * n),
+            )
             trail = tr.xbar[:, :3]
-            rec.send_columns("world/trail", indexes=samples,
-                             columns=rr.LineStrips3D.columns(strips=[trail[: k + 1] for k in range(n)],
-                                                              colors=[[230, 180, 40]] * n).partition([1] * n))
+            rec.send_columns(
+                "world/trail",
+                indexes=samples,
+                columns=rr.LineStrips3D.columns(
+                    strips=[trail[: k + 1] for k in range(n)], colors=[[230, 180, 40]] * n
+                ).partition([1] * n),
+            )
 
             def scalars(entity, values, index=samples):
                 rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
 
             phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
             for j in range(len(self.radii)):
-                scalars(f"clearance/center/obstacle_{j}",
-                        np.linalg.norm(tr.pose[:, :3] - self.centers[j], axis=1) - self.radii[j], phys_steps)
+                scalars(
+                    f"clearance/center/obstacle_{j}",
+                    np.linalg.norm(tr.pose[:, :3] - self.centers[j], axis=1) - self.radii[j],
+                    phys_steps,
+                )
                 scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j])
                 scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j])
                 scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j])

@@ -24,8 +24,23 @@ import numpy as np
 import orjson
 
 from ..sim.trace import Recorder, Trace
-from .channels import (CONTROL, CONTROL_SCHEMA, FLOATS, FRAME, OBSTACLES, PLAN, POSE, RUN, RUN_SCHEMA, git_commit,
-                       plain, to_ns, tolist, unpack, versions)
+from .channels import (
+    CONTROL,
+    CONTROL_SCHEMA,
+    FLOATS,
+    FRAME,
+    OBSTACLES,
+    PLAN,
+    POSE,
+    RUN,
+    RUN_SCHEMA,
+    git_commit,
+    plain,
+    to_ns,
+    tolist,
+    unpack,
+    versions,
+)
 from .reader import trace_of_records
 from .rerun import RrdFile
 
@@ -37,10 +52,10 @@ class _McapFile:
     """The MCAP writer proper (runs in the writer process)."""
 
     def __init__(self, path: Path, begin: dict[str, Any]):
-        from mcap.writer import CompressionType, Writer
-        from mcap_protobuf.schema import register_schema
         from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
         from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+        from mcap.writer import CompressionType, Writer
+        from mcap_protobuf.schema import register_schema
 
         self._file = open(path, "wb")
         self.w = Writer(self._file, compression=CompressionType.ZSTD)
@@ -95,7 +110,7 @@ class _McapFile:
             s.color.r, s.color.g, s.color.b, s.color.a = r, g, b, 1.0
         self._add(OBSTACLES, 0.0, msg.SerializeToString())
 
-    def sample(self, rec: dict) -> None:
+    def sample(self, rec: dict) -> dict:
         m = self._pose_msg
         stamp, position, q, channel = m.timestamp, m.pose.position, m.pose.orientation, self.ch[POSE]
         times = np.round(rec.pop("physics_t") * 1e9).astype(np.int64).tolist()
@@ -130,7 +145,14 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when to stop; we always finalize
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     stream = sys.stdin.buffer
-    f, rrd, begin, end, records, t_phys, poses, plans = None, None, None, None, [], [], [], []
+    f: _McapFile | None = None
+    rrd: RrdFile | None = None
+    begin: dict[str, Any] = {}
+    end: dict[str, Any] | None = None
+    records: list[dict] = []
+    t_phys: list[np.ndarray] = []
+    poses: list[np.ndarray] = []
+    plans: list[np.ndarray] = []
     error = rrd_error = None
     try:
         while True:
@@ -144,30 +166,40 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
                 if rrd_path is not None:
                     try:
                         rrd = RrdFile(begin["event"], rrd_path)
-                    except Exception as err:  # noqa: BLE001 - the MCAP goes on without it
+                    except Exception as err:
                         rrd_error = f"rerun recording: {type(err).__name__}: {err}"
             elif kind == "sample":
                 payload = unpack(payload, len(begin["event"]["obstacle_radii"]))
                 t_phys.append(payload["physics_t"])
                 poses.append(payload["physics_pose"])
                 plans.append(payload["plan"])
+                assert f is not None, "a sample before the begin record"
                 records.append(f.sample(payload))
             elif kind == "end":
                 end = payload
                 break
-    except Exception as err:  # noqa: BLE001 - keep what was written, finalize, report
+    except Exception as err:
         error = f"log writer: {type(err).__name__}: {err}"
     finally:
         if f is not None:
-            f.end(float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
-                  end or {"reason": "the run's process ended without an end record"})
+            f.end(
+                float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
+                end or {"reason": "the run's process ended without an end record"},
+            )
     if rrd is not None:
         try:
             if error is not None:
                 raise RuntimeError("the log is incomplete")
-            rrd.finish(trace_of_records(begin["event"], records, np.concatenate(t_phys) if t_phys else np.zeros(0),
-                              np.concatenate(poses) if poses else np.zeros((0, 7)), np.array(plans)))
-        except Exception as err:  # noqa: BLE001
+            rrd.finish(
+                trace_of_records(
+                    begin["event"],
+                    records,
+                    np.concatenate(t_phys) if t_phys else np.zeros(0),
+                    np.concatenate(poses) if poses else np.zeros((0, 7)),
+                    np.array(plans),
+                )
+            )
+        except Exception as err:
             rrd_error = f"rerun recording: {type(err).__name__}: {err}"
             rrd.discard()
     error = error or rrd_error
@@ -201,8 +233,10 @@ class McapRecorder(Recorder):
         # One BLAS thread: the writer does no linear algebra, and NumPy's thread pool start-up is CPU
         # taken from the run.
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True,
-                                      env=env)
+        self._proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True, env=env
+        )
+        assert self._proc.stdin is not None
         self._fd = self._proc.stdin.fileno()
         if hasattr(fcntl, "F_SETPIPE_SZ"):  # Linux: a larger pipe (1 MiB: about 300 samples) is written less often
             try:
@@ -233,18 +267,28 @@ class McapRecorder(Recorder):
         vehicle = info["vehicle"]
         event = {
             "recording_id": self.recording_id,
-            "obstacle_centers": sc.spheres.centers, "obstacle_radii": sc.spheres.radii,
-            "constrained_radii": info["constrained"].radii, "inflation": info["inflation"],
-            "bounding_radius": info["scene"].bounding_radius, "goal": list(sc.goal.position),
-            "start_pose": info["start_pose"], "ctrl_range": info["ctrl_range"],
-            "arm_length": vehicle.arm_length, "rotor_radius": vehicle.rotor_radius,
-            "samples": info["samples"], "substeps": info["substeps"], "timestep": sc.physics.timestep,
+            "obstacle_centers": sc.spheres.centers,
+            "obstacle_radii": sc.spheres.radii,
+            "constrained_radii": info["constrained"].radii,
+            "inflation": info["inflation"],
+            "bounding_radius": info["scene"].bounding_radius,
+            "goal": list(sc.goal.position),
+            "start_pose": info["start_pose"],
+            "ctrl_range": info["ctrl_range"],
+            "arm_length": vehicle.arm_length,
+            "rotor_radius": vehicle.rotor_radius,
+            "samples": info["samples"],
+            "substeps": info["substeps"],
+            "timestep": sc.physics.timestep,
         }
         meta = {  # the writer adds "versions" and the git commit (same environment, off the run's core)
             "scenario": {"name": sc.name, "text": sc.source_text, "dir": sc.source_dir},
             "config": {"json": json.dumps(sc.config())},
-            "run": {"seed": str(sc.noise.seed), "recording_id": self.recording_id,
-                    "threads": json.dumps(info.get("threads", []))},
+            "run": {
+                "seed": str(sc.noise.seed),
+                "recording_id": self.recording_id,
+                "threads": json.dumps(info.get("threads", [])),
+            },
         }
         self._send("begin", {"metadata": meta, "event": plain(event)})
 
@@ -252,13 +296,28 @@ class McapRecorder(Recorder):
         # Packed into three arrays and a tuple: pickling a few arrays costs far less than twenty.
         floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in FLOATS])
         physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
-        flags = (k, bool(trace.ok[k]), bool(trace.used_slack[k]), bool(trace.terminal_cbf[k]), trace.status[k],
-                 int(trace.iterations[k]), int(trace.qp_iterations[k]), str(trace.fallback[k]))
+        flags = (
+            k,
+            bool(trace.ok[k]),
+            bool(trace.used_slack[k]),
+            bool(trace.terminal_cbf[k]),
+            trace.status[k],
+            int(trace.iterations[k]),
+            int(trace.qp_iterations[k]),
+            str(trace.fallback[k]),
+        )
         self._send("sample", (floats, physics, trace.plan_position[k], flags))
 
     def end(self, summary: Summary) -> None:
-        self._send("end", {"reason": summary.reason, "setup_time_s": summary.setup_time_s,
-                           "wall_time_s": summary.wall_time_s, "summary": summary.as_dict()})
+        self._send(
+            "end",
+            {
+                "reason": summary.reason,
+                "setup_time_s": summary.setup_time_s,
+                "wall_time_s": summary.wall_time_s,
+                "summary": summary.as_dict(),
+            },
+        )
         self.close()
 
     def close(self) -> None:

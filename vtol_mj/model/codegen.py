@@ -17,8 +17,8 @@ import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -56,8 +56,22 @@ def build_library(name: str, source: str, compiler: str, flags: tuple[str, ...] 
         with tempfile.TemporaryDirectory() as tmp:
             source_path, staging = Path(tmp) / f"{name}.c", Path(tmp) / target.name
             source_path.write_text(source)
-            subprocess.run([compiler, "-O2", "-ffp-contract=off", "-shared", "-fPIC", "-o", str(staging),
-                            str(source_path), *flags, "-lm"], check=True, capture_output=True)
+            subprocess.run(
+                [
+                    compiler,
+                    "-O2",
+                    "-ffp-contract=off",
+                    "-shared",
+                    "-fPIC",
+                    "-o",
+                    str(staging),
+                    str(source_path),
+                    *flags,
+                    "-lm",
+                ],
+                check=True,
+                capture_output=True,
+            )
             os.replace(shutil.copy(staging, target.with_suffix(".tmp")), target)
     return target
 
@@ -94,5 +108,5 @@ def compile_function(fn: ca.Function) -> Callable[..., np.ndarray]:
         entry(arg, res, iw_p, w_p, 0)
         return output
 
-    call.keep_alive = keep_alive  # buffers must outlive the closure's pointers
+    call.keep_alive = keep_alive  # type: ignore[attr-defined]  # buffers must outlive the closure's pointers
     return call

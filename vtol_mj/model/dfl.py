@@ -90,15 +90,17 @@ def regularity(xbar: ca.SX, min_thrust: float) -> ca.SX:
     (Assumption 2). Regular: ``zeta > min_thrust`` and ``|cos phi|, |cos theta| > MIN_COS``.
     """
     phi, theta = xbar[3], xbar[4]
-    return ca.vertcat(xbar[ZETA] > min_thrust,
-                      ca.logic_and(ca.fabs(ca.cos(theta)) > MIN_COS, ca.fabs(ca.cos(phi)) > MIN_COS))
+    return ca.vertcat(
+        xbar[ZETA] > min_thrust, ca.logic_and(ca.fabs(ca.cos(theta)) > MIN_COS, ca.fabs(ca.cos(phi)) > MIN_COS)
+    )
 
 
 def thrust_integrator(zeta, zeta_dot, U1, h):
     """The dynamic extension's double integrator ``zeta_ddot = U1`` over a step of ``h`` with ``U1``
     held, exactly: the step's mean thrust (what MuJoCo is given) and ``(zeta, zeta_dot)`` after it::
 
-        mean = zeta + h zeta_dot / 2 + h^2 U1 / 6,   zeta+ = zeta + h zeta_dot + h^2 U1 / 2,   zeta_dot+ = zeta_dot + h U1
+        mean = zeta + h zeta_dot / 2 + h^2 U1 / 6
+        zeta+ = zeta + h zeta_dot + h^2 U1 / 2,   zeta_dot+ = zeta_dot + h U1
     """
     return (zeta + 0.5 * h * zeta_dot + h * h / 6.0 * U1, zeta + h * zeta_dot + 0.5 * h * h * U1, zeta_dot + h * U1)
 
@@ -141,8 +143,11 @@ class DFL:
         u_step = self.held_fn(xr, v, h)
         mean, zeta_next, zeta_dot_next = thrust_integrator(xr[ZETA], xr[ZETA_DOT], u_step[0], h)
         xn = ca.vertcat(xr[:ZETA], zeta_next, zeta_dot_next, xr[ZETA_DOT + 1 :])
-        self.step_fn = ca.Function("vtol_step_law", [pose, qvel, xbar_prev, v, h],
-                                   [ca.vertcat(mean, u_step[1:], xr, xn, regularity(xr, self.min_thrust))])
+        self.step_fn = ca.Function(
+            "vtol_step_law",
+            [pose, qvel, xbar_prev, v, h],
+            [ca.vertcat(mean, u_step[1:], xr, xn, regularity(xr, self.min_thrust))],
+        )
         self._step = compile_function(self.step_fn)
 
     @cached_property

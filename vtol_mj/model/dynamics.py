@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from .state import ETA, N_U, N_X, N_XBAR, OMEGA, V, X_ETA, X_OMEGA, X_V, ZETA, ZETA_DOT
+from .state import ETA, N_U, N_X, N_XBAR, OMEGA, X_ETA, X_OMEGA, X_V, ZETA, ZETA_DOT, V
 from .vehicle import GRAVITY, VehiclePreset
 
 

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .problem import MpcProblem, exact_violation
-from .state import Z_POSITION
+from .state import N_X, N_Z, Z_POSITION
 
 
 @dataclass
@@ -31,10 +31,10 @@ class Plan:
         Outer (SCP / IPOPT) and inner (ADMM) iterations.
     solve_time : float
         [s].
-    z : ndarray (N+1, 14), optional
-        Predicted chain states from the measured ``z_0`` (the cascade).
-    x : ndarray (N+1, 12), optional
-        Predicted rigid-body states from the measured ``x_0`` (a direct controller).
+    z : ndarray (N+1, 14)
+        Predicted chain states from the measured ``z_0`` (the cascade; empty for a direct controller).
+    x : ndarray (N+1, 12)
+        Predicted rigid-body states from the measured ``x_0`` (a direct controller; else empty).
     terminal_slack : float
         Largest slack on the bound and terminal rows.
     softened : bool
@@ -54,8 +54,8 @@ class Plan:
     qp_iterations: int
     solve_time: float
     ok: bool
-    z: np.ndarray | None = None
-    x: np.ndarray | None = None
+    z: np.ndarray = field(default_factory=lambda: np.zeros((0, N_Z)))
+    x: np.ndarray = field(default_factory=lambda: np.zeros((0, N_X)))
     terminal_slack: float = 0.0
     softened: bool = False
     fallback: str = ""
@@ -68,7 +68,7 @@ class Plan:
     @property
     def positions(self) -> np.ndarray:
         """The planned path ``p_0..p_N`` (N+1, 3)."""
-        return self.z[:, list(Z_POSITION)] if self.z is not None else self.x[:, :3]
+        return self.z[:, list(Z_POSITION)] if len(self.z) else self.x[:, :3]
 
 
 def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -201,8 +201,24 @@ def build_problem(settings: MpcSettings, spheres: Spheres) -> MpcProblem:
         bounded = Z_OUTPUT + tuple(i + 2 for i in Z_POSITION)
         lo, hi = np.concatenate([lo, -np.asarray(c.acc_max, float)]), np.concatenate([hi, np.asarray(c.acc_max, float)])
     return MpcProblem(
-        A, B, Q, R, Qbar, K, int(c.horizon), -vmax, vmax, lo, hi, c.safety, float(c.gamma), spheres,
-        float(c.slack_penalty), float(c.dt), int(c.terminal_horizon), tuple(bounded),
+        A,
+        B,
+        Q,
+        R,
+        Qbar,
+        K,
+        int(c.horizon),
+        -vmax,
+        vmax,
+        lo,
+        hi,
+        c.safety,
+        float(c.gamma),
+        spheres,
+        float(c.slack_penalty),
+        float(c.dt),
+        int(c.terminal_horizon),
+        tuple(bounded),
     )
 
 
@@ -217,8 +233,11 @@ def cost(problem: MpcProblem, z: np.ndarray, v: np.ndarray, z_ref: np.ndarray) -
     the exact QCQP on IPOPT as written; tests check both against this function.
     """
     e = z[1:] - z_ref
-    return float(np.einsum("ki,ij,kj->", e[:-1], problem.Q, e[:-1]) + e[-1] @ problem.Qbar @ e[-1]
-                 + np.einsum("ki,ij,kj->", v, problem.R, v))
+    return float(
+        np.einsum("ki,ij,kj->", e[:-1], problem.Q, e[:-1])
+        + e[-1] @ problem.Qbar @ e[-1]
+        + np.einsum("ki,ij,kj->", v, problem.R, v)
+    )
 
 
 def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, float]:
@@ -240,8 +259,10 @@ def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, to
     if np.any(margin / (2.0 * problem.spheres.radii) < -tol):
         return False
     bounded = z[1:, list(problem.bounded)]
-    return bool(np.all(problem.z_lo - bounded <= tol * np.maximum(1.0, np.abs(problem.z_lo)))
-                and np.all(bounded - problem.z_hi <= tol * np.maximum(1.0, np.abs(problem.z_hi))))
+    return bool(
+        np.all(problem.z_lo - bounded <= tol * np.maximum(1.0, np.abs(problem.z_lo)))
+        and np.all(bounded - problem.z_hi <= tol * np.maximum(1.0, np.abs(problem.z_hi)))
+    )
 
 
 def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:

@@ -33,9 +33,11 @@ def euler_zyx(q: ca.SX) -> ca.SX:
     """ZYX Euler angles (phi, theta, psi) of the unit quaternion ``q = (w, x, y, z)``."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     s = 2.0 * (w * y - z * x)
-    return ca.vertcat(ca.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
-                      ca.asin(ca.fmin(ca.fmax(s, -1.0), 1.0)),
-                      ca.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    return ca.vertcat(
+        ca.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y)),
+        ca.asin(ca.fmin(ca.fmax(s, -1.0), 1.0)),
+        ca.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)),
+    )
 
 
 def wrap(a: ca.SX) -> ca.SX:
@@ -57,11 +59,9 @@ def state_of_pose(pose: ca.SX, qvel: ca.SX) -> ca.SX:
 def extend(x: ca.SX, xbar_prev: ca.SX) -> ca.SX:
     """``xbar`` (14): the plant state ``x`` with yaw unwrapped near ``xbar_prev``'s and the thrust
     states ``zeta, zeta_dot`` (the controller's own) carried over from ``xbar_prev``."""
-    parts = [x[i] for i in range(N_X)]
-    parts[PSI] = unwrap_sx(x[PSI], xbar_prev[PSI])
-    out = [None] * N_XBAR
+    out: list[ca.SX] = [xbar_prev[ZETA]] * N_XBAR
     for i, j in enumerate(XBAR_OF_X):
-        out[j] = parts[i]
+        out[j] = unwrap_sx(x[i], xbar_prev[i]) if i == PSI else x[i]
     out[ZETA], out[ZETA_DOT] = xbar_prev[ZETA], xbar_prev[ZETA_DOT]
     return ca.vertcat(*out)
 
@@ -70,9 +70,11 @@ def extend(x: ca.SX, xbar_prev: ca.SX) -> ca.SX:
 def _compiled():
     pose, qvel, x, xbar = ca.SX.sym("pose", 7), ca.SX.sym("qvel", 6), ca.SX.sym("x", N_X), ca.SX.sym("xbar", N_XBAR)
     a, b = ca.SX.sym("a"), ca.SX.sym("b")
-    return (compile_function(ca.Function("vtol_state_of_pose", [pose, qvel], [state_of_pose(pose, qvel)])),
-            compile_function(ca.Function("vtol_extend", [x, xbar], [extend(x, xbar)])),
-            compile_function(ca.Function("vtol_unwrap", [a, b], [unwrap_sx(a, b)])))
+    return (
+        compile_function(ca.Function("vtol_state_of_pose", [pose, qvel], [state_of_pose(pose, qvel)])),
+        compile_function(ca.Function("vtol_extend", [x, xbar], [extend(x, xbar)])),
+        compile_function(ca.Function("vtol_unwrap", [a, b], [unwrap_sx(a, b)])),
+    )
 
 
 def pose_to_state(pose: np.ndarray, qvel: np.ndarray) -> np.ndarray:

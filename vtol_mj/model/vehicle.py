@@ -84,22 +84,26 @@ def preset_from_mjcf(path: Path, name: str, source: str) -> VehiclePreset:
         raise ValueError(f"{path}: not the vtol-mj quadrotor model (base inertial, rotor class, actuators)")
 
     def floats(element, attribute: str) -> list[float]:
-        return [float(v) for v in element.get(attribute).split()]
+        return [float(v) for v in element.get(attribute, "").split()]
 
     ranges = [floats(actuators[a], "ctrlrange") for a in ACTUATORS]
     return VehiclePreset(
-        name=name, mass=float(inertial.get("mass")), arm_length=floats(actuators["roll"], "gear")[3],
+        name=name,
+        mass=floats(inertial, "mass")[0],
+        arm_length=floats(actuators["roll"], "gear")[3],
         inertia=tuple(floats(inertial, "diaginertia")),  # type: ignore[arg-type]
         thrust_range=tuple(ranges[0]),  # type: ignore[arg-type]
         torque_input_range=tuple(tuple(r) for r in ranges[1:]),  # type: ignore[arg-type]
-        rotor_radius=floats(rotor, "size")[0], source=source,
+        rotor_radius=floats(rotor, "size")[0],
+        source=source,
     )
 
 
 # The paper prints no actuator limits: the model's thrust goes up to 4 m g, and its torque inputs are
 # wide enough (tau = 0.3 m * 100 N = 30 N m) that the paper's large inertia can still tilt.
 PAPER = preset_from_mjcf(
-    MODEL_PATH, "paper",
+    MODEL_PATH,
+    "paper",
     "models/quadrotor.xml: Ali, Hashim, Shen, ACC 2024, Sec. V: m, d and Ix = Iy = Iz as printed; "
     "limits and rotor size are ours (the paper gives none).",
 )

@@ -30,8 +30,13 @@ def dfl_for(vehicle: VehiclePreset) -> DFL:
 
 def scene_for(sc: Scenario) -> Scene:
     """The MuJoCo scene of a scenario: its vehicle preset and real obstacles."""
-    return compose(PRESETS[sc.vehicle.preset], sc.spheres, timestep=sc.physics.timestep,
-                   floor_height=sc.physics.floor_height, motor_tau=sc.disturbance.motor_tau)
+    return compose(
+        PRESETS[sc.vehicle.preset],
+        sc.spheres,
+        timestep=sc.physics.timestep,
+        floor_height=sc.physics.floor_height,
+        motor_tau=sc.disturbance.motor_tau,
+    )
 
 
 def constrained_spheres(sc: Scenario, scene: Scene) -> tuple[float, Spheres]:
@@ -69,9 +74,16 @@ def build(sc: Scenario) -> Setup:
     inflation, constrained = constrained_spheres(sc, scene)
     problem = build_problem(sc.controller.mpc_settings(), constrained)
     controller = controller_for(
-        sc.controller.solver, dfl=dfl_for(vehicle), problem=problem, vehicle=vehicle,
-        ctrl_range=plant.ctrl_range(), obstacles=sc.spheres, goal_position=sc.goal.position,
-        goal_yaw=sc.goal.yaw, start_yaw=sc.start.yaw, max_slack=sc.controller.max_slack,
+        sc.controller.solver,
+        dfl=dfl_for(vehicle),
+        problem=problem,
+        vehicle=vehicle,
+        ctrl_range=plant.ctrl_range(),
+        obstacles=sc.spheres,
+        goal_position=sc.goal.position,
+        goal_yaw=sc.goal.yaw,
+        start_yaw=sc.start.yaw,
+        max_slack=sc.controller.max_slack,
         search_dir=sc.source_dir or None,
     )
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))

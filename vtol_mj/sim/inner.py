@@ -71,8 +71,7 @@ def _mujoco_flags() -> tuple[str, ...]:
     libs = sorted(glob.glob(os.path.join(root, "libmujoco.so*")))
     if not libs:
         raise FileNotFoundError(f"no libmujoco.so* in {root}")
-    return (f"-I{os.path.join(root, 'include')}", f"-L{root}", f"-l:{os.path.basename(libs[0])}",
-            f"-Wl,-rpath,{root}")
+    return (f"-I{os.path.join(root, 'include')}", f"-L{root}", f"-l:{os.path.basename(libs[0])}", f"-Wl,-rpath,{root}")
 
 
 @lru_cache(maxsize=8)
@@ -104,21 +103,41 @@ class CompiledSubsteps:
         self._iw = np.zeros(max(dfl.step_fn.sz_iw(), 1), dtype=np.int64)
         self._law = ctypes.c_double(0.0)
         free = plant.free_joint
-        self._fixed = (ctypes.c_void_p(m._address), ctypes.c_void_p(plant.d._address),
-                       ctypes.c_int(int(m.jnt_qposadr[free])), ctypes.c_int(int(m.jnt_dofadr[free])))
-        for name, a, dtype in (("t_physics", trace.t_physics, np.float64), ("pose", trace.pose, np.float64),
-                               ("ctrl", trace.ctrl, np.float64), ("contacts", trace.contacts, np.int64),
-                               ("velocity", velocity, np.float64)):
+        self._fixed = (
+            ctypes.c_void_p(m._address),
+            ctypes.c_void_p(plant.d._address),
+            ctypes.c_int(int(m.jnt_qposadr[free])),
+            ctypes.c_int(int(m.jnt_dofadr[free])),
+        )
+        for name, a, dtype in (
+            ("t_physics", trace.t_physics, np.float64),
+            ("pose", trace.pose, np.float64),
+            ("ctrl", trace.ctrl, np.float64),
+            ("contacts", trace.contacts, np.int64),
+            ("velocity", velocity, np.float64),
+        ):
             if a.dtype != dtype or not a.flags.c_contiguous:
                 raise TypeError(f"{name} must be C-contiguous {np.dtype(dtype).name}")
 
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
         c, tr = self.controller, self.trace
         self._law.value = 0.0
-        done = self._fn(*self._fixed, ctypes.c_int(n), ctypes.c_double(h), _ptr(c.v), _ptr(c.xbar),
-                        _ptr(self._kind), _ptr(self._w), _ptr(self._iw), _ptr(tr.t_physics, i0),
-                        _ptr(tr.pose, i0), _ptr(self.velocity, i0), _ptr(tr.ctrl, i0), _ptr(tr.contacts, i0),
-                        ctypes.byref(self._law))
+        done = self._fn(
+            *self._fixed,
+            ctypes.c_int(n),
+            ctypes.c_double(h),
+            _ptr(c.v),
+            _ptr(c.xbar),
+            _ptr(self._kind),
+            _ptr(self._w),
+            _ptr(self._iw),
+            _ptr(tr.t_physics, i0),
+            _ptr(tr.pose, i0),
+            _ptr(self.velocity, i0),
+            _ptr(tr.ctrl, i0),
+            _ptr(tr.contacts, i0),
+            ctypes.byref(self._law),
+        )
         if done < 0:
             try:
                 c.dfl.check_regular(c.xbar)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -23,7 +23,7 @@ from .scenario import Scenario
 from .trace import FALLBACK_KINDS, Trace
 
 
-class Outcome(str, Enum):
+class Outcome(StrEnum):
     """How a run ended, checked in this order: ``aborted`` (a ``reason`` says why), ``collided``
     (any contact or negative geometric clearance), ``reached`` (``time_to_goal`` exists), ``timeout``."""
 
@@ -104,8 +104,16 @@ class Summary:
         return d
 
 
-def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, inflation: float,
-              setup_time: float, wall_time: float) -> Summary:
+def summarize(
+    sc: Scenario,
+    plant: Plant,
+    trace: Trace,
+    *,
+    reason: str | None,
+    inflation: float,
+    setup_time: float,
+    wall_time: float,
+) -> Summary:
     """The summary of a (possibly truncated) trace."""
     c, o = sc.controller, sc.spheres.count
     poses = np.vstack([trace.start_pose, trace.pose])
@@ -140,22 +148,45 @@ def summarize(sc: Scenario, plant: Plant, trace: Trace, *, reason: str | None, i
         return float(np.max(a, initial=0.0))
 
     return Summary(
-        scenario=sc.name, vehicle=sc.vehicle.preset, safety=c.safety, solver=c.solver, horizon=c.horizon,
-        gamma=c.gamma, dt=c.dt, inflate=c.inflate, inflation=inflation, noise_variance=sc.noise.variance,
-        noise_variances=sc.noise.variances().tolist(), disturbance=sc.disturbance.model_dump(mode="json"),
-        seed=sc.noise.seed, outcome=outcome, reason=reason, min_center_clearance=min_center,
-        min_geometric_clearance=min_geom, contacts=contact_steps, final_position_error=final_error,
-        time_to_goal=time_to_goal, step_time_ms=TimeStats.of(trace.step_time),
-        solve_time_ms=TimeStats.of(trace.solve_time), max_prediction_error=worst(pred),
-        max_constraint_violation=worst(trace.violation), max_slack=worst(trace.slack),
-        failed_solves=int(np.count_nonzero(~trace.ok)), slack_steps=int(np.count_nonzero(trace.used_slack)),
+        scenario=sc.name,
+        vehicle=sc.vehicle.preset,
+        safety=c.safety,
+        solver=c.solver,
+        horizon=c.horizon,
+        gamma=c.gamma,
+        dt=c.dt,
+        inflate=c.inflate,
+        inflation=inflation,
+        noise_variance=sc.noise.variance,
+        noise_variances=sc.noise.variances().tolist(),
+        disturbance=sc.disturbance.model_dump(mode="json"),
+        seed=sc.noise.seed,
+        outcome=outcome,
+        reason=reason,
+        min_center_clearance=min_center,
+        min_geometric_clearance=min_geom,
+        contacts=contact_steps,
+        final_position_error=final_error,
+        time_to_goal=time_to_goal,
+        step_time_ms=TimeStats.of(trace.step_time),
+        solve_time_ms=TimeStats.of(trace.solve_time),
+        max_prediction_error=worst(pred),
+        max_constraint_violation=worst(trace.violation),
+        max_slack=worst(trace.slack),
+        failed_solves=int(np.count_nonzero(~trace.ok)),
+        slack_steps=int(np.count_nonzero(trace.used_slack)),
         fallbacks=int(np.count_nonzero(trace.fallback != "")),
         fallback_kinds={kind: int(np.count_nonzero(trace.fallback == kind)) for kind in FALLBACK_KINDS},
         terminal_horizon=c.terminal_horizon,
         terminal_cbf_failures=int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
         max_thrust=float(applied[:, 0].max()) if len(applied) else None,
-        max_torque=torques.max(axis=0).tolist() if len(applied) else None, saturated_steps=saturated,
-        samples=len(trace.t), physics_steps=len(trace.t_physics), physics_timestep=sc.physics.timestep,
-        simulated_time_s=sim_time, setup_time_s=setup_time, wall_time_s=wall_time,
+        max_torque=torques.max(axis=0).tolist() if len(applied) else None,
+        saturated_steps=saturated,
+        samples=len(trace.t),
+        physics_steps=len(trace.t_physics),
+        physics_timestep=sc.physics.timestep,
+        simulated_time_s=sim_time,
+        setup_time_s=setup_time,
+        wall_time_s=wall_time,
         real_time_factor=sim_time / wall_time if wall_time > 0 else None,
     )

@@ -19,7 +19,7 @@ from .scene import Scene
 
 
 class Plant:
-    """Thin state wrapper around a compiled :class:`~vtol_mj.scene.Scene`.
+    """Thin state wrapper around a compiled :class:`~vtol_mj.sim.scene.Scene`.
 
     Steps with raw ``mujoco.mj_step`` (the scene's RK4 integrator) for speed.
     """
@@ -132,8 +132,9 @@ class Plant:
         self._scratch.qpos[qa + 3 : qa + 7] = quaternion
         mujoco.mj_kinematics(self.m, self._scratch)
         og = int(self.scene.obstacle_geoms[obstacle])
-        return min(mujoco.mj_geomDistance(self.m, self._scratch, int(g), og, 1e3, None)
-                   for g in self.scene.vehicle_geoms)
+        return min(
+            mujoco.mj_geomDistance(self.m, self._scratch, int(g), og, 1e3, None) for g in self.scene.vehicle_geoms
+        )
 
     def min_geometric_clearance(self, positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
         """Exact minimum over all given poses of the geometric clearance, per obstacle (n_obs,).

@@ -52,9 +52,15 @@ def _state_at(j: int, tr: Trace, velocity: np.ndarray) -> np.ndarray:
     return pose_to_state(pose, qvel)
 
 
-def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = None,
-        recorder: Recorder | None = None, stop: Callable[[], str | None] | None = None,
-        compiled: bool = True, **overrides) -> RunResult:
+def run(
+    scenario: Scenario,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    recorder: Recorder | None = None,
+    stop: Callable[[], str | None] | None = None,
+    compiled: bool = True,
+    **overrides,
+) -> RunResult:
     """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.sim.scenario.OVERRIDES`.
 
     Raises :class:`~vtol_mj.sim.scenario.ScenarioError` before anything runs if the scenario
@@ -74,21 +80,32 @@ def run(scenario: Scenario, *, progress: Callable[[int, int], None] | None = Non
         start_pose = plant.pose().copy()
         for j in range(sc.spheres.count):
             if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
-                raise ScenarioError(f"start.position: the vehicle's collision geometry intersects obstacles.{j} "
-                                    f"(clearance {g:.3f} m)")
+                raise ScenarioError(
+                    f"start.position: the vehicle's collision geometry intersects obstacles.{j} (clearance {g:.3f} m)"
+                )
         recorder = recorder or Recorder()
         n = int(round(sc.duration / sc.controller.dt))
-        recorder.begin({
-            "scenario": sc, "vehicle": setup.vehicle, "scene": setup.scene, "constrained": setup.problem.spheres,
-            "inflation": setup.inflation, "start_pose": start_pose, "ctrl_range": plant.ctrl_range(), "samples": n,
-            "substeps": sc.substeps, "threads": thread_settings(),
-        })
+        recorder.begin(
+            {
+                "scenario": sc,
+                "vehicle": setup.vehicle,
+                "scene": setup.scene,
+                "constrained": setup.problem.spheres,
+                "inflation": setup.inflation,
+                "start_pose": start_pose,
+                "ctrl_range": plant.ctrl_range(),
+                "samples": n,
+                "substeps": sc.substeps,
+                "threads": thread_settings(),
+            }
+        )
         setup_time = time.perf_counter() - setup_start
         # Libraries loaded during the setup (the solvers' plug-ins) are held at one thread too.
         with single_threaded():
             trace, reason, wall = _fly(setup, n, start_pose, recorder, progress, stop, compiled)
-        summary = summarize(sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time,
-                            wall_time=wall)
+        summary = summarize(
+            sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time, wall_time=wall
+        )
         recorder.end(summary)
         return RunResult(summary, sc, trace)
 
@@ -138,8 +155,10 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.positions
             i0 = i
             # Wind, piecewise constant over the sample (the controller does not know it).
-            plant.apply_force(np.asarray(dist.wind_force) + dist.gust_amplitude
-                              * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase))
+            plant.apply_force(
+                np.asarray(dist.wind_force)
+                + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
+            )
             done, dfl_time, singular = substeps(i0, sub, h)
             i += done
             if not np.all(np.isfinite(tr.ctrl[i0:i])):
@@ -159,7 +178,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
         reason = str(err)
     except KeyboardInterrupt as err:
         reason = f"interrupted ({err})" if str(err) else "interrupted"
-    except Exception as err:  # noqa: BLE001 - a run always ends with a summary and a closed log
+    except Exception as err:
         log.exception("run aborted by an unexpected error")
         reason = f"{type(err).__name__}: {err}"
     return tr.truncated(k, i), reason, time.perf_counter() - wall_start

@@ -82,7 +82,7 @@ class Controller(_Section):
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
     terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
-    #: it (vtol_mj.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
+    #: it (vtol_mj.control.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
     max_slack: Annotated[float, Field(gt=0)] = 0.3
 
     @model_validator(mode="after")
@@ -216,7 +216,7 @@ def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
     for part in loc[:-1]:
         if isinstance(part, int):
             continue
-        ann = model.model_fields[part].annotation
+        ann: Any = model.model_fields[part].annotation
         ann = getattr(ann, "__args__", (ann,))[0] if getattr(ann, "__origin__", None) is list else ann
         if not (isinstance(ann, type) and issubclass(ann, BaseModel)):
             return []
@@ -240,8 +240,9 @@ def _one_line(err: ValidationError, origin: str) -> str:
     return f"{origin}: {field}: {msg}" if field else f"{origin}: {msg}"
 
 
-def from_dict(data: dict[str, Any], origin: str = "<scenario>", source_text: str = "",
-              source_dir: str = "") -> Scenario:
+def from_dict(
+    data: dict[str, Any], origin: str = "<scenario>", source_text: str = "", source_dir: str = ""
+) -> Scenario:
     """Validate a scenario given as a dict (as parsed from TOML)."""
     try:
         return Scenario.model_validate({"source_text": source_text, "source_dir": source_dir, **data})

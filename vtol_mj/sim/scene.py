@@ -14,9 +14,9 @@ from dataclasses import dataclass
 # vtol-mj never renders: tell dm_control not to probe for an OpenGL backend (headless machines).
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-from dm_control import mjcf  # noqa: E402
+import mujoco
+import numpy as np
+from dm_control import mjcf
 
 from ..model.safety import Spheres
 from ..model.vehicle import ACTUATORS, GRAVITY, MODEL_PATH, VehiclePreset
@@ -100,11 +100,20 @@ def compose(
     arena.visual.headlight.ambient = [0.4, 0.4, 0.4]
     arena.worldbody.add("light", name="sun", pos=[0, 0, 20], dir=[0, 0, -1], directional=True)
     if floor_height is not None:
-        arena.worldbody.add("geom", name="floor", type="plane", size=[0, 0, 0.05], pos=[0, 0, floor_height],
-                            rgba=[0.8, 0.8, 0.8, 1])
+        arena.worldbody.add(
+            "geom", name="floor", type="plane", size=[0, 0, 0.05], pos=[0, 0, floor_height], rgba=[0.8, 0.8, 0.8, 1]
+        )
     for i, (c, r) in enumerate(zip(spheres.centers, spheres.radii)):
-        arena.worldbody.add("geom", name=f"obstacle_{i}", type="sphere", size=[r], pos=list(c),
-                            rgba=[0.85, 0.3, 0.2, 0.5], contype=1, conaffinity=1)
+        arena.worldbody.add(
+            "geom",
+            name=f"obstacle_{i}",
+            type="sphere",
+            size=[r],
+            pos=list(c),
+            rgba=[0.85, 0.3, 0.2, 0.5],
+            contype=1,
+            conaffinity=1,
+        )
     frame = arena.worldbody.attach(quad)
     frame.add("freejoint", name="root")
     physics = mjcf.Physics.from_mjcf_model(arena)

@@ -11,8 +11,8 @@ one thread for the whole run; the loop's matrices are small, and more threads ne
 
 from __future__ import annotations
 
-from contextlib import contextmanager
 from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from threadpoolctl import threadpool_info, threadpool_limits
@@ -30,5 +30,7 @@ def single_threaded() -> Iterator[None]:
 
 def thread_settings() -> list[dict[str, Any]]:
     """The loaded thread pools as (library, API, threads), for the run's metadata."""
-    return [{"library": i["filepath"].rsplit("/", 1)[-1], "api": i["internal_api"], "threads": i["num_threads"]}
-            for i in threadpool_info()]
+    return [
+        {"library": i["filepath"].rsplit("/", 1)[-1], "api": i["internal_api"], "threads": i["num_threads"]}
+        for i in threadpool_info()
+    ]

@@ -24,8 +24,8 @@ class Trace:
     thrust and u2..u4 applied over the sample's first physics step), ``center_clearance`` and
     ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact first-stage safety margin of
     the plan), ``slack`` (n, n_obs: largest over the horizon), ``violation`` (n), ``prediction_error``
-    (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``used_slack``, ``fallback`` (n strings: "" or what replaced the solver's plan,
-    :data:`FALLBACK_KINDS`), ``terminal_cbf``
+    (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``used_slack``, ``fallback``
+    (n strings: "" or what replaced the solver's plan, :data:`FALLBACK_KINDS`), ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
     ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
     MPC's predicted path.
@@ -62,20 +62,40 @@ class Trace:
     start_pose: np.ndarray
 
     @classmethod
-    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray) -> "Trace":
+    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray) -> Trace:
         def f(*shape):
             return np.full(shape, np.nan)
 
         return cls(
-            t=f(n), xbar=f(n, 14), z=f(n, 14), v=f(n, 4), u=f(n, 4), center_clearance=f(n, n_obs),
-            geometric_clearance=f(n, n_obs), margin=f(n, n_obs), slack=f(n, n_obs), violation=f(n),
-            prediction_error=f(n), ok=np.zeros(n, bool), used_slack=np.zeros(n, bool), fallback=np.full(n, "", dtype="<U8"),
-            terminal_cbf=np.zeros(n, bool), status=[""] * n, iterations=np.zeros(n, int),
-            qp_iterations=np.zeros(n, int), solve_time=f(n), step_time=f(n), plan_position=f(n, horizon + 1, 3),
-            t_physics=f(m), pose=f(m, 7), ctrl=f(m, 4), contacts=np.zeros(m, int), start_pose=np.asarray(start_pose),
+            t=f(n),
+            xbar=f(n, 14),
+            z=f(n, 14),
+            v=f(n, 4),
+            u=f(n, 4),
+            center_clearance=f(n, n_obs),
+            geometric_clearance=f(n, n_obs),
+            margin=f(n, n_obs),
+            slack=f(n, n_obs),
+            violation=f(n),
+            prediction_error=f(n),
+            ok=np.zeros(n, bool),
+            used_slack=np.zeros(n, bool),
+            fallback=np.full(n, "", dtype="<U8"),
+            terminal_cbf=np.zeros(n, bool),
+            status=[""] * n,
+            iterations=np.zeros(n, int),
+            qp_iterations=np.zeros(n, int),
+            solve_time=f(n),
+            step_time=f(n),
+            plan_position=f(n, horizon + 1, 3),
+            t_physics=f(m),
+            pose=f(m, 7),
+            ctrl=f(m, 4),
+            contacts=np.zeros(m, int),
+            start_pose=np.asarray(start_pose),
         )
 
-    def truncated(self, n: int, m: int) -> "Trace":
+    def truncated(self, n: int, m: int) -> Trace:
         """The first ``n`` samples and ``m`` physics steps."""
         out = {}
         for name, val in vars(self).items():
@@ -110,5 +130,3 @@ class Recorder:
 
     def end(self, summary: Summary) -> None:
         """Called once with the summary, however the run ended."""
-
-

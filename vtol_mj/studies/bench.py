@@ -15,9 +15,10 @@ from __future__ import annotations
 import math
 import os
 import platform
+from collections.abc import Callable
 from dataclasses import asdict
 from importlib import metadata
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -87,12 +88,18 @@ def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[s
     s, tr = result.summary, result.trace
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
-        "method": method, "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
+        "method": method,
+        "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
         "obstacles": obstacles,
-        "outcome": s.outcome.value, "step_ms": asdict(s.step_time_ms), "solve_ms": asdict(s.solve_time_ms),
-        "real_time_factor": s.real_time_factor, "path_length": path_length(positions),
-        "min_center_clearance": s.min_center_clearance, "fallbacks": s.fallbacks,
-        "slack_steps": s.slack_steps, "time_to_goal": s.time_to_goal,
+        "outcome": s.outcome.value,
+        "step_ms": asdict(s.step_time_ms),
+        "solve_ms": asdict(s.solve_time_ms),
+        "real_time_factor": s.real_time_factor,
+        "path_length": path_length(positions),
+        "min_center_clearance": s.min_center_clearance,
+        "fallbacks": s.fallbacks,
+        "slack_steps": s.slack_steps,
+        "time_to_goal": s.time_to_goal,
     }
 
 
@@ -135,7 +142,11 @@ def recording_row(base: Scenario, out_dir: str) -> dict[str, Any]:
     sc = with_overrides(base, solver="osqp")
     recorder = McapRecorder(out_dir, rrd=True)
     s = run(sc, recorder=recorder).summary
-    return {"real_time_factor": s.real_time_factor, "wall_time_s": s.wall_time_s, "simulated_time_s": s.simulated_time_s}
+    return {
+        "real_time_factor": s.real_time_factor,
+        "wall_time_s": s.wall_time_s,
+        "simulated_time_s": s.simulated_time_s,
+    }
 
 
 def machine() -> dict[str, Any]:
@@ -146,7 +157,7 @@ def machine() -> dict[str, Any]:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    versions = {}
+    versions: dict[str, str | None] = {}
     for p in PACKAGES:
         try:
             versions[p] = metadata.version(p)
@@ -155,8 +166,14 @@ def machine() -> dict[str, Any]:
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "packages": versions}
 
 
-def bench(base: Scenario, *, quick: bool, recording_dir: str, extra: tuple[str, ...] = (),
-          progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+def bench(
+    base: Scenario,
+    *,
+    quick: bool,
+    recording_dir: str,
+    extra: tuple[str, ...] = (),
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Every row of the bench, the ratios, the growth figures, the recording row and the machine;
     ``progress(label)`` after each run."""
     rows = []
@@ -168,32 +185,44 @@ def bench(base: Scenario, *, quick: bool, recording_dir: str, extra: tuple[str, 
     recording = recording_row(base, recording_dir)
     if progress is not None:
         progress("osqp with recording")
-    return {"machine": machine(), "scenario": base.name, "quick": quick, "rows": rows, "growth": growth(rows),
-            "recording": recording}
+    return {
+        "machine": machine(),
+        "scenario": base.name,
+        "quick": quick,
+        "rows": rows,
+        "growth": growth(rows),
+        "recording": recording,
+    }
 
 
 def table(result: dict[str, Any]) -> str:
     """The bench as a Markdown table (what the README shows)."""
-    head = ("| method | N | obstacles | step median / p95 / p99 / max [ms] | solve median [ms] | RTF | path [m] "
-            "| min clearance [m] | x ipopt | x nmpc | outcome |")
+    head = (
+        "| method | N | obstacles | step median / p95 / p99 / max [ms] | solve median [ms] | RTF | path [m] "
+        "| min clearance [m] | x ipopt | x nmpc | outcome |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in result["rows"]:
         st, ra = r["step_ms"], r["ratios"]
         cc = "n/a" if r["min_center_clearance"] is None else f"{r['min_center_clearance']:.3f}"
         lines.append(
             f"| {r['method']} | {r['horizon'] if r['horizon'] is not None else '-'} | {r['obstacles']} | "
-            f"{st['median']:.2f} / {st['p95']:.2f} / {st['p99']:.2f} / {st['max']:.1f} | {r['solve_ms']['median']:.2f} | "
+            f"{st['median']:.2f} / {st['p95']:.2f} / {st['p99']:.2f} / {st['max']:.1f} | "
+            f"{r['solve_ms']['median']:.2f} | "
             f"{r['real_time_factor']:.1f} | {r['path_length']:.2f} | {cc} | "
             f"{_ratio(ra, 'speedup_vs_ipopt')} | {_ratio(ra, 'speedup_vs_nmpc')} | {r['outcome']} |"
         )
     m = result["machine"]
     g = ", ".join(f"{k} {v:.2f}" for k, v in result["growth"].items())
     rec = result["recording"]
-    lines += ["", f"growth: {g or 'n/a'}",
-              f"recording on (MCAP + RRD), {result['scenario']} on osqp: real-time factor {rec['real_time_factor']:.1f} "
-              f"({rec['simulated_time_s']:.0f} s simulated in {rec['wall_time_s']:.2f} s)",
-              f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; "
-              + ", ".join(f"{k} {v}" for k, v in m["packages"].items())]
+    lines += [
+        "",
+        f"growth: {g or 'n/a'}",
+        f"recording on (MCAP + RRD), {result['scenario']} on osqp: real-time factor {rec['real_time_factor']:.1f} "
+        f"({rec['simulated_time_s']:.0f} s simulated in {rec['wall_time_s']:.2f} s)",
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; "
+        + ", ".join(f"{k} {v}" for k, v in m["packages"].items()),
+    ]
     return "\n".join(lines)
 
 

@@ -27,8 +27,15 @@ def _worker_init() -> None:
             pass
 
 
-def execute(fn: Callable[..., Any], tasks: Sequence[tuple], *, workers: int, dask: str | None = None,
-            on_result: Callable[[int, Any], None], stop: Callable[[], bool] = lambda: False) -> bool:
+def execute(
+    fn: Callable[..., Any],
+    tasks: Sequence[tuple],
+    *,
+    workers: int,
+    dask: str | None = None,
+    on_result: Callable[[int, Any], None],
+    stop: Callable[[], bool] = lambda: False,
+) -> bool:
     """Run ``fn(*task)`` for every task; ``on_result(i, result)`` as each finishes.
 
     ``dask``: ``None`` (a process pool of ``workers``), ``"local"`` (a Dask ``LocalCluster`` of

@@ -105,8 +105,14 @@ def task_id(config: dict[str, Any], seed: int) -> str:
     return f"{config_id(config)}-s{seed}"
 
 
-def run_task(base_data: dict[str, Any], source_text: str, source_dir: str, config: dict[str, Any], seed: int,
-             log_dir: str | None = None) -> dict[str, Any]:
+def run_task(
+    base_data: dict[str, Any],
+    source_text: str,
+    source_dir: str,
+    config: dict[str, Any],
+    seed: int,
+    log_dir: str | None = None,
+) -> dict[str, Any]:
     """One task in a worker: the run's summary, flattened, with its task and config ids.
 
     Takes plain data (picklable for any executor). ``log_dir``: also record ``run.mcap`` there.
@@ -215,9 +221,16 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
         collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)
         reached = sum(r["outcome"] == "reached" for r in mine)
         ci = binomtest(collided, n).proportion_ci(confidence_level=0.95, method="exact")
-        agg = {"config": cid, **config, "runs": n, "collided": collided, "collision_rate": collided / n,
-               "collision_rate_upper95": float(ci.high), "success_rate": reached / n,
-               "aborted": sum(r["outcome"] == "aborted" for r in mine)}
+        agg = {
+            "config": cid,
+            **config,
+            "runs": n,
+            "collided": collided,
+            "collision_rate": collided / n,
+            "collision_rate_upper95": float(ci.high),
+            "success_rate": reached / n,
+            "aborted": sum(r["outcome"] == "aborted" for r in mine),
+        }
         for metric in ("min_center_clearance", "min_geometric_clearance"):
             vals = np.array([_float(r.get(metric)) for r in mine])
             vals = vals[np.isfinite(vals)]
@@ -226,8 +239,8 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
         med = [_float(r.get("step_time_ms.median")) for r in mine]
         agg["step_time_ms.median"] = float(np.nanmedian(med)) if np.isfinite(med).any() else None
         for p in ("p95", "p99", "max"):
-            vals = [_float(r.get(f"step_time_ms.{p}")) for r in mine]
-            agg[f"step_time_ms.{p}"] = float(np.nanmax(vals)) if np.isfinite(vals).any() else None
+            times = [_float(r.get(f"step_time_ms.{p}")) for r in mine]
+            agg[f"step_time_ms.{p}"] = float(np.nanmax(times)) if np.isfinite(times).any() else None
         out.append(agg)
     return out
 
@@ -240,12 +253,18 @@ def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
     write_table(out / "aggregate.csv", table)
 
 
-def execute(tasks: list[tuple[dict[str, Any], int]], base: Scenario, *, workers: int, dask: str | None,
-            log_dir: str | None, on_row: Callable[[dict[str, Any]], None],
-            stop: Callable[[], bool] = lambda: False) -> bool:
+def execute(
+    tasks: list[tuple[dict[str, Any], int]],
+    base: Scenario,
+    *,
+    workers: int,
+    dask: str | None,
+    log_dir: str | None,
+    on_row: Callable[[dict[str, Any]], None],
+    stop: Callable[[], bool] = lambda: False,
+) -> bool:
     """Run the tasks on :func:`~vtol_mj.studies.executor.execute`; ``on_row`` gets each row as it
     finishes (in completion order). Returns False if ``stop()`` turned true (finished rows kept)."""
     base_data, text = base.model_dump(mode="json"), base.source_text
     args = [(base_data, text, base.source_dir, config, seed, log_dir) for config, seed in tasks]
-    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row),
-                            stop=stop)
+    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row), stop=stop)
