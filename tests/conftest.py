@@ -26,3 +26,13 @@ def random_xbar(rng: np.random.Generator, vehicle, n: int) -> np.ndarray:
     xb[:, 10] = rng.normal(0, 5, n)
     xb[:, 11:14] = rng.normal(0, 1.5, (n, 3))
     return xb
+
+
+#: A minimal valid scenario (the paper's geometry, 5 s) as a dict, for tests that vary one field.
+BASE_SCENARIO = {
+    "name": "t",
+    "duration": 5.0,
+    "start": {"position": [7, 7, 0]},
+    "goal": {"position": [0, 0, 0]},
+    "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
+}

@@ -10,17 +10,14 @@ import math
 import subprocess
 import sys
 
+from conftest import BASE_SCENARIO
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from vtol_mj.sim.scenario import Scenario, ScenarioError, from_dict
 
 BASE = {
-    "name": "t",
-    "duration": 5.0,
-    "start": {"position": [7, 7, 0]},
-    "goal": {"position": [0, 0, 0]},
-    "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
+    **BASE_SCENARIO,
     "controller": {"gamma": 0.1, "horizon": 20, "dt": 0.05, "safety": "cbf", "solver": "osqp"},
     "noise": {"variance": 0.0, "seed": 0},
     "physics": {"timestep": 0.002},

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BASE_SCENARIO
 
 import vtol_mj
 from vtol_mj.sim.scenario import from_dict, with_overrides
@@ -101,11 +102,9 @@ def test_yaw_is_tracked_across_pi():
     assert r.xbar[-1, 5] == pytest.approx(-3.0 + 2 * np.pi, abs=1e-3)  # the short way round
 
 
-def test_singular_decoupling_aborts_with_a_reason():
-    """Commanding a drop faster than free fall drives the thrust to zero: a clear abort.
-
-    (An acceleration bound above g on z lets the MPC command it.)"""
-    sc = from_dict(
+def _drop():
+    """Commanding a drop faster than free fall (an acceleration bound above g on z lets the MPC)."""
+    return from_dict(
         {
             "name": "drop",
             "duration": 6.0,
@@ -120,6 +119,13 @@ def test_singular_decoupling_aborts_with_a_reason():
             },
         }
     )
+
+
+def test_singular_decoupling_aborts_with_a_reason():
+    """Commanding a drop faster than free fall drives the thrust to zero: a clear abort.
+
+    (An acceleration bound above g on z lets the MPC command it.)"""
+    sc = _drop()
     s = vtol_mj.run(sc).summary
     assert s.outcome == "aborted" and "thrust" in s.reason
     assert s.samples < 120
@@ -175,28 +181,15 @@ def test_example_script_runs():
 
 def test_obstacle_straight_above_is_passed():
     """Tie-break for a goal straight above an obstacle on the vertical line."""
-    sc = from_dict(
-        {
-            "name": "climb",
-            "duration": 12.0,
-            "start": {"position": [0, 0, 0]},
-            "goal": {"position": [0, 0, 6]},
-            "obstacles": [{"center": [0, 0, 3], "radius": 1.0}],
-        }
-    )
+    sc = from_dict({**BASE_SCENARIO, "name": "climb", "duration": 12.0, "start": {"position": [0, 0, 0]},
+                    "goal": {"position": [0, 0, 6]}, "obstacles": [{"center": [0, 0, 3], "radius": 1.0}]})  # fmt: skip
     s = vtol_mj.run(sc).summary
     assert s.outcome == "reached" and s.contacts == 0 and s.min_geometric_clearance > 0
 
 
 def test_airframe_inside_an_obstacle_at_the_start_is_refused():
     sc = from_dict(
-        {
-            "name": "tight",
-            "duration": 2.0,
-            "start": {"position": [7, 7, 0]},
-            "goal": {"position": [0, 0, 0]},
-            "obstacles": [{"center": [6.0, 6.0, 0], "radius": 1.2}],
-        }
+        {**BASE_SCENARIO, "name": "tight", "duration": 2.0, "obstacles": [{"center": [6, 6, 0], "radius": 1.2}]}
     )
     with pytest.raises(vtol_mj.ScenarioError, match="start.position: the vehicle's collision geometry intersects"):
         vtol_mj.run(sc)
@@ -216,21 +209,7 @@ def test_compiled_inner_loop_flies_the_python_loop_exactly():
 
 def test_both_loops_stop_at_the_same_singular_step():
     """The compiled and the Python loop stop at the same physics step, with the same reason."""
-    sc = from_dict(
-        {
-            "name": "drop",
-            "duration": 6.0,
-            "start": {"position": [0, 0, 0]},
-            "goal": {"position": [0, 0, -40]},
-            "controller": {
-                "snap_max": 2000,
-                "q_chain": [100, 1, 0.01, 0.0001],
-                "r": [1e-6, 0.1],
-                "acc_max": [6, 6, 30],
-                "position_min": [-100, -100, -100],
-            },
-        }
-    )
+    sc = _drop()
     fast, slow = (vtol_mj.run(sc, compiled=c).summary for c in (True, False))
     assert fast.outcome == slow.outcome == "aborted" and "thrust" in fast.reason
     assert fast.reason == slow.reason and fast.physics_steps == slow.physics_steps > 0

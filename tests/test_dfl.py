@@ -137,8 +137,7 @@ def test_decoupling_determinant_closed_form(dfls, vehicle):
 
 
 @pytest.mark.parametrize(
-    "index, value, match",
-    [(9, 0.0, "thrust"), (9, -1.0, "thrust"), (4, np.pi / 2, "pitch"), (3, -np.pi / 2, "roll")],
+    "index, value, match", [(9, 0.0, "thrust"), (9, -1.0, "thrust"), (4, np.pi / 2, "pitch"), (3, -np.pi / 2, "roll")]
 )
 def test_singular_decoupling_is_refused(dfls, index, value, match):
     dfl = dfls["paper"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from vtol_mj.control.nmpc import SUCCESS, Nmpc
+from vtol_mj.control.nmpc import Nmpc
+from vtol_mj.control.solvers import IPOPT_SOLVED as SUCCESS
 from vtol_mj.model.dynamics import rigid_body
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin
 from vtol_mj.model.vehicle import GRAVITY, PRESETS

@@ -58,17 +58,9 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
                 return np.array([thrust, *(-(20.0 * x[3:6] + 5.0 * x[9:12]) / self.d)])
         """)
     )
-    sc = from_dict(
-        {
-            "name": "hold",
-            "duration": 2.0,
-            "start": {"position": [0, 0, 1]},
-            "goal": {"position": [0, 0, 1]},
-            "obstacles": [{"center": [3, 0, 1], "radius": 1}],
-            "controller": {"solver": "hold:Hold"},
-        },
-        source_dir=str(tmp_path),
-    )
+    hold = {"name": "hold", "duration": 2.0, "start": {"position": [0, 0, 1]}, "goal": {"position": [0, 0, 1]},
+            "obstacles": [{"center": [3, 0, 1], "radius": 1}], "controller": {"solver": "hold:Hold"}}  # fmt: skip
+    sc = from_dict(hold, source_dir=str(tmp_path))
     r = vtol_mj.run(sc)
     assert r.summary.outcome == "reached" and r.summary.contacts == 0
     assert r.summary.min_center_clearance == pytest.approx(2.0, abs=1e-3)

@@ -6,18 +6,13 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import BASE_SCENARIO
 
 from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
-BASE = {
-    "name": "t",
-    "duration": 5.0,
-    "start": {"position": [7, 7, 0]},
-    "goal": {"position": [0, 0, 0]},
-    "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}],
-}
+BASE = BASE_SCENARIO
 
 
 def _with(path, value):

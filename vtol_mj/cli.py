@@ -87,21 +87,11 @@ class _StopOnSignal:
 
 def _cmd_run(args) -> int:
     from .io.writer import McapRecorder
-    from .sim.scenario import ScenarioError, load_scenario, with_overrides
+    from .sim.scenario import OVERRIDES, ScenarioError, load_scenario, with_overrides
 
     try:
         scenario = load_scenario(args.scenario)
-        scenario = with_overrides(
-            scenario,
-            origin="command line",
-            safety=args.safety,
-            solver=args.solver,
-            horizon=args.horizon,
-            gamma=args.gamma,
-            noise_var=args.noise_var,
-            seed=args.seed,
-            duration=args.duration,
-        )
+        scenario = with_overrides(scenario, "command line", **{k: getattr(args, k, None) for k in OVERRIDES})
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2

@@ -41,16 +41,14 @@ import math
 import time
 
 import numpy as np
-import osqp
 import scipy.sparse as sp
-from osqp.interface import SolverStatus
 
 from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
 from ..model.safety import TIE_BREAK_ANGLE, Spheres
 from ..model.state import N_V, Z_CHAIN, Z_POSITION
+from .solvers import OSQP_SOLVED, osqp_setup, osqp_solve
 
-_SOLVED = ("solved", "solved inaccurate")
 #: OSQP's eps_abs = eps_rel.
 _EPS = 1e-8
 
@@ -150,22 +148,7 @@ class _FilterQP:
         self.q = np.zeros(N_V + ns)
         self.l = np.concatenate([v_min, np.zeros(o)])
         self.u = np.concatenate([v_max, np.full(o, np.inf)])
-        self.solver = osqp.OSQP()
-        # No polishing: OSQP 1.x prints "Polishing not needed" at every solve with an empty active
-        # set, whatever `verbose` says (osqp/osqp#785).
-        self.solver.setup(
-            P,
-            self.q,
-            A,
-            self.l,
-            self.u,
-            verbose=False,
-            eps_abs=eps,
-            eps_rel=eps,
-            max_iter=max_iter,
-            polishing=False,
-            warm_starting=True,
-        )
+        self.solver = osqp_setup(P, self.q, A, self.l, self.u, eps=eps, max_iter=max_iter)
 
     def solve(self, v_nom: np.ndarray, coef: np.ndarray, lower: np.ndarray):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
@@ -173,11 +156,7 @@ class _FilterQP:
         self.l[N_V:] = lower
         self.A_data[self.safe_idx] = coef
         self.solver.update(q=self.q, l=self.l, Ax=self.A_data)
-        res = self.solver.solve(raise_error=False)
-        if res.info.status_val == SolverStatus.OSQP_SIGINT:
-            # OSQP's own SIGINT listener took the signal during the solve: hand it back to Python.
-            raise KeyboardInterrupt("SIGINT")
-        return res
+        return osqp_solve(self.solver)
 
 
 class CbfQp:
@@ -230,10 +209,10 @@ class CbfQp:
         coef, lower = grad * scale[:, None], self.backoff - offset * scale
         res = self.hard.solve(v_nom, coef, lower)
         qp_iters, soft = res.info.iter, False
-        if res.info.status not in _SOLVED and self.soft is not None:
+        if res.info.status not in OSQP_SOLVED and self.soft is not None:
             res = self.soft.solve(v_nom, coef, lower)
             qp_iters, soft = qp_iters + res.info.iter, True
-        ok = res.info.status in _SOLVED
+        ok = res.info.status in OSQP_SOLVED
         v = res.x[:N_V].copy() if ok else v_nom  # no QP solved: the nominal input, flagged not ok
         plan = one_step_plan(
             pr,

@@ -38,7 +38,6 @@ until rounding breaks the symmetry. IPOPT solves that problem as posed; ``goal``
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -48,8 +47,7 @@ from ..model.plan import Plan, shift
 from ..model.problem import MpcProblem, exact_violation, prediction_matrices, terminal_constraints
 from ..model.safety import barrier, condition, linearize_barrier, tie_broken_points
 from ..model.state import N_V, N_Z, Z_POSITION
-
-SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
 
 def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
@@ -145,23 +143,10 @@ class IpoptMpc:
             if n_slack
             else self._bounds["ubx"],
         }
-        ipopt: dict[str, Any] = {
-            "print_level": 0,
-            "sb": "yes",
-            "tol": tol,
-            "max_iter": max_iter,
-            "warm_start_init_point": "yes",
-            "warm_start_bound_push": 1e-6,
-            "warm_start_mult_bound_push": 1e-6,
-            "warm_start_slack_bound_push": 1e-6,
-            "mu_init": 1e-6,
-        }
-        ipopt.update(ipopt_options or {})
-        self._solver = ca.nlpsol("ipopt_mpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        options = {"tol": tol, "max_iter": max_iter, **(ipopt_options or {})}
+        self._solver = ipopt_solver("ipopt_mpc", nlp, **options)
         # The hard attempt gives up early: an infeasible problem is handed to the softened one.
-        self._hard_solver = ca.nlpsol(
-            "ipopt_mpc_hard", "ipopt", nlp, {"print_time": False, "ipopt": {**ipopt, "max_iter": min(max_iter, 60)}}
-        )
+        self._hard_solver = ipopt_solver("ipopt_mpc_hard", nlp, **{**options, "max_iter": min(max_iter, 60)})
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -190,17 +175,15 @@ class IpoptMpc:
         # softened one, so slack is used exactly when the constraints cannot be met.
         x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), np.zeros(N * o + self._n_extra)])
         sol = self._hard_solver(x0=x0, p=params, **self._hard, **self._multipliers)
-        stats = self._hard_solver.stats()
+        stats = ipopt_stats(self._hard_solver)
         iterations = int(stats["iter_count"])
-        if stats["return_status"] not in SUCCESS:
+        if stats["return_status"] not in IPOPT_SOLVED:
             x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), s_guess.ravel(), np.zeros(self._n_extra)])
             sol = self._solver(x0=x0, p=params, **self._bounds, **self._multipliers)
-            stats = self._solver.stats()
+            stats = ipopt_stats(self._solver)
             iterations += int(stats["iter_count"])
-        if stats["return_status"] == "User_Requested_Stop":  # CasADi stops IPOPT on SIGINT
-            raise KeyboardInterrupt("SIGINT")
         w = np.asarray(sol["x"]).ravel()
-        ok = stats["return_status"] in SUCCESS
+        ok = stats["return_status"] in IPOPT_SOLVED
         if np.all(np.isfinite(w)):
             v = w[N * N_Z : N * (N_Z + N_V)].reshape(N, N_V)
             extra = w[N * (N_Z + N_V + o) :]
@@ -219,18 +202,7 @@ class IpoptMpc:
             terminal_slack = 0.0
         z = self.predict(z0, v)
         margin, violation = exact_violation(pr, z)
-        plan = Plan(
-            v,
-            slack,
-            margin,
-            violation,
-            stats["return_status"],
-            1,
-            iterations,
-            time.perf_counter() - t0,
-            ok,
-            z=z,
-            terminal_slack=terminal_slack,
-        )
+        status, elapsed = stats["return_status"], time.perf_counter() - t0
+        plan = Plan(v, slack, margin, violation, status, 1, iterations, elapsed, ok, z=z, terminal_slack=terminal_slack)
         self.previous = plan
         return plan

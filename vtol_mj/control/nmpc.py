@@ -43,7 +43,6 @@ stage extended by one more RK4 step under the last input), primal and dual, with
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -55,8 +54,8 @@ from ..model.problem import MpcProblem
 from ..model.safety import barrier, condition, constraint_margin
 from ..model.state import N_U, N_X
 from ..model.vehicle import GRAVITY, VehiclePreset
+from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
-SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 #: Bound on |roll| and |pitch| [rad] of every predicted state: away from the Euler singularity at pi/2.
 MAX_TILT = 1.2
 #: Indices in x of the bounded outputs x, y, z, psi (``problem.z_lo[:4]``, ``problem.z_hi[:4]``).
@@ -191,20 +190,8 @@ class Nmpc:
         g_bounds = {"lbg": np.zeros(N * (N_X + o)), "ubg": np.concatenate([np.zeros(N * N_X), np.full(N * o, np.inf)])}
         self._soft = dict(lbx=lbx, ubx=ubx, **g_bounds)
         self._hard = dict(lbx=lbx, ubx=np.concatenate([ubx[: N * (N_X + N_U)], np.zeros(N * o)]), **g_bounds)
-        ipopt: dict[str, Any] = {
-            "print_level": 0,
-            "sb": "yes",
-            "tol": tol,
-            "max_iter": max_iter,
-            "hessian_approximation": "exact",
-            "warm_start_init_point": "yes",
-            "warm_start_bound_push": 1e-6,
-            "warm_start_mult_bound_push": 1e-6,
-            "warm_start_slack_bound_push": 1e-6,
-            "mu_init": 1e-6,
-        }
-        ipopt.update(ipopt_options or {})
-        self._solver = ca.nlpsol("nmpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
+        self._solver = ipopt_solver("nmpc", nlp, tol=tol, max_iter=max_iter, hessian_approximation="exact",
+                                    **(ipopt_options or {}))  # fmt: skip
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -240,14 +227,14 @@ class Nmpc:
         params = np.concatenate([x0, goal_position, [goal_yaw], self.terminal_weight(goal_yaw).ravel()])
         w0 = np.concatenate([x_guess.ravel(), u_guess.ravel(), np.zeros(N * o)])
         sol, stats = self._call(w0, params, self._hard)
-        iterations, used_slack = int(stats["iter_count"]), stats["return_status"] not in SUCCESS
+        iterations, used_slack = int(stats["iter_count"]), stats["return_status"] not in IPOPT_SOLVED
         if used_slack:
             path = np.vstack([x0, x_guess])[:, :3]
             s0 = np.maximum(-constraint_margin(path, pr.spheres, pr.safety, pr.gamma) / (2.0 * pr.spheres.radii), 0.0)
             sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, self._soft)
             iterations += int(stats["iter_count"])
         w = np.asarray(sol["x"]).ravel()
-        ok = stats["return_status"] in SUCCESS and bool(np.all(np.isfinite(w)))
+        ok = stats["return_status"] in IPOPT_SOLVED and bool(np.all(np.isfinite(w)))
         if ok:
             # IPOPT relaxes bounds by 1e-8 relative (bound_relax_factor): clip to what the actuators apply.
             u = np.clip(w[N * N_X : N * (N_X + N_U)].reshape(N, N_U), *self.ctrl_range.T)
@@ -261,25 +248,12 @@ class Nmpc:
         out = x[1:, list(X_OUTPUT)]
         bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
         violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
-        plan = Plan(
-            u,
-            slack,
-            margin,
-            violation,
-            stats["return_status"],
-            iterations,
-            0,
-            time.perf_counter() - t0,
-            ok,
-            x=x,
-            softened=used_slack,
-        )
+        status, elapsed = stats["return_status"], time.perf_counter() - t0
+        plan = Plan(u, slack, margin, violation, status, iterations, 0, elapsed, ok, x=x, softened=used_slack)
         self.previous = plan
         return plan
 
     def _call(self, w0: np.ndarray, params: np.ndarray, bounds: dict) -> tuple[dict, dict]:
         sol = self._solver(x0=w0, p=params, **bounds, **self._multipliers)
-        stats = self._solver.stats()
-        if stats["return_status"] == "User_Requested_Stop":  # CasADi stops IPOPT on SIGINT
-            raise KeyboardInterrupt("SIGINT")
+        stats = ipopt_stats(self._solver)
         return sol, stats

@@ -6,10 +6,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import osqp
 import scipy.linalg
 import scipy.sparse as sp
-from osqp.interface import SolverStatus
 
 from ..model.plan import Plan, shift
 from ..model.problem import (
@@ -22,6 +20,7 @@ from ..model.problem import (
 )
 from ..model.safety import barrier, linearize_barrier, tie_broken_points
 from ..model.state import N_V, N_Z, Z_POSITION
+from .solvers import OSQP_SOLVED, osqp_setup, osqp_solve
 
 #: ADMM iterations one OsqpMpc solve may spend over all its QPs (the checked path hands a sample
 #: that needs more to the exact solve, which is then cheaper).
@@ -95,24 +94,10 @@ class _CondensedQP:
         self.l = np.full(row, -np.inf)
         self.u = np.full(row, np.inf)
         blocks = [sp.csc_matrix(H)] + ([sp.identity(ns, format="csc") * slack_weight] if ns else [])
-        self.solver = osqp.OSQP()
         # Termination is checked every 5 iterations (OSQP's default is 25): a warm-started solve
-        # often converges in a few. No polishing: OSQP 1.0 prints on every polish without an
-        # active set (osqp/osqp#785) and the exact check of the plan catches an inaccurate one.
-        self.solver.setup(
-            sp.triu(sp.block_diag(blocks, format="csc"), format="csc"),
-            self.q,
-            A,
-            self.l,
-            self.u,
-            verbose=False,
-            eps_abs=eps,
-            eps_rel=eps,
-            max_iter=max_iter,
-            polishing=False,
-            warm_starting=True,
-            check_termination=5,
-        )
+        # often converges in a few.
+        P = sp.triu(sp.block_diag(blocks, format="csc"), format="csc")
+        self.solver = osqp_setup(P, self.q, A, self.l, self.u, eps=eps, max_iter=max_iter, check_termination=5)
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
         """Write the values (the pattern never changes) and solve; returns OSQP's result."""
@@ -127,11 +112,7 @@ class _CondensedQP:
         self.A_data[self.safe_idx] = safe_coef
         self.solver.update(q=self.q, l=self.l, u=self.u, Ax=self.A_data)
         self.solver.warm_start(x=np.concatenate([v_warm, np.zeros(self.ns)]))
-        res = self.solver.solve(raise_error=False)
-        if res.info.status_val == SolverStatus.OSQP_SIGINT:
-            # OSQP's own SIGINT listener took the signal during the solve: hand it back to Python.
-            raise KeyboardInterrupt("SIGINT")
-        return res
+        return osqp_solve(self.solver)
 
 
 class OsqpMpc:
@@ -299,12 +280,12 @@ class OsqpMpc:
             status = res.info.status
             used_slack = False
             self.certified_infeasible = status == "primal infeasible"
-            if status not in ("solved", "solved inaccurate") and qp_iters < self.qp_budget:
+            if status not in OSQP_SOLVED and qp_iters < self.qp_budget:
                 res = self.soft.solve(*fixed, coef, lower, z_bar_v, min(self.max_qp_iter, self.qp_budget - qp_iters))
                 qp_iters += res.info.iter
                 status = res.info.status
                 used_slack = True
-            if status not in ("solved", "solved inaccurate"):
+            if status not in OSQP_SOLVED:
                 break
             v = res.x[: N * m].reshape(N, m)
             slack, terminal_slack = np.zeros((N, self.o)), 0.0

@@ -168,27 +168,21 @@ FLOATS = (
 )
 
 
+#: Control-rate fields that are not floats, in packing order, with the type each is logged as.
+FIELDS = (("ok", bool), ("used_slack", bool), ("terminal_cbf", bool), ("status", str), ("iterations", int),
+          ("qp_iterations", int), ("fallback", str))  # fmt: skip
+
+
 def unpack(packed: tuple, o: int) -> dict[str, Any]:
     """The record of one sample from :meth:`McapRecorder.sample`'s packed form."""
-    floats, physics, plan, (k, ok, used_slack, terminal_cbf, status, iterations, qp_iterations, fallback) = packed
+    floats, physics, plan, (k, *fields) = packed
     rec: dict[str, Any] = {"k": k}
     at = 0
     for name, width in FLOATS:
         n = o if width == "o" else int(width)
         rec[name] = floats[at] if width == 1 else floats[at : at + n]
         at += n
-    rec.update(
-        ok=ok,
-        used_slack=used_slack,
-        fallback=fallback,
-        terminal_cbf=terminal_cbf,
-        status=status,
-        iterations=iterations,
-        qp_iterations=qp_iterations,
-        plan=plan,
-        physics_t=physics[:, 0],
-        physics_pose=physics[:, 1:8],
-        physics_ctrl=physics[:, 8:12],
-        physics_contacts=physics[:, 12].astype(int),
-    )
+    rec.update(zip((name for name, _ in FIELDS), fields))
+    rec.update(plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8], physics_ctrl=physics[:, 8:12],
+               physics_contacts=physics[:, 12].astype(int))  # fmt: skip
     return rec

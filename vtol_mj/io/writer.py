@@ -27,6 +27,7 @@ from ..sim.trace import Recorder, Trace
 from .channels import (
     CONTROL,
     CONTROL_SCHEMA,
+    FIELDS,
     FLOATS,
     FRAME,
     OBSTACLES,
@@ -296,16 +297,7 @@ class McapRecorder(Recorder):
         # Packed into three arrays and a tuple: pickling a few arrays costs far less than twenty.
         floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in FLOATS])
         physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
-        flags = (
-            k,
-            bool(trace.ok[k]),
-            bool(trace.used_slack[k]),
-            bool(trace.terminal_cbf[k]),
-            trace.status[k],
-            int(trace.iterations[k]),
-            int(trace.qp_iterations[k]),
-            str(trace.fallback[k]),
-        )
+        flags = (k, *(kind(getattr(trace, name)[k]) for name, kind in FIELDS))
         self._send("sample", (floats, physics, trace.plan_position[k], flags))
 
     def end(self, summary: Summary) -> None:
