@@ -43,13 +43,8 @@ def test_path_length_of_a_polyline():
 
 
 def _row(method, n, o, median, clearance):
-    return {
-        "method": method,
-        "horizon": n,
-        "obstacles": o,
-        "step_ms": {"median": median},
-        "min_center_clearance": clearance,
-    }
+    return {"method": method, "horizon": n, "obstacles": o, "step_ms": {"median": median, "p99": 3 * median},
+            "min_center_clearance": clearance}  # fmt: skip
 
 
 def test_ratios_are_taken_at_the_same_horizon_and_obstacle_count():
@@ -63,15 +58,11 @@ def test_ratios_are_taken_at_the_same_horizon_and_obstacle_count():
         _row("osqp", 20, 16, 2.0, 0.5),
     ]
     bench.add_ratios(rows)
-    assert rows[0]["ratios"] == pytest.approx(
-        {
-            "speedup_vs_ipopt": 20.0,
-            "clearance_minus_ipopt": -0.01,
-            "speedup_vs_nmpc": 100.0,
-            "clearance_minus_nmpc": -0.2,
-        }
-    )
-    assert rows[3]["ratios"] == pytest.approx({"speedup_vs_ipopt": 30.0, "clearance_minus_ipopt": 0.0})
+    assert rows[0]["ratios"] == pytest.approx({"speedup_vs_ipopt": 20.0, "speedup_p99_vs_ipopt": 20.0,
+                                               "clearance_minus_ipopt": -0.01, "speedup_vs_nmpc": 100.0,
+                                               "speedup_p99_vs_nmpc": 100.0, "clearance_minus_nmpc": -0.2})  # fmt: skip
+    assert rows[3]["ratios"] == pytest.approx({"speedup_vs_ipopt": 30.0, "speedup_p99_vs_ipopt": 30.0,
+                                               "clearance_minus_ipopt": 0.0})  # fmt: skip
     assert rows[5]["ratios"]["speedup_vs_ipopt"] == pytest.approx(40.0)  # cbf-qp against N = 20
     assert "speedup_vs_ipopt" not in rows[1]["ratios"] and rows[6]["ratios"] == {}
     assert bench.growth(rows) == pytest.approx({"osqp_N40_over_N20": 2.0, "osqp_16obs_over_1obs": 4.0})
@@ -79,8 +70,9 @@ def test_ratios_are_taken_at_the_same_horizon_and_obstacle_count():
 
 def test_one_real_row_and_the_table():
     short = with_overrides(PAPER, duration=1.0)
-    row = bench.measure(short, "osqp", 10, 4)
+    row = bench.measure(short, bench.Row("osqp", 10, 4))
     assert KEYS - {"ratios"} <= set(row) and row["obstacles"] == 4 and row["horizon"] == 10
+    assert row["qp_solver"] == "daqp" and row["deadline_misses"] == 0
     assert set(row["step_ms"]) == {"median", "p95", "p99", "max"}
     assert 0 < row["step_ms"]["median"] <= row["step_ms"]["p95"] <= row["step_ms"]["p99"] <= row["step_ms"]["max"]
     assert row["solve_ms"]["median"] <= row["step_ms"]["median"]  # the step includes the DFL law
@@ -101,9 +93,9 @@ def test_one_real_row_and_the_table():
 
 def test_quick_set_holds_what_the_issue_names():
     rows = bench.rows_to_run(quick=True)
-    assert {("osqp", 20, 1), ("ipopt", 20, 1), ("nmpc", 20, 1)} <= set(rows)
+    assert {("osqp", 20, 1, None), ("osqp", 20, 1, "osqp"), ("ipopt", 20, 1, None), ("nmpc", 20, 1, None)} <= set(rows)
     full = bench.rows_to_run(quick=False)
-    assert len(full) == 3 * (3 * 3 + 1) and len(set(full)) == len(full)
+    assert len(full) == 3 * (3 * 3 + 2) and len(set(full)) == len(full)
 
 
 def test_bench_rejects_a_bad_scenario_with_one_line(tmp_path):

@@ -110,5 +110,5 @@ def test_the_example_in_a_sweep_and_the_bench_by_name(tmp_path):
     rows = [json.loads(x) for x in (tmp_path / "s" / "runs.jsonl").read_text().splitlines()]
     assert sorted(row["solver"] for row in rows) == ["osqp", "waypoint_lqr:WaypointLqr"]
     assert all(row["outcome"] == "timeout" and row["contacts"] == 0 for row in rows)
-    assert ("waypoint_lqr:WaypointLqr", 20, 1) in bench.rows_to_run(True, ("waypoint_lqr:WaypointLqr",))
+    assert bench.Row("waypoint_lqr:WaypointLqr", 20, 1) in bench.rows_to_run(True, ("waypoint_lqr:WaypointLqr",))
     assert load_scenario(EXAMPLE).controller.solver == "waypoint_lqr:WaypointLqr"

@@ -10,19 +10,13 @@ from test_mpc import problem
 from vtol_mj.control.checked import CheckedMpc
 from vtol_mj.control.ipopt_mpc import IpoptMpc
 from vtol_mj.control.osqp_mpc import OsqpMpc
-from vtol_mj.model.problem import meets_constraints, prediction_matrices
+from vtol_mj.model.problem import cost, meets_constraints, prediction_matrices
 from vtol_mj.model.safety import Spheres, tie_broken_points
 from vtol_mj.model.state import Z_POSITION, goal_state
 
 P = list(Z_POSITION)
 START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)
 CENTER, REAL_RADIUS, RADIUS = np.array([3.5, 3.5, 0.0]), 1.0, 1.42
-
-
-def cost(pr, z, v, z_ref):
-    """``sum_{k=1}^{N-1} |z_k - z_ref|_Q^2 + |z_N - z_ref|_Qbar^2 + sum_k |v_k|_R^2``."""
-    e = z[1:] - z_ref
-    return np.einsum("ki,ij,kj->", e[:-1], pr.Q, e[:-1]) + e[-1] @ pr.Qbar @ e[-1] + np.einsum("ki,ij,kj->", v, pr.R, v)
 
 
 def osqp_sequence(pr, n, start=START):
@@ -208,7 +202,6 @@ def test_the_exact_nlp_minimizes_the_cost():
     import casadi as ca
 
     from vtol_mj.control.ipopt_mpc import exact_nlp
-    from vtol_mj.model.problem import cost
 
     pr = problem("cbf")
     N, o = pr.horizon, pr.spheres.count

@@ -229,6 +229,11 @@ def _cmd_bench(args) -> int:
 
         result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, extra=extra, progress=progress)
     print(json.dumps(result, indent=2) if args.json else bench.table(result))
+    missed = [f"{r['method']} N={r['horizon'] or '-'} obstacles={r['obstacles']} ({r['deadline_misses']})"
+              for r in result["rows"] if r["deadline_misses"]]  # fmt: skip
+    if args.check and missed:
+        print(f"vtol-mj: bench: {len(missed)} rows missed the sample period: {', '.join(missed)}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -365,6 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, osqp at N = 40 and with 16 obstacles)",
     )
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
+    b.add_argument("--check", action="store_true", help="exit 1 (one line on stderr) if any row misses a deadline")
     b.add_argument(
         "--controllers",
         metavar="NAME,...",

@@ -1,7 +1,8 @@
-"""The checked fast path: OSQP's plan when it meets the exact constraints, else the exact QCQP."""
+"""The checked fast path: the linear MPC by sequential convexification, its plan checked exactly."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -9,6 +10,7 @@ import numpy as np
 from ..model.plan import Plan
 from ..model.problem import MpcProblem, meets_constraints
 from .ipopt_mpc import IpoptMpc
+from .options import FastPath
 from .osqp_mpc import OsqpMpc
 
 
@@ -20,16 +22,20 @@ class CheckedMpc:
     than ``verify_tol`` (:data:`~vtol_mj.model.problem.VERIFY_TOL` by default: an inaccurate plan, or one that
     needed slack without OSQP proving its hard QP infeasible — a hard QP that merely ran out of
     iterations proves nothing), the sample is solved again by
-    :class:`IpoptMpc`, primal-warm-started from the same shifted plan, and its plan (marked
-    ``fallback = "exact"``) is used and becomes both solvers' warm start. ``solve_time`` covers both solves.
+    :class:`IpoptMpc` (with ``exact_fallback``), primal-warm-started from the same shifted plan, and
+    its plan (marked ``fallback = "exact"``) is used and becomes both solvers' warm start
+    (``solve_time`` covers both solves); without it, the plan is returned as failed (``ok`` false)
+    for the fallback chain to replace.
     """
 
-    def __init__(self, problem: MpcProblem, **osqp_options):
+    def __init__(self, problem: MpcProblem, options: FastPath | None = None, **osqp_options):
         self.problem = problem
-        self.fast = OsqpMpc(problem, **osqp_options)
+        self.options = options = options or FastPath()
+        self.fast = OsqpMpc(problem, qp_solver=options.qp_solver, scp_max_iter=options.scp_iterations, **osqp_options)
         self.N = self.fast.N
         # Its duals never fit (it solves only the odd sample): a cold interior-point start.
-        self.exact = IpoptMpc(problem, ipopt_options={"warm_start_init_point": "no", "mu_init": 0.1})
+        self.exact = (IpoptMpc(problem, ipopt_options={"warm_start_init_point": "no", "mu_init": 0.1})
+                      if options.exact_fallback else None)  # fmt: skip
 
     @property
     def previous(self) -> Plan | None:
@@ -49,6 +55,8 @@ class CheckedMpc:
             or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)
         ):
             return plan
+        if self.exact is None:  # rejected: the fallback chain replaces it
+            return dataclasses.replace(plan, ok=False, status=f"{plan.status}; failed the exact check")
         self.exact.warm_start(shifted_from)
         exact = self.exact.solve(z0, z_ref, goal)
         exact.fallback, exact.solve_time = "exact", time.perf_counter() - t0

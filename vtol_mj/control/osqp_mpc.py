@@ -4,6 +4,7 @@ sequential convexification of the safety constraint (see :class:`OsqpMpc`)."""
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import scipy.linalg
@@ -115,6 +116,123 @@ class _CondensedQP:
         return osqp_solve(self.solver)
 
 
+def safety_pattern(N: int, o: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, column) of each safety coefficient, in the order :meth:`OsqpMpc._linearize` gives them:
+    the row of stage k and obstacle j holds the x, y, z inputs of stages 0..k."""
+    r, c = [], []
+    for k in range(N):
+        vcols = [j * N_V + a for j in range(k + 1) for a in range(3)]
+        for j in range(o):
+            r += [k * o + j] * len(vcols)
+            c += vcols
+    return np.array(r, dtype=np.int64), np.array(c, dtype=np.int64)
+
+
+class _DaqpQP:
+    """The same condensed QP as :class:`_CondensedQP`, dense, on DAQP (a dual active-set method).
+
+    Variables ``[V, s_safe, s_linear]`` (the slacks only with ``slack_weight``); the input box on V
+    is DAQP's simple bounds, the linear and safety rows a dense matrix whose safety block is
+    rewritten in place. DAQP keeps its working set between solves, so a solve starts from the active
+    set of the previous one (the previous SCP iteration, or the previous sample): near an active
+    constraint it adds or drops a few constraints instead of iterating to a tolerance.
+
+    Rewriting the constraint matrix costs DAQP a product with the factor of ``H`` over all its rows
+    (1 ms with the 140 state-bound rows at N = 20, 0.1 ms for a solve without it). So the hard QP
+    is first solved with the safety rows alone — a relaxation: when its solution meets the linear
+    rows (state bounds, terminal rows) within DAQP's tolerance it is the full QP's solution — and
+    only otherwise with every row. The linear rows never change and are set up once.
+    """
+
+    def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, slack_weight: float | None, eps: float,
+                 max_iter: int):  # fmt: skip
+        nv, n_lin, n_safe = N * N_V, len(linear), N * o
+        ns = n_safe + n_lin if slack_weight is not None else 0
+        self.nv, self.ns, self.max_iter, self.eps = nv, ns, max_iter, eps
+        self.linear = linear
+        Hs = scipy.linalg.block_diag(H, np.eye(ns) * (slack_weight or 0.0)) if ns else H
+        A = np.zeros((n_lin + n_safe, nv + ns))
+        A[:n_lin, :nv] = linear
+        if ns:
+            A[n_lin:, nv : nv + n_safe] = np.eye(n_safe)
+            A[:n_lin, nv + n_safe :] = np.eye(n_lin)
+        rows, self._safe_cols = safety_pattern(N, o)
+        self.full = _DaqpModel(Hs, A, nv, eps, max_iter)
+        self._full_rows = rows + n_lin
+        # The relaxation without the linear rows, for the hard QP with safety rows.
+        self.reduced = _DaqpModel(H, np.zeros((n_safe, nv)), nv, eps, max_iter) if n_safe and not ns else None
+
+    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
+        """Write the values and solve; returns an OSQP-like result (``x``, ``info.status``, ``info.iter``)."""
+        if max_iter is not None and max_iter != self.max_iter:
+            for model in (self.full, self.reduced):
+                if model is not None:
+                    model.settings(iter_limit=max(int(max_iter), 1))
+            self.max_iter = max_iter
+        iterations = 0
+        if self.reduced is not None:
+            self.reduced.A[self._reduced_rows(), self._safe_cols] = safe_coef
+            x, status, it = self.reduced.solve(q_v, box_lo, box_hi, [], [], safe_lower, update_A=True)
+            iterations += it
+            if status == "solved":
+                Lv = self.linear @ x
+                slack = self.eps * np.maximum(1.0, np.abs(np.concatenate([linear_lo, linear_hi])))
+                if np.all(Lv >= linear_lo - slack[: len(Lv)]) and np.all(Lv <= linear_hi + slack[len(Lv) :]):
+                    return _result(x, status, iterations)
+            elif status == "primal infeasible":  # a relaxation is infeasible: so is the full QP
+                return _result(x, status, iterations)
+        update_A = bool(len(safe_coef))
+        if update_A:
+            self.full.A[self._full_rows, self._safe_cols] = safe_coef
+        x, status, it = self.full.solve(q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, update_A=update_A)
+        return _result(x, status, iterations + it)
+
+    def _reduced_rows(self) -> np.ndarray:
+        return self._full_rows - len(self.linear)
+
+
+def _result(x: np.ndarray, status: str, iterations: int) -> SimpleNamespace:
+    return SimpleNamespace(x=x, info=SimpleNamespace(status=status, iter=iterations))
+
+
+class _DaqpModel:
+    """One DAQP workspace: simple bounds on the first ``nv`` variables, rows ``[linear; safety]``."""
+
+    STATUS = {1: "solved", 2: "solved", -1: "primal infeasible", -4: "maximum iterations reached"}
+
+    def __init__(self, H: np.ndarray, A: np.ndarray, nv: int, eps: float, max_iter: int):
+        import daqp
+
+        self.A, self.nv = A, nv
+        self.f = np.zeros(A.shape[1])
+        self.bu = np.full(nv + len(A), np.inf)
+        self.bl = np.full(nv + len(A), -np.inf)
+        self.model = daqp.Model()
+        self.model.setup(H, self.f, A, self.bu, self.bl)
+        self.settings(primal_tol=eps, iter_limit=max_iter)
+
+    def settings(self, **values) -> None:
+        self.model.settings = values
+
+    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, *, update_A: bool):
+        nv, n_lin = self.nv, len(linear_lo)
+        self.f[:nv] = q_v
+        self.bl[:nv], self.bu[:nv] = box_lo, box_hi
+        self.bl[nv : nv + n_lin], self.bu[nv : nv + n_lin] = linear_lo, linear_hi
+        self.bl[nv + n_lin :] = safe_lower
+        if update_A:
+            self.model.update(f=self.f, A=self.A, bupper=self.bu, blower=self.bl)
+        else:
+            self.model.update(f=self.f, bupper=self.bu, blower=self.bl)
+        x, _, exitflag, info = self.model.solve()
+        status = self.STATUS.get(int(exitflag), f"failed (DAQP exit flag {exitflag})")
+        return np.asarray(x), status, int(info["iterations"])
+
+
+#: The QP solvers of the fast path, by ``controller.qp_solver``.
+QP_SOLVERS: dict[str, type[_CondensedQP] | type[_DaqpQP]] = {"osqp": _CondensedQP, "daqp": _DaqpQP}
+
+
 class OsqpMpc:
     """The MPC of :class:`MpcProblem` on OSQP, condensed, by sequential convexification.
 
@@ -143,6 +261,7 @@ class OsqpMpc:
         eps: float = 1e-6,
         max_qp_iter: int = 4000,
         qp_budget: int = QP_BUDGET,
+        qp_solver: str = "osqp",
         verify_tol: float = VERIFY_TOL,
     ):
         self.problem = pr = problem
@@ -167,16 +286,11 @@ class OsqpMpc:
         linear = np.vstack([Gamma_b, self._T @ Gamma[-1].reshape(N_Z, N * m)])
         self._box = np.tile(pr.v_min, N), np.tile(pr.v_max, N)
         # Safety coefficients are gathered from the dense (N*o, N*4) block at these positions.
-        r, c = [], []
-        for k in range(N):
-            vcols = [j * m + a for j in range(k + 1) for a in range(3)]
-            for j in range(o):
-                r += [k * o + j] * len(vcols)
-                c += vcols
-        self._safe_rc = (np.array(r, dtype=int), np.array(c, dtype=int))
-        self.free = _CondensedQP(H, linear, N, 0, slack_weight=None, eps=eps, max_iter=max_qp_iter) if o else None
-        self.hard = _CondensedQP(H, linear, N, o, slack_weight=None, eps=eps, max_iter=max_qp_iter)
-        self.soft = _CondensedQP(H, linear, N, o, slack_weight=pr.slack_penalty, eps=eps, max_iter=max_qp_iter)
+        self._safe_rc = safety_pattern(N, o)
+        qp = QP_SOLVERS[qp_solver]
+        self.free = qp(H, linear, N, 0, slack_weight=None, eps=eps, max_iter=max_qp_iter) if o else None
+        self.hard = qp(H, linear, N, o, slack_weight=None, eps=eps, max_iter=max_qp_iter)
+        self.soft = qp(H, linear, N, o, slack_weight=pr.slack_penalty, eps=eps, max_iter=max_qp_iter)
         self.previous: Plan | None = None
         #: The last solve's final hard QP was proven infeasible by OSQP (its slack is the problem's own).
         self.certified_infeasible = False

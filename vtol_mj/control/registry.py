@@ -23,6 +23,7 @@ from ..model.problem import MpcProblem
 from ..model.safety import Spheres, constraint_margin
 from ..model.state import Z_YAW
 from ..model.vehicle import VehiclePreset
+from .options import FastPath
 from .protocol import Context, Observation
 
 if TYPE_CHECKING:
@@ -30,19 +31,19 @@ if TYPE_CHECKING:
     from .cascade import Cascade, Direct
 
 
-def _checked(problem: MpcProblem) -> Any:
+def _checked(problem: MpcProblem, fast_path: FastPath) -> Any:
     from .checked import CheckedMpc
 
-    return CheckedMpc(problem)
+    return CheckedMpc(problem, fast_path)
 
 
-def _ipopt(problem: MpcProblem) -> Any:
+def _ipopt(problem: MpcProblem, fast_path: FastPath) -> Any:
     from .ipopt_mpc import IpoptMpc
 
     return IpoptMpc(problem)
 
 
-def _cbfqp(problem: MpcProblem) -> Any:
+def _cbfqp(problem: MpcProblem, fast_path: FastPath) -> Any:
     from .cbfqp import CbfQp
 
     return CbfQp(problem)
@@ -54,8 +55,8 @@ def _nmpc(vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray) -
     return Nmpc(vehicle, problem, ctrl_range)
 
 
-#: The cascade's built-in planners of ``v`` (factories of a problem; the solver libraries are
-#: imported when one is built, so that validating a scenario stays light); all consume the same MpcProblem.
+#: The cascade's built-in planners of ``v``: factories of a problem and the fast path's settings (the
+#: solver libraries are imported when one is built, so that validating a scenario stays light).
 BACKENDS = {"osqp": _checked, "ipopt": _ipopt, "cbf-qp": _cbfqp}
 #: Built-in controllers of the actuators.
 DIRECT = {"nmpc": _nmpc}
@@ -172,6 +173,7 @@ def controller_for(
     start_yaw: float,
     max_slack: float,
     search_dir: str | Path | None = None,
+    fast_path: FastPath | None = None,
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``."""
     from .cascade import Cascade, Direct
@@ -190,7 +192,7 @@ def controller_for(
             **common,
         )
     if name in BACKENDS:
-        chain = FallbackChain(BACKENDS[name](problem), max_slack)
+        chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
         return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, **common)
     user = resolve(name, search_dir)(Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles))
     if user.output == "u":

@@ -85,6 +85,7 @@ def build(sc: Scenario) -> Setup:
         start_yaw=sc.start.yaw,
         max_slack=sc.controller.max_slack,
         search_dir=sc.source_dir or None,
+        fast_path=sc.controller.fast_path(),
     )
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
     return Setup(sc, vehicle, scene, plant, inflation, problem, controller)

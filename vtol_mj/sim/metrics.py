@@ -76,6 +76,7 @@ class Summary:
     time_to_goal: float | None
     step_time_ms: TimeStats
     solve_time_ms: TimeStats
+    deadline_misses: int
     max_prediction_error: float
     max_constraint_violation: float
     max_slack: float
@@ -170,6 +171,7 @@ def summarize(
         time_to_goal=time_to_goal,
         step_time_ms=TimeStats.of(trace.step_time),
         solve_time_ms=TimeStats.of(trace.solve_time),
+        deadline_misses=int(np.count_nonzero(trace.step_time > c.dt)),
         max_prediction_error=worst(pred),
         max_constraint_violation=worst(trace.violation),
         max_slack=worst(trace.slack),

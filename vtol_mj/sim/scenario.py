@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..control import registry
+from ..control.options import FastPath
 from ..model.problem import MpcSettings
 from ..model.safety import Spheres
 from ..model.vehicle import PRESETS
@@ -84,6 +85,12 @@ class Controller(_Section):
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
     max_slack: Annotated[float, Field(gt=0)] = 0.3
+    #: The fast path (solver = "osqp"): the QP library of each convexification, the cap on
+    #: convexification iterations per sample, and whether a plan that fails the exact check is
+    #: re-solved on IPOPT inside the loop (vtol_mj.control.options.FastPath; README: performance).
+    qp_solver: Literal["daqp", "osqp"] = FastPath.qp_solver  # type: ignore[assignment]
+    scp_iterations: Annotated[int, Field(ge=1, le=50)] = FastPath.scp_iterations
+    exact_fallback: bool = FastPath.exact_fallback
 
     @model_validator(mode="after")
     def _bounds_ordered(self):
@@ -92,6 +99,10 @@ class Controller(_Section):
         if self.q_chain[0] <= 0:
             raise ValueError("q_chain[0] (position weight) must be > 0")
         return self
+
+    def fast_path(self) -> FastPath:
+        """The fast path's part of this section."""
+        return FastPath(self.qp_solver, self.scp_iterations, self.exact_fallback)
 
     def mpc_settings(self) -> MpcSettings:
         """The MPC part of this section."""

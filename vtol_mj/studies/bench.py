@@ -18,7 +18,7 @@ import platform
 from collections.abc import Callable
 from dataclasses import asdict
 from importlib import metadata
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -27,9 +27,28 @@ from ..sim.scenario import Scenario, from_dict, with_overrides
 METHODS = ("osqp", "ipopt", "nmpc", "cbf-qp")
 HORIZONS = (10, 20, 40)
 OBSTACLE_COUNTS = (1, 4, 16)
-#: (method, horizon, obstacles) of ``--quick``: the fast path against both baselines at N = 20
-#: with one obstacle, and the two growth ratios of the fast path.
-QUICK = (("osqp", 20, 1), ("ipopt", 20, 1), ("nmpc", 20, 1), ("cbf-qp", 20, 1), ("osqp", 40, 1), ("osqp", 20, 16))
+#: The fast path's QP solvers: the default one runs in every ``osqp`` row, the others beside it.
+QP_SOLVERS = ("daqp", "osqp")
+
+
+class Row(NamedTuple):
+    """One bench run: a method (``controller.solver``), N, the obstacle count, and for the fast path
+    optionally another QP solver than the scenario's (``controller.qp_solver``)."""
+
+    method: str
+    horizon: int
+    obstacles: int
+    qp_solver: str | None = None
+
+    @property
+    def label(self) -> str:
+        return self.method if self.qp_solver is None else f"{self.method} (QP {self.qp_solver})"
+
+
+#: ``--quick``: the fast path against both baselines and with the other QP solver at N = 20 with one
+#: obstacle, and the two growth ratios of the fast path.
+QUICK = (Row("osqp", 20, 1), Row("osqp", 20, 1, "osqp"), Row("ipopt", 20, 1), Row("nmpc", 20, 1),
+         Row("cbf-qp", 20, 1), Row("osqp", 40, 1), Row("osqp", 20, 16))  # fmt: skip
 PACKAGES = ("vtol-mj", "mujoco", "dm-control", "numpy", "scipy", "casadi", "osqp", "mcap", "rerun-sdk")
 
 
@@ -61,16 +80,18 @@ def obstacle_field(base: Scenario, count: int) -> Scenario:
 SINGLE_STEP = ("cbf-qp",)
 
 
-def rows_to_run(quick: bool, extra: tuple[str, ...] = ()) -> list[tuple[str, int, int]]:
-    """(method, horizon, obstacles) in run order; ``cbf-qp`` and the ``extra`` methods (a user's
-    controllers, by name) once per obstacle count (N = 20 nominal; with ``quick``, one obstacle)."""
+def rows_to_run(quick: bool, extra: tuple[str, ...] = ()) -> list[Row]:
+    """The rows in run order; ``cbf-qp`` and the ``extra`` methods (a user's controllers, by name)
+    once per obstacle count (N = 20 nominal; with ``quick``, one obstacle); the fast path with the
+    non-default QP solver at N = 20 beside each obstacle count."""
     if quick:
-        return list(QUICK) + [(m, 20, 1) for m in extra]
+        return list(QUICK) + [Row(m, 20, 1) for m in extra]
     rows = []
     for o in OBSTACLE_COUNTS:
         for n in HORIZONS:
-            rows += [(m, n, o) for m in METHODS if m not in SINGLE_STEP]
-        rows += [(m, 20, o) for m in (*SINGLE_STEP, *extra)]
+            rows += [Row(m, n, o) for m in METHODS if m not in SINGLE_STEP]
+        rows += [Row("osqp", 20, o, qp) for qp in QP_SOLVERS[1:]]
+        rows += [Row(m, 20, o) for m in (*SINGLE_STEP, *extra)]
     return rows
 
 
@@ -79,16 +100,22 @@ def path_length(positions: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
 
 
-def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[str, Any]:
+def measure(base: Scenario, row: Row) -> dict[str, Any]:
     """One bench row: a closed-loop run and its timing and safety figures."""
     from ..sim.runner import run
 
+    method, horizon, obstacles, qp = row
     sc = with_overrides(obstacle_field(base, obstacles), solver=method, horizon=horizon)
+    if qp is not None:
+        data = sc.model_dump(mode="python")
+        data["controller"]["qp_solver"] = qp
+        sc = from_dict(data, f"{sc.name} with qp_solver {qp}", sc.source_text, sc.source_dir)
     result = run(sc)
     s, tr = result.summary, result.trace
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
-        "method": method,
+        "method": row.label,
+        "qp_solver": sc.controller.qp_solver if method == "osqp" else None,
         "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
         "obstacles": obstacles,
         "outcome": s.outcome.value,
@@ -98,6 +125,7 @@ def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[s
         "path_length": path_length(positions),
         "min_center_clearance": s.min_center_clearance,
         "fallbacks": s.fallbacks,
+        "deadline_misses": s.deadline_misses,
         "slack_steps": s.slack_steps,
         "time_to_goal": s.time_to_goal,
     }
@@ -106,8 +134,9 @@ def measure(base: Scenario, method: str, horizon: int, obstacles: int) -> dict[s
 def add_ratios(rows: list[dict[str, Any]]) -> None:
     """``ratios`` of each row against ``ipopt`` and ``nmpc`` at the same N and obstacle count.
 
-    ``speedup_vs_X``: X's median step time over this row's; ``clearance_minus_X`` [m]. For
-    ``cbf-qp`` (no horizon) the N = 20 rows are the reference.
+    ``speedup_vs_X``: X's median step time over this row's (``speedup_p99_vs_X``: the same of the
+    99th percentiles); ``clearance_minus_X`` [m]. For ``cbf-qp`` (no horizon) the N = 20 rows are
+    the reference.
     """
     index = {(r["method"], r["horizon"], r["obstacles"]): r for r in rows}
     for r in rows:
@@ -118,6 +147,7 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
             if other is None or other is r:
                 continue
             ratios[f"speedup_vs_{ref}"] = other["step_ms"]["median"] / r["step_ms"]["median"]
+            ratios[f"speedup_p99_vs_{ref}"] = other["step_ms"]["p99"] / r["step_ms"]["p99"]
             if r["min_center_clearance"] is not None and other["min_center_clearance"] is not None:
                 ratios[f"clearance_minus_{ref}"] = r["min_center_clearance"] - other["min_center_clearance"]
         r["ratios"] = ratios
@@ -177,10 +207,10 @@ def bench(
     """Every row of the bench, the ratios, the growth figures, the recording row and the machine;
     ``progress(label)`` after each run."""
     rows = []
-    for method, horizon, obstacles in rows_to_run(quick, extra):
-        rows.append(measure(base, method, horizon, obstacles))
+    for row in rows_to_run(quick, extra):
+        rows.append(measure(base, row))
         if progress is not None:
-            progress(f"{method} N={horizon} obstacles={obstacles}: {rows[-1]['outcome']}")
+            progress(f"{row.label} N={row.horizon} obstacles={row.obstacles}: {rows[-1]['outcome']}")
     add_ratios(rows)
     recording = recording_row(base, recording_dir)
     if progress is not None:
@@ -199,7 +229,7 @@ def table(result: dict[str, Any]) -> str:
     """The bench as a Markdown table (what the README shows)."""
     head = (
         "| method | N | obstacles | step median / p95 / p99 / max [ms] | solve median [ms] | RTF | path [m] "
-        "| min clearance [m] | x ipopt | x nmpc | outcome |"
+        "| min clearance [m] | deadline misses | x ipopt (p99) | x nmpc (p99) | outcome |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in result["rows"]:
@@ -209,8 +239,9 @@ def table(result: dict[str, Any]) -> str:
             f"| {r['method']} | {r['horizon'] if r['horizon'] is not None else '-'} | {r['obstacles']} | "
             f"{st['median']:.2f} / {st['p95']:.2f} / {st['p99']:.2f} / {st['max']:.1f} | "
             f"{r['solve_ms']['median']:.2f} | "
-            f"{r['real_time_factor']:.1f} | {r['path_length']:.2f} | {cc} | "
-            f"{_ratio(ra, 'speedup_vs_ipopt')} | {_ratio(ra, 'speedup_vs_nmpc')} | {r['outcome']} |"
+            f"{r['real_time_factor']:.1f} | {r['path_length']:.2f} | {cc} | {r['deadline_misses']} | "
+            f"{_ratio(ra, 'speedup_vs_ipopt')} ({_ratio(ra, 'speedup_p99_vs_ipopt')}) | "
+            f"{_ratio(ra, 'speedup_vs_nmpc')} ({_ratio(ra, 'speedup_p99_vs_nmpc')}) | {r['outcome']} |"
         )
     m = result["machine"]
     g = ", ".join(f"{k} {v:.2f}" for k, v in result["growth"].items())

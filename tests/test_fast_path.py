@@ -1,0 +1,110 @@
+"""The fast path's choices: the QP solver (DAQP, OSQP), the cap on convexifications, the exact
+fallback, and the deadline metric."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import BASE_SCENARIO
+
+import vtol_mj
+from vtol_mj.control import checked
+from vtol_mj.control.checked import CheckedMpc
+from vtol_mj.control.options import FastPath
+from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.model.problem import MpcSettings, build_problem, cost, meets_constraints
+from vtol_mj.model.safety import Spheres
+from vtol_mj.model.state import Z_POSITION, goal_state
+from vtol_mj.sim.scenario import from_dict
+
+P = list(Z_POSITION)
+ORIGIN = goal_state([0.0, 0.0, 0.0], 0.0)
+
+
+def _problem(**settings):
+    base = dict(dt=0.05, horizon=20, safety="cbf", gamma=0.1)
+    return build_problem(MpcSettings(**{**base, **settings}), Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42])))
+
+
+def _sequence(mpc, n, start):
+    """The plans of ``mpc`` fed back through the model from ``start`` (the sphere ahead)."""
+    z, plans = start, []
+    for _ in range(n):
+        plans.append(mpc.solve(z, ORIGIN, ORIGIN[P]))
+        z = plans[-1].z[1]
+    return plans
+
+
+def test_daqp_and_osqp_solve_the_same_qps():
+    """On the same states, with the safety rows active, the two QP solvers give plans that meet the
+    exact constraints and agree to their tolerances (DAQP is exact at its active set, OSQP stops at
+    eps 1e-6): positions within 2 mm, costs within 1e-5 relative."""
+    pr = _problem()
+    start = goal_state([7.0, 6.0, 0.0], 0.0)
+    daqp = _sequence(OsqpMpc(pr, qp_solver="daqp"), 60, start)
+    mpc = OsqpMpc(pr, qp_solver="osqp")
+    active = 0
+    for plan in daqp[::3]:
+        ref = mpc.solve(plan.z[0], ORIGIN, ORIGIN[P])
+        assert plan.ok and meets_constraints(pr, plan.z, plan.margin)
+        if ref.ok and ref.violation < 1e-6 and not ref.used_slack:
+            np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=2e-3)
+            assert cost(pr, plan.z, plan.v, ORIGIN) == pytest.approx(cost(pr, ref.z, ref.v, ORIGIN), rel=1e-5)
+            active += plan.margin.min() < 1e-3
+    assert active >= 3  # the comparison covered samples with the CBF active
+
+
+def test_daqp_enforces_a_state_bound_the_relaxation_left_out():
+    """The hard QP is first solved with the safety rows only; a plan that then breaks a state bound
+    (here |acceleration| <= 1 m/s^2, which the default 6 m/s^2 lets the plans exceed head-on) is
+    solved again with every row."""
+    start = goal_state([7.0, 7.0, 0.0], 0.0)
+    acc = [i + 2 for i in P]
+    free = _sequence(OsqpMpc(_problem(), qp_solver="daqp"), 40, start)
+    assert max(np.abs(p.z[1:, acc]).max() for p in free) > 1.5
+    bounded = _sequence(OsqpMpc(_problem(acc_max=(1.0, 1.0, 1.0)), qp_solver="daqp"), 40, start)
+    assert all(p.ok for p in bounded) and any(p.iterations > 0 for p in bounded)  # the safety rows were on
+    assert max(np.abs(p.z[1:, acc]).max() for p in bounded) <= 1.0 + 1e-6
+
+
+@pytest.mark.parametrize("exact_fallback", [False, True])
+def test_a_plan_that_fails_the_exact_check(monkeypatch, exact_fallback):
+    """On (the default), IPOPT re-solves it; off, the plan is returned failed for the fallback chain."""
+    pr = _problem()
+    mpc = CheckedMpc(pr, FastPath(exact_fallback=exact_fallback))
+    monkeypatch.setattr(checked, "meets_constraints", lambda *a, **k: False)
+    plan = mpc.solve(goal_state([7.0, 6.0, 0.0], 0.0), ORIGIN, ORIGIN[P])
+    if exact_fallback:
+        assert plan.ok and plan.fallback == "exact"
+    else:
+        assert not plan.ok and "failed the exact check" in plan.status and mpc.exact is None
+
+
+def test_the_cap_bounds_the_convexifications():
+    pr = _problem()
+    for cap in (1, 3):
+        plans = _sequence(OsqpMpc(pr, qp_solver="daqp", scp_max_iter=cap), 60, goal_state([7.0, 7.0, 0.0], 0.0))
+        assert max(p.iterations for p in plans) <= cap
+        assert any(p.iterations == cap for p in plans)
+
+
+def test_deadline_misses_count_samples_longer_than_the_period(tmp_path):
+    """A controller that takes 60 ms at every tenth sample misses the 50 ms period there."""
+    (tmp_path / "slow.py").write_text(
+        "import time\nimport numpy as np\n\n"
+        "class Slow:\n    output = 'v'\n\n    def __init__(self, context):\n        self.k = 0\n\n"
+        "    def __call__(self, obs):\n        self.k += 1\n        if self.k % 10 == 0:\n"
+        "            time.sleep(0.06)\n        return np.zeros(4)\n"
+    )
+    data = {**BASE_SCENARIO, "duration": 1.0, "obstacles": [], "controller": {"solver": "slow:Slow"}}
+    s = vtol_mj.run(from_dict(data, source_dir=str(tmp_path))).summary
+    assert s.deadline_misses == 2 and s.step_time_ms.max > 50.0
+    assert vtol_mj.run(from_dict({**data, "controller": {"solver": "cbf-qp"}})).summary.deadline_misses == 0
+
+
+def test_the_scenario_chooses_the_fast_path():
+    sc = from_dict({**BASE_SCENARIO, "controller": {"qp_solver": "osqp", "scp_iterations": 4}})
+    assert sc.controller.fast_path() == FastPath("osqp", 4, True)
+    assert dataclasses.asdict(from_dict(BASE_SCENARIO).controller.fast_path()) == dataclasses.asdict(FastPath())
+    with pytest.raises(vtol_mj.ScenarioError, match="controller.qp_solver"):
+        from_dict({**BASE_SCENARIO, "controller": {"qp_solver": "hpipm"}})
