@@ -108,7 +108,7 @@ def test_too_much_slack_is_rejected():
 class Flaky(Failing):
     """Fails every third solve (the closed loop's backend, built from the problem alone)."""
 
-    def __init__(self, pr):
+    def __init__(self, pr, fast_path=None):
         super().__init__(pr, fail_from=0)
 
     def solve(self, z0, z_ref, goal):
@@ -134,7 +134,7 @@ def test_a_flaky_solver_in_the_closed_loop_is_counted_and_logged(monkeypatch, tm
 class Wild(Failing):
     """Converges to an absurd (finite) input: the DFL law's controls overflow."""
 
-    def __init__(self, pr):
+    def __init__(self, pr, fast_path=None):
         super().__init__(pr, fail_from=0)
 
     def solve(self, z0, z_ref, goal):

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
-#: Summary keys that measure the machine, not the run.
-TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms")
+#: Summary keys that measure the machine (wall time), not the run.
+TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms", "deadline_misses")
 
 
 def _summary(tmp_path: Path, name: str, **env: str) -> dict:

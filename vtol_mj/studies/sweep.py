@@ -28,7 +28,14 @@ from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_fi
 from . import executor
 
 #: Fields (prefixes) that measure the machine, not the run: excluded when rows are compared.
-TIMING_FIELDS = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms.", "solve_time_ms.")
+TIMING_FIELDS = (
+    "setup_time_s",
+    "wall_time_s",
+    "real_time_factor",
+    "step_time_ms.",
+    "solve_time_ms.",
+    "deadline_misses",
+)
 #: Columns of runs.csv before the summary's.
 ID_FIELDS = ("task", "config")
 
