@@ -1,5 +1,5 @@
-"""The fast path: the MPC of :class:`~vtol_mj.model.problem.MpcProblem` on OSQP, condensed, by
-sequential convexification of the safety constraint (see :class:`OsqpMpc`)."""
+"""The fast path: the MPC of :class:`~vtol_mj.model.problem.MpcProblem`, condensed, by sequential
+convexification of the safety constraint (see :class:`OsqpMpc`), each QP on DAQP or OSQP."""
 
 from __future__ import annotations
 
@@ -234,7 +234,8 @@ QP_SOLVERS: dict[str, type[_CondensedQP] | type[_DaqpQP]] = {"osqp": _CondensedQ
 
 
 class OsqpMpc:
-    """The MPC of :class:`MpcProblem` on OSQP, condensed, by sequential convexification.
+    """The MPC of :class:`MpcProblem`, condensed, by sequential convexification; the QPs on
+    ``qp_solver`` (:data:`QP_SOLVERS`: DAQP or OSQP; the class name is historical).
 
     The states are eliminated (``Z = Phi_N z_0 + Gamma V``): the decision is the
     input sequence ``V``, and the Hessian ``Gamma' Qb Gamma + R`` is well
@@ -246,10 +247,10 @@ class OsqpMpc:
     the QP with every constraint hard; only when that QP fails (infeasible, or not converged
     in ``max_qp_iter``) is it solved again with a slack on every safety, state-bound and
     terminal row under the penalty ``slack_penalty / 2 * |s|^2`` (the input box stays hard).
-    The iteration stops when the planned positions move less than ``scp_tol`` [m], or when the
-    solve has spent ``qp_budget`` ADMM iterations over all its QPs. Three OSQP
-    problems with fixed sparsity patterns are set up once; iterations update values only,
-    warm-started from the previous iterate (the shifted plan at the first).
+    The iteration stops when the planned positions move less than ``scp_tol`` [m], after
+    ``scp_max_iter`` iterations, or when the solve has spent ``qp_budget`` QP iterations over all
+    its QPs. Three QP problems (relaxation, hard, soft) are set up once; iterations update values
+    only, warm-started from the previous iterate (the shifted plan at the first).
     """
 
     def __init__(
