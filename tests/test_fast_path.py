@@ -97,9 +97,10 @@ def test_deadline_misses_count_samples_longer_than_the_period(tmp_path):
         "            time.sleep(0.06)\n        return np.zeros(4)\n"
     )
     data = {**BASE_SCENARIO, "duration": 1.0, "obstacles": [], "controller": {"solver": "slow:Slow"}}
-    s = vtol_mj.run(from_dict(data, source_dir=str(tmp_path))).summary
-    assert s.deadline_misses == 2 and s.step_time_ms.max > 50.0
-    assert vtol_mj.run(from_dict({**data, "controller": {"solver": "cbf-qp"}})).summary.deadline_misses == 0
+    r = vtol_mj.run(from_dict(data, source_dir=str(tmp_path)))
+    late = set(np.flatnonzero(r.trace.step_time > 0.05))
+    assert {9, 19} <= late  # the slow samples, whatever else a loaded machine adds
+    assert r.summary.deadline_misses == len(late) and r.summary.step_time_ms.max > 50.0
 
 
 def test_the_scenario_chooses_the_fast_path():

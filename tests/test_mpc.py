@@ -50,11 +50,17 @@ def test_terminal_ingredients():
     # with an absolute floor far below the gains (1 to 20).
     np.testing.assert_allclose(K, np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), rtol=1e-9, atol=1e-9)
     # Built chain by chain: exactly block-diagonal, the x, y and z blocks identical to the bit.
-    for M in (A, Qbar, K.T @ K):
+    for M in (A, Qbar):
         for a, b in ((slice(0, 4), slice(4, 14)), (slice(4, 8), slice(8, 14)), (slice(8, 12), slice(12, 14))):
             assert not M[a, b].any() and not M[b, a].any()
         np.testing.assert_array_equal(M[0:4, 0:4], M[4:8, 4:8])
         np.testing.assert_array_equal(M[0:4, 0:4], M[8:12, 8:12])
+    blocks = np.zeros_like(K, dtype=bool)
+    for j, (a, b) in enumerate(((0, 4), (4, 8), (8, 12), (12, 14))):
+        blocks[j, a:b] = True
+    assert not K[~blocks].any()
+    np.testing.assert_array_equal(K[0, 0:4], K[1, 4:8])
+    np.testing.assert_array_equal(K[0, 0:4], K[2, 8:12])
 
 
 def test_terminal_constraints_rows():
