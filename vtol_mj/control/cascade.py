@@ -61,9 +61,9 @@ class _Loop:
         self.xbar[:] = extend_state(x, self.xbar)
         return self.xbar
 
-    def observe(self, x_measured: np.ndarray, t: float) -> Observation:
-        """What a planner is given at a sample: the measured state, its ``z``, the goal, the obstacles."""
-        xb = extend_state(x_measured, self.xbar)
+    def observe(self, xb: np.ndarray, t: float) -> Observation:
+        """What a planner is given at a sample, from the measured ``xb`` (:meth:`measured`): the
+        measured state, its ``z``, the goal, the obstacles."""
         return Observation(
             t=t,
             x=xb[XBAR_OF_X],
@@ -73,6 +73,10 @@ class _Loop:
             obstacles=self.obstacles,
             constrained=self.problem.spheres,
         )
+
+    def measured(self, x_measured: np.ndarray) -> np.ndarray:
+        """``xbar`` of a measured plant state (yaw unwrapped, the controller's thrust states), a new array."""
+        return extend_state(x_measured, self.xbar)
 
 
 class Cascade(_Loop):
@@ -84,7 +88,7 @@ class Cascade(_Loop):
 
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:
         """One sample on the (possibly noisy) measured state: set the held ``v``; returns (z, plan)."""
-        obs = self.observe(x_measured, t)
+        obs = self.observe(self.measured(x_measured), t)
         plan = self.planner(obs)
         self.v = plan.v[0].copy()
         self._z_pred = plan.z[1]
@@ -133,12 +137,11 @@ class Direct(_Loop):
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:
         """Ask the planner from the measured state (yaw unwrapped) and hold its first input, clipped to
         the actuators' ranges."""
-        obs = self.observe(x_measured, t)
-        plan = self.planner(obs)
+        xb = self.measured(x_measured)
+        plan = self.planner(self.observe(xb, t))
         self._u[:] = np.clip(plan.v[0], self.ctrl_range[:, 0], self.ctrl_range[:, 1])
         self._x_pred = plan.x[1]
-        xb = extend_state(x_measured, self.xbar)
-        xb[ZETA], xb[ZETA_DOT] = self._u[0], 0.0
+        xb[ZETA], xb[ZETA_DOT] = self._u[0], 0.0  # the log's z: the command just held
         return self.dfl.Phi(xb), plan
 
     def prediction_error(self, xbar: np.ndarray) -> float:

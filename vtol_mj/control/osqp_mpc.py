@@ -158,7 +158,7 @@ class _DaqpQP:
             A[:n_lin, nv + n_safe :] = np.eye(n_lin)
         rows, self._safe_cols = safety_pattern(N, o)
         self.full = _DaqpModel(Hs, A, nv, eps, max_iter)
-        self._full_rows = rows + n_lin
+        self._reduced_rows, self._full_rows = rows, rows + n_lin
         # The relaxation without the linear rows, for the hard QP with safety rows.
         self.reduced = _DaqpModel(H, np.zeros((n_safe, nv)), nv, eps, max_iter) if n_safe and not ns else None
 
@@ -171,7 +171,7 @@ class _DaqpQP:
             self.max_iter = max_iter
         iterations = 0
         if self.reduced is not None:
-            self.reduced.A[self._reduced_rows(), self._safe_cols] = safe_coef
+            self.reduced.A[self._reduced_rows, self._safe_cols] = safe_coef
             x, status, it = self.reduced.solve(q_v, box_lo, box_hi, [], [], safe_lower, update_A=True)
             iterations += it
             if status == "solved":
@@ -186,9 +186,6 @@ class _DaqpQP:
             self.full.A[self._full_rows, self._safe_cols] = safe_coef
         x, status, it = self.full.solve(q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, update_A=update_A)
         return _result(x, status, iterations + it)
-
-    def _reduced_rows(self) -> np.ndarray:
-        return self._full_rows - len(self.linear)
 
 
 def _result(x: np.ndarray, status: str, iterations: int) -> SimpleNamespace:
