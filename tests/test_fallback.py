@@ -147,3 +147,28 @@ def test_non_finite_control_aborts_with_a_reason(monkeypatch):
     s = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0).summary
     assert s.outcome == "aborted"
     assert s.reason.startswith("non-finite control") and s.physics_steps == 1 and s.max_thrust is None
+
+
+class Unchecked(Failing):
+    """Solves, then reports failure with its (finite) plan, as the checked path does for a plan that
+    misses the exact CBF decay."""
+
+    def solve(self, z0, z_ref, goal):
+        self.last = plan = self.inner.solve(z0, z_ref, goal)
+        self.calls += 1
+        return plan if self.calls <= self.fail_from else dataclasses.replace(plan, ok=False, status="failed (test)")
+
+
+def test_a_rejected_plan_whose_path_is_clear_is_flown_as_its_own():
+    pr = problem()
+    chain = FallbackChain(Unchecked(pr, fail_from=1))
+    first = chain.solve(START, ORIGIN, ORIGIN[P])
+    plan = chain.solve(first.z[1], ORIGIN, ORIGIN[P])
+    assert plan.fallback == "own" and not plan.ok
+    np.testing.assert_array_equal(plan.v, chain.mpc.last.v)  # the solver's inputs, rolled out from z0
+    np.testing.assert_allclose(plan.z, chain.mpc.last.z, atol=1e-9)
+    # It is the plan the next sample's shifted link starts from.
+    chain.mpc = Failing(pr, fail_from=0)
+    nxt = chain.solve(plan.z[1], ORIGIN, ORIGIN[P])
+    assert nxt.fallback == "shifted"
+    np.testing.assert_array_equal(nxt.v[: pr.horizon - 1], plan.v[1:])

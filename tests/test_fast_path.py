@@ -1,8 +1,6 @@
 """The fast path's choices: the QP solver (DAQP, OSQP), the cap on convexifications, the exact
 fallback, and the deadline metric."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 from conftest import BASE_SCENARIO
@@ -69,7 +67,7 @@ def test_daqp_enforces_a_state_bound_the_relaxation_left_out():
 
 @pytest.mark.parametrize("exact_fallback", [False, True])
 def test_a_plan_that_fails_the_exact_check(monkeypatch, exact_fallback):
-    """On (the default), IPOPT re-solves it; off, the plan is returned failed for the fallback chain."""
+    """On, IPOPT re-solves it; off (the default), the plan is returned failed for the fallback chain."""
     pr = _problem()
     mpc = CheckedMpc(pr, FastPath(exact_fallback=exact_fallback))
     monkeypatch.setattr(checked, "meets_constraints", lambda *a, **k: False)
@@ -104,8 +102,68 @@ def test_deadline_misses_count_samples_longer_than_the_period(tmp_path):
 
 
 def test_the_scenario_chooses_the_fast_path():
-    sc = from_dict({**BASE_SCENARIO, "controller": {"qp_solver": "osqp", "scp_iterations": 4}})
-    assert sc.controller.fast_path() == FastPath("osqp", 4, True)
-    assert dataclasses.asdict(from_dict(BASE_SCENARIO).controller.fast_path()) == dataclasses.asdict(FastPath())
+    sc = from_dict({**BASE_SCENARIO, "controller": {"qp_solver": "osqp", "scp_iterations": 4, "time_budget": 0.02}})
+    assert sc.controller.fast_path() == FastPath("osqp", 4, False, 0.02)
+    assert from_dict(BASE_SCENARIO).controller.fast_path() == FastPath()
     with pytest.raises(vtol_mj.ScenarioError, match="controller.qp_solver"):
         from_dict({**BASE_SCENARIO, "controller": {"qp_solver": "hpipm"}})
+
+
+def _qp_data(mpc, z0, z_ref=ORIGIN):
+    """The QP of ``mpc`` at ``z0``, its safety rows expanded about the free path (no tie-break)."""
+    from vtol_mj.model.safety import TieBreak
+
+    z_free = mpc.Phi_N @ z0
+    p_free = np.vstack([z0[P], z_free[:, P]])
+    coef, lower = mpc._linearize(p_free, p_free, TieBreak(mpc.problem.spheres, np.array([100.0, 0.0, 0.0])))
+    ref = mpc._reference(z_ref)
+    zb, zt = mpc._Phi_b @ z0, mpc._T @ z_free[-1]
+    q = mpc._GtQ @ (z_free.ravel() - ref.tiled)
+    fixed = (
+        q,
+        *mpc._box,
+        np.concatenate([mpc._lo_b - zb, ref.t_lo - zt]),
+        np.concatenate([mpc._hi_b - zb, ref.t_hi - zt]),
+    )
+    return fixed, coef, lower
+
+
+def test_an_infeasible_hard_qp_is_reported_and_its_soft_qp_matches_osqp():
+    """Head-on at 3.5 m/s, 0.5 m from the inflated sphere: no plan of N = 10 keeps the CBF rows. DAQP
+    says so (its presolve at the update proves it: the solve after it would return a meaningless
+    "optimal" point), and its soft QP — no slack variables, DAQP's per-row weights — is OSQP's soft
+    QP with explicit slacks: the same plan and slacks to 1e-6."""
+    pr = _problem(horizon=10)
+    z0 = goal_state([4.9, 4.7, 0.0], 0.0)
+    z0[[1, 5]] = -2.5
+    daqp, osqp = OsqpMpc(pr, qp_solver="daqp"), OsqpMpc(pr, qp_solver="osqp", eps=1e-9, max_qp_iter=100000)
+    fixed, coef, lower = _qp_data(daqp, z0)
+    nv = pr.horizon * 4
+    assert daqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).info.status == "primal infeasible"
+    assert osqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).info.status == "primal infeasible"
+    soft_d = daqp.soft.solve(*fixed, coef, lower, np.zeros(nv))
+    soft_o = osqp.soft.solve(*fixed, coef, lower, np.zeros(nv))
+    assert soft_d.info.status == soft_o.info.status == "solved"
+    assert soft_d.x[nv:].max() > 0.1  # the slack is real
+    np.testing.assert_allclose(soft_d.x[:nv], soft_o.x[:nv], atol=1e-6 * np.abs(soft_o.x[:nv]).max())
+    np.testing.assert_allclose(soft_d.x[nv:], np.abs(soft_o.x[nv:]), atol=1e-6)
+    # After the failed hard solve, the next one (from rest, feasible) starts cold and is right.
+    fixed, coef, lower = _qp_data(daqp, goal_state([7.0, 6.0, 0.0], 0.0))
+    hard_d, hard_o = (m.hard.solve(*fixed, coef, lower, np.zeros(nv)) for m in (daqp, osqp))
+    assert hard_d.info.status == hard_o.info.status == "solved"
+    np.testing.assert_allclose(hard_d.x, hard_o.x, atol=1e-5 * np.abs(hard_o.x).max())
+
+
+def test_the_time_budget_stops_the_iterations():
+    """A budget no iteration fits in: one convexification per sample, the plan marked."""
+    from vtol_mj.control.options import TIME_BUDGET
+
+    pr = _problem()
+    plans = _sequence(
+        OsqpMpc(pr, qp_solver="daqp", scp_max_iter=10, time_budget=1e-9), 40, goal_state([7.0, 6.5, 0.0], 0.0)
+    )
+    assert max(p.iterations for p in plans) == 1
+    cut = [p for p in plans if TIME_BUDGET in p.status]
+    assert cut and all(p.ok for p in cut)
+    free = _sequence(OsqpMpc(pr, qp_solver="daqp", scp_max_iter=10), 40, goal_state([7.0, 6.5, 0.0], 0.0))
+    assert max(p.iterations for p in free) > 1 and not any(TIME_BUDGET in p.status for p in free)

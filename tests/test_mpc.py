@@ -9,7 +9,7 @@ import scipy.sparse as sp
 from vtol_mj.control.osqp_mpc import OsqpMpc
 from vtol_mj.model.dfl import linear_equivalent
 from vtol_mj.model.problem import MpcSettings, build_problem, cost, discretize, terminal_cbf_holds, terminal_constraints
-from vtol_mj.model.safety import Spheres, barrier, constraint_margin, linearize_barrier, tie_broken_points
+from vtol_mj.model.safety import Spheres, TieBreak, barrier, constraint_margin, linearize_barrier, tie_broken_points
 from vtol_mj.model.state import Z_POSITION, goal_state
 
 DT = 0.05
@@ -158,7 +158,9 @@ def test_qp_safety_rows_are_the_linearized_constraints(safety):
     z0[[1, 5]] = -1.0
     v_bar = rng.normal(size=(pr.horizon, 4))
     z_bar = mpc.predict(z0, v_bar)
-    coef, lower = mpc._linearize(z0, z_bar, np.array([100.0, 0, 0]))  # goal far off the line: no tie-break
+    p_free = mpc.predict(z0, np.zeros_like(v_bar))[:, list(Z_POSITION)]
+    tie = TieBreak(pr.spheres, np.array([100.0, 0, 0]))  # goal far off the line: no tie-break
+    coef, lower = mpc._linearize(p_free, z_bar[:, list(Z_POSITION)], tie)
     qp = mpc.hard
     data = qp.A_data.copy()
     data[qp.safe_idx] = coef

@@ -9,6 +9,7 @@ from test_mpc import problem
 
 from vtol_mj.control.checked import CheckedMpc
 from vtol_mj.control.ipopt_mpc import IpoptMpc
+from vtol_mj.control.options import FastPath
 from vtol_mj.control.osqp_mpc import OsqpMpc
 from vtol_mj.model.problem import cost, meets_constraints, prediction_matrices
 from vtol_mj.model.safety import Spheres, tie_broken_points
@@ -181,7 +182,7 @@ def test_checked_path_falls_back_to_the_exact_solve():
     """A plan that misses the exact constraints is replaced by IPOPT's, counted as a fallback;
     a tolerance no plan can meet forces it at every sample, and IPOPT's plan is exact."""
     pr = problem()
-    checked = CheckedMpc(pr)
+    checked = CheckedMpc(pr, FastPath(exact_fallback=True))
     z, fallbacks = START, 0
     for _ in range(30):
         plan = checked.solve(z, ORIGIN, ORIGIN[P])
@@ -189,7 +190,9 @@ def test_checked_path_falls_back_to_the_exact_solve():
         assert plan.fallback in ("", "exact")
         assert plan.ok and (plan.fallback or meets_constraints(pr, plan.z, plan.margin))
         z = plan.z[1]
-    strict = CheckedMpc(pr, verify_tol=-1.0)  # nothing passes: every sample goes to IPOPT
+    strict = CheckedMpc(
+        pr, FastPath(exact_fallback=True), verify_tol=-1.0
+    )  # nothing passes: every sample goes to IPOPT
     plan = strict.solve(START, ORIGIN, ORIGIN[P])
     assert plan.fallback == "exact" and plan.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert plan.violation < 1e-6 and strict.fast.previous is plan

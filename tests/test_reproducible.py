@@ -10,16 +10,20 @@ import pytest
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
 #: Summary keys that measure the machine (wall time), not the run.
-TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms", "deadline_misses")
+TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms", "deadline_misses",
+          "time_budget_cuts")  # fmt: skip
 
 
 def _summary(tmp_path: Path, name: str, **env: str) -> dict:
+    # No wall-time budget: a sample cut short by a loaded machine would change the path.
+    scenario = tmp_path / "paper.toml"
+    scenario.write_text(PAPER.read_text().replace("[controller]\n", "[controller]\ntime_budget = inf\n"))
     cmd = [
         sys.executable,
         "-m",
         "vtol_mj.cli",
         "run",
-        str(PAPER),
+        str(scenario),
         "--noise-var",
         "0.05",
         "--seed",

@@ -17,8 +17,9 @@ from vtol_mj.studies import sweep
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper.toml"
-#: Short noisy runs: 1 s of the paper's task, so a sweep of a few runs takes seconds.
-QUICK = ["--grid", "duration=1.0", "--grid", "noise_var=0.05"]
+#: Short noisy runs: 1 s of the paper's task, so a sweep of a few runs takes seconds. No wall-time
+#: budget: a sample cut short by a loaded machine would change a run's path, and rows are compared.
+QUICK = ["--grid", "duration=1.0", "--grid", "noise_var=0.05", "--grid", "controller.time_budget=inf"]
 
 
 def _cli(*args, cwd, **kw):

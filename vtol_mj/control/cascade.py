@@ -12,6 +12,7 @@ to a :class:`~vtol_mj.model.plan.Plan` (:mod:`vtol_mj.control.registry` builds t
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -22,6 +23,7 @@ from ..model.problem import MpcProblem, terminal_cbf_holds
 from ..model.readout import extend_state, unwrap
 from ..model.safety import Spheres
 from ..model.state import N_XBAR, PSI, XBAR_OF_X, ZETA, ZETA_DOT, goal_state
+from .estimator import ChainKalman
 from .protocol import Observation
 
 Planner = Callable[[Observation], Plan]
@@ -80,15 +82,22 @@ class _Loop:
 
 
 class Cascade(_Loop):
-    """DFL + a planner of ``v``: ``sample`` at the MPC rate, ``actuation`` at the physics rate."""
+    """DFL + a planner of ``v``: ``sample`` at the MPC rate, ``actuation`` at the physics rate. With an
+    ``estimator`` (:class:`~vtol_mj.control.estimator.ChainKalman`) the planner reads its estimate of
+    ``z`` instead of the measured one."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, estimator: ChainKalman | None = None, **kwargs):
         super().__init__(*args, **kwargs)
+        self.estimator = estimator
         self._z_pred: np.ndarray | None = None
 
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:
-        """One sample on the (possibly noisy) measured state: set the held ``v``; returns (z, plan)."""
-        obs = self.observe(self.measured(x_measured), t)
+        """One sample on the (possibly noisy) measured state: set the held ``v``; returns (the z the
+        planner read, plan)."""
+        xb = self.measured(x_measured)
+        obs = self.observe(xb, t)
+        if self.estimator is not None:
+            obs = dataclasses.replace(obs, z=self.estimator.estimate(xb, self.v))
         plan = self.planner(obs)
         self.v = plan.v[0].copy()
         self._z_pred = plan.z[1]

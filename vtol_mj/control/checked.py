@@ -31,7 +31,8 @@ class CheckedMpc:
     def __init__(self, problem: MpcProblem, options: FastPath | None = None, **osqp_options):
         self.problem = problem
         self.options = options = options or FastPath()
-        self.fast = OsqpMpc(problem, qp_solver=options.qp_solver, scp_max_iter=options.scp_iterations, **osqp_options)
+        self.fast = OsqpMpc(problem, qp_solver=options.qp_solver, scp_max_iter=options.scp_iterations,
+                           time_budget=options.time_budget, **osqp_options)  # fmt: skip
         self.N = self.fast.N
         # Its duals never fit (it solves only the odd sample): a cold interior-point start.
         self.exact = (IpoptMpc(problem, ipopt_options={"warm_start_init_point": "no", "mu_init": 0.1})

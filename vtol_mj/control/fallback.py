@@ -8,10 +8,12 @@ constrained sphere, ``H(p_k) >= 0`` exactly (:func:`~vtol_mj.model.problem.meets
 margins), and within the state bounds. The CBF decay is not asked of a fallback: the old plan's
 active CBF rows are violated by the measurement's own deviation from the old prediction.
 
-1. ``shifted`` — the last plan accepted from the solver, ``a`` samples old (``a < N``): its inputs
+1. ``own`` — the rejected plan itself (finite inputs): it failed a stricter test (the exact CBF
+   decay, the slack limit, the solver's status), but its path may still be clear;
+2. ``shifted`` — the last plan accepted from the solver, ``a`` samples old (``a < N``): its inputs
    ``v_a .. v_{N-1}``, then the terminal law (as :func:`~vtol_mj.model.problem.shift` extends a plan);
-2. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
-3. ``hover`` — the same gain towards the current position and yaw at rest (every derivative 0):
+3. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
+4. ``hover`` — the same gain towards the current position and yaw at rest (every derivative 0):
    brake and hold. It is flown unchecked, as the last resort; its margins are logged.
 
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
@@ -80,6 +82,8 @@ class FallbackChain:
             return plan
         pr = self.problem
         candidates: list[tuple[str, np.ndarray, np.ndarray]] = []
+        if np.all(np.isfinite(plan.v)) and len(plan.v) == self.N:
+            candidates.append(("own", plan.v, z_ref))
         if self._accepted is not None and self._age < self.N:
             candidates.append(("shifted", self._accepted.v[self._age :], z_ref))
         candidates += [("lqr", np.zeros((0, 4)), z_ref), ("hover", np.zeros((0, 4)), at_rest(z0))]
@@ -102,4 +106,6 @@ class FallbackChain:
             fallback=kind,
         )
         self.mpc.warm_start(fallback)  # the solver's next linearization follows what is flown
+        if kind == "own":  # flown as the solver gave it: the plan to shift from next
+            self._accepted, self._age = fallback, 0
         return fallback

@@ -3,6 +3,7 @@ convexification of the safety constraint (see :class:`OsqpMpc`), each QP on DAQP
 
 from __future__ import annotations
 
+import math
 import time
 from types import SimpleNamespace
 
@@ -19,9 +20,14 @@ from ..model.problem import (
     prediction_matrices,
     terminal_constraints,
 )
-from ..model.safety import barrier, linearize_barrier, tie_broken_points
+from ..model.safety import TieBreak, barrier, constraint_margin, linearize_barrier
 from ..model.state import N_V, N_Z, Z_POSITION
+from .options import TIME_BUDGET
 from .solvers import OSQP_SOLVED, osqp_setup, osqp_solve
+
+P = list(Z_POSITION)
+#: The status of a plan whose relaxation (no safety rows) met the exact constraints.
+INACTIVE = "solved (safety inactive)"
 
 #: ADMM iterations one OsqpMpc solve may spend over all its QPs (the checked path hands a sample
 #: that needs more to the exact solve, which is then cheaper).
@@ -101,7 +107,7 @@ class _CondensedQP:
         self.solver = osqp_setup(P, self.q, A, self.l, self.u, eps=eps, max_iter=max_iter, check_termination=5)
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
-        """Write the values (the pattern never changes) and solve; returns OSQP's result."""
+        """Write the values (the pattern never changes) and solve from ``v_warm``; returns OSQP's result."""
         nv, rs = self.nv, self.row_safe
         if max_iter is not None and max_iter != self.max_iter:
             self.solver.update_settings(max_iter=max_iter)
@@ -131,61 +137,116 @@ def safety_pattern(N: int, o: int) -> tuple[np.ndarray, np.ndarray]:
 class _DaqpQP:
     """The same condensed QP as :class:`_CondensedQP`, dense, on DAQP (a dual active-set method).
 
-    Variables ``[V, s_safe, s_linear]`` (the slacks only with ``slack_weight``); the input box on V
-    is DAQP's simple bounds, the linear and safety rows a dense matrix whose safety block is
-    rewritten in place. DAQP keeps its working set between solves, so a solve starts from the active
-    set of the previous one (the previous SCP iteration, or the previous sample): near an active
-    constraint it adds or drops a few constraints instead of iterating to a tolerance.
+    The variable is ``V``; the input box on V is DAQP's simple bounds, the linear rows (state bounds,
+    terminal rows) and the safety rows a dense matrix whose safety block is rewritten in place. DAQP
+    keeps its working set between solves, so a solve starts from the active set of the previous one
+    (the previous SCP iteration, or the previous sample): near an active constraint it adds or drops
+    a few constraints instead of iterating to a tolerance.
+
+    With ``slack_weight`` the rows are DAQP's *soft* constraints: no slack variables, the same cost
+    per solve as the hard QP. With per-row weights ``rho_i = 1 / slack_weight`` (``soft_weights``)
+    DAQP penalizes a row's violation ``e_i`` as ``e_i^2 / (2 rho_i)``: exactly the penalty
+    ``slack_weight / 2 * e_i^2`` of :class:`_CondensedQP`'s slacks (DAQP's global ``rho_soft`` would
+    weigh rows normalized in the metric of ``H`` instead; a test compares the two solvers). The
+    returned slacks are the violations, read off the solution.
+    After a failed solve (infeasible, iteration limit) the next one starts from an empty working set
+    (DAQP's documented reset: the sense flags passed again).
 
     Rewriting the constraint matrix costs DAQP a product with the factor of ``H`` over all its rows
-    (1 ms with the 140 state-bound rows at N = 20, 0.1 ms for a solve without it). So the hard QP
-    is first solved with the safety rows alone — a relaxation: when its solution meets the linear
-    rows (state bounds, terminal rows) within DAQP's tolerance it is the full QP's solution — and
-    only otherwise with every row. The linear rows never change and are set up once.
+    (0.5 ms with the 140 state-bound rows at N = 20, 0.1 ms with 20 rows). So a QP with safety rows
+    is solved by constraint generation: the safety rows and a few slots for linear rows — a
+    relaxation of the full QP: when its solution meets every other linear row within DAQP's
+    tolerance, it is the full QP's solution (for the soft QP too: a met row's penalty and its
+    gradient vanish). Linear rows it violates are added to the slots (grown when full) and the
+    relaxation solved again; the slots are kept for the next solve (the rows active at the last
+    sample are likely active at this one). Only after :attr:`ROUNDS` rounds is the QP solved with
+    every row. The linear rows never change and are set up once.
     """
+
+    #: Linear rows the relaxation holds at first (it grows when they overflow).
+    SLOTS = 24
+    #: Rounds of constraint generation before the full QP is solved instead.
+    ROUNDS = 6
 
     def __init__(self, H: np.ndarray, linear: np.ndarray, N: int, o: int, *, slack_weight: float | None, eps: float,
                  max_iter: int):  # fmt: skip
         nv, n_lin, n_safe = N * N_V, len(linear), N * o
-        ns = n_safe + n_lin if slack_weight is not None else 0
-        self.nv, self.ns, self.max_iter, self.eps = nv, ns, max_iter, eps
-        self.linear = linear
-        Hs = scipy.linalg.block_diag(H, np.eye(ns) * (slack_weight or 0.0)) if ns else H
-        A = np.zeros((n_lin + n_safe, nv + ns))
-        A[:n_lin, :nv] = linear
-        if ns:
-            A[n_lin:, nv : nv + n_safe] = np.eye(n_safe)
-            A[:n_lin, nv + n_safe :] = np.eye(n_lin)
-        rows, self._safe_cols = safety_pattern(N, o)
-        self.full = _DaqpModel(Hs, A, nv, eps, max_iter)
-        self._reduced_rows, self._full_rows = rows, rows + n_lin
-        # The relaxation without the linear rows, for the hard QP with safety rows.
-        self.reduced = _DaqpModel(H, np.zeros((n_safe, nv)), nv, eps, max_iter) if n_safe and not ns else None
+        self.nv, self.max_iter, self.eps = nv, max_iter, eps
+        self.soft = slack_weight is not None
+        self.weight = slack_weight
+        self.ns = n_safe + n_lin if self.soft else 0
+        self.linear, self.H, self.n_safe = linear, H, n_safe
+        self._safe_rows, self._safe_cols = safety_pattern(N, o)
+        self.full = self._model(np.vstack([linear, np.zeros((n_safe, nv))]))
+        self._full_rows = self._safe_rows + n_lin
+        self.reduced: _DaqpModel | None = None
+        self._in_slots: list[int] = []
+        if n_safe:
+            self._make_reduced(min(self.SLOTS, n_lin))
+
+    def _model(self, A: np.ndarray) -> _DaqpModel:
+        return _DaqpModel(self.H, A, self.nv, self.eps, self.max_iter, slack_weight=self.weight)
+
+    def _make_reduced(self, slots: int) -> None:
+        """(Re)build the relaxation with room for ``slots`` linear rows, holding those in the slots now."""
+        self.slots = slots
+        A = np.zeros((slots + self.n_safe, self.nv))
+        # An empty slot holds a placeholder row with infinite bounds: not a zero row, which DAQP's row
+        # normalization would divide by (the solve then ends "optimal" at a point far outside the rows).
+        A[:slots, 0] = 1.0
+        A[: len(self._in_slots)] = self.linear[self._in_slots]
+        self.reduced = self._model(A)
+        self._reduced_rows = self._safe_rows + slots
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
-        """Write the values and solve; returns an OSQP-like result (``x``, ``info.status``, ``info.iter``)."""
+        """Write the values and solve; returns an OSQP-like result (``x`` = V, then with ``slack_weight``
+        the slacks of the safety and linear rows; ``info.status``, ``info.iter``)."""
         if max_iter is not None and max_iter != self.max_iter:
+            self.max_iter = max(int(max_iter), 1)
             for model in (self.full, self.reduced):
                 if model is not None:
-                    model.settings(iter_limit=max(int(max_iter), 1))
-            self.max_iter = max_iter
+                    model.settings(iter_limit=self.max_iter)
         iterations = 0
         if self.reduced is not None:
-            self.reduced.A[self._reduced_rows, self._safe_cols] = safe_coef
-            x, status, it = self.reduced.solve(q_v, box_lo, box_hi, [], [], safe_lower, update_A=True)
-            iterations += it
-            if status == "solved":
-                Lv = self.linear @ x
-                slack = self.eps * np.maximum(1.0, np.abs(np.concatenate([linear_lo, linear_hi])))
-                if np.all(Lv >= linear_lo - slack[: len(Lv)]) and np.all(Lv <= linear_hi + slack[len(Lv) :]):
+            tol = self.eps * np.maximum(1.0, np.maximum(np.abs(linear_lo), np.abs(linear_hi)))
+            for _ in range(self.ROUNDS):
+                red = self.reduced
+                red.A[self._reduced_rows, self._safe_cols] = safe_coef
+                slot_lo, slot_hi = np.full(self.slots, -np.inf), np.full(self.slots, np.inf)
+                k = len(self._in_slots)
+                slot_lo[:k], slot_hi[:k] = linear_lo[self._in_slots], linear_hi[self._in_slots]
+                x, status, it = red.solve(q_v, box_lo, box_hi, slot_lo, slot_hi, safe_lower, update_A=True)
+                iterations += it
+                if status == "primal infeasible":  # a relaxation is infeasible: so is the full QP
                     return _result(x, status, iterations)
-            elif status == "primal infeasible":  # a relaxation is infeasible: so is the full QP
-                return _result(x, status, iterations)
+                if status != "solved":
+                    break
+                Lv = self.linear @ x
+                violated = np.flatnonzero((Lv < linear_lo - tol) | (Lv > linear_hi + tol))
+                new = [int(r) for r in violated if r not in self._in_slots]
+                if not new:
+                    return self._with_slacks(
+                        x, status, iterations, Lv, linear_lo, linear_hi, red.A[self.slots :], safe_lower
+                    )
+                self._in_slots += new
+                if len(self._in_slots) > self.slots:  # grow the room (a new workspace, set up once)
+                    self._make_reduced(min(2 * len(self._in_slots), len(self.linear)))
+                else:
+                    red.A[k : len(self._in_slots)] = self.linear[new]
         update_A = bool(len(safe_coef))
         if update_A:
             self.full.A[self._full_rows, self._safe_cols] = safe_coef
         x, status, it = self.full.solve(q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, update_A=update_A)
-        return _result(x, status, iterations + it)
+        Lv = self.linear @ x
+        return self._with_slacks(x, status, iterations + it, Lv, linear_lo, linear_hi, self.full.A[len(self.linear) :],
+                                 safe_lower)  # fmt: skip
+
+    def _with_slacks(self, x, status, iterations, Lv, linear_lo, linear_hi, A_safe, safe_lower) -> SimpleNamespace:
+        if not self.soft:
+            return _result(x, status, iterations)
+        s_safe = np.maximum(safe_lower - A_safe @ x, 0.0)
+        s_lin = np.maximum(np.maximum(linear_lo - Lv, Lv - linear_hi), 0.0)
+        return _result(np.concatenate([x, s_safe, s_lin]), status, iterations)
 
 
 def _result(x: np.ndarray, status: str, iterations: int) -> SimpleNamespace:
@@ -193,35 +254,55 @@ def _result(x: np.ndarray, status: str, iterations: int) -> SimpleNamespace:
 
 
 class _DaqpModel:
-    """One DAQP workspace: simple bounds on the first ``nv`` variables, rows ``[linear; safety]``."""
+    """One DAQP workspace: simple bounds on the first ``nv`` variables, rows ``[linear; safety]``
+    (with ``slack_weight`` soft: DAQP's sense flag 8, penalty ``slack_weight / 2`` times a row's
+    squared violation; the simple bounds stay hard)."""
 
     STATUS = {1: "solved", 2: "solved", -1: "primal infeasible", -4: "maximum iterations reached"}
+    SOFT = 8
 
-    def __init__(self, H: np.ndarray, A: np.ndarray, nv: int, eps: float, max_iter: int):
+    def __init__(self, H: np.ndarray, A: np.ndarray, nv: int, eps: float, max_iter: int, *,
+                 slack_weight: float | None = None):  # fmt: skip
         import daqp
 
         self.A, self.nv = A, nv
         self.f = np.zeros(A.shape[1])
         self.bu = np.full(nv + len(A), np.inf)
         self.bl = np.full(nv + len(A), -np.inf)
+        self.sense = np.zeros(nv + len(A), dtype=np.int32)
+        if slack_weight is not None:
+            self.sense[nv:] = self.SOFT
         self.model = daqp.Model()
-        self.model.setup(H, self.f, A, self.bu, self.bl)
+        self.model.setup(H, self.f, A, self.bu, self.bl, self.sense)
+        if slack_weight is not None:
+            rho = np.full(len(self.sense), 1.0 / slack_weight)
+            self.model.soft_weights(rho_l=rho, rho_u=rho)
         self.settings(primal_tol=eps, iter_limit=max_iter)
+        self._cold = False  # the next solve starts from an empty working set
 
     def settings(self, **values) -> None:
         self.model.settings = values
 
     def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, *, update_A: bool):
+        """Solve with these values: ``(x, status, iterations)``."""
         nv, n_lin = self.nv, len(linear_lo)
         self.f[:nv] = q_v
         self.bl[:nv], self.bu[:nv] = box_lo, box_hi
         self.bl[nv : nv + n_lin], self.bu[nv : nv + n_lin] = linear_lo, linear_hi
         self.bl[nv + n_lin :] = safe_lower
+        data = dict(f=self.f, bupper=self.bu, blower=self.bl)
         if update_A:
-            self.model.update(f=self.f, A=self.A, bupper=self.bu, blower=self.bl)
-        else:
-            self.model.update(f=self.f, bupper=self.bu, blower=self.bl)
+            data["A"] = self.A
+        if self._cold:
+            data["sense"] = self.sense
+        # The update's presolve may already prove a row unattainable within the simple bounds (exit
+        # flag -1): the solve after it would return a meaningless "optimal" point.
+        update_flag = int(self.model.update(**data))
+        if update_flag < 0:
+            self._cold = True
+            return np.full(nv, np.nan), self.STATUS.get(update_flag, f"failed (DAQP update {update_flag})"), 0
         x, _, exitflag, info = self.model.solve()
+        self._cold = int(exitflag) < 0
         status = self.STATUS.get(int(exitflag), f"failed (DAQP exit flag {exitflag})")
         return np.asarray(x), status, int(info["iterations"])
 
@@ -261,15 +342,35 @@ class OsqpMpc:
         qp_budget: int = QP_BUDGET,
         qp_solver: str = "osqp",
         verify_tol: float = VERIFY_TOL,
+        time_budget: float = math.inf,
     ):
         self.problem = pr = problem
         self.scp_tol, self.scp_max_iter, self.verify_tol = scp_tol, scp_max_iter, verify_tol
+        self.time_budget = time_budget
         self.max_qp_iter, self.qp_budget = max_qp_iter, qp_budget
         N, m, o = pr.horizon, N_V, pr.spheres.count
         self.N, self.o = N, o
         self.Phi_N, Gamma = prediction_matrices(pr)
         self.Gamma = Gamma.reshape(N * N_Z, N * m)
-        self._Gamma_p = Gamma[:, list(Z_POSITION)].reshape(N, 3, N * m)  # positions of stages 1..N
+        self._Gamma_p = Gamma[:, P].reshape(N, 3, N * m)  # positions of stages 1..N
+        self._Gamma_p_flat = self._Gamma_p.reshape(N * 3, N * m)
+        # The position chains are decoupled and identical (model.problem.build_problem): position
+        # axis a at stage k+1 is p_free + sum_i beta[k, i] v_i[a]. Checked exactly, then used.
+        G4 = self._Gamma_p.reshape(N, 3, N, m)
+        self._beta = G4[:, 0, :, 0].copy()
+        structured = np.zeros_like(G4)
+        for a in range(3):
+            structured[:, a, :, a] = self._beta
+        if not np.array_equal(G4, structured):
+            raise RuntimeError("the x, y, z chains of the problem are not identical and decoupled")
+        # Safety coefficients in pattern order (safety_pattern): the x, y, z inputs of stages 0..k,
+        # gathered from the (N, o, N, 3) broadcast of _linearize.
+        self._safe_flat = np.array([((k * o + j) * N + i) * 3 + a for k in range(N) for j in range(o)
+                                    for i in range(k + 1) for a in range(3)], dtype=np.int64)  # fmt: skip
+        self._tie: TieBreak | None = None
+        self._ref: SimpleNamespace | None = None
+        self._none = np.zeros(0)
+        self._primal_warm = qp_solver == "osqp"  # OSQP starts from a primal point; DAQP from its working set
         Qb = scipy.linalg.block_diag(*([pr.Q] * (N - 1) + [pr.Qbar]))
         self._GtQ = self.Gamma.T @ Qb
         H = self._GtQ @ self.Gamma + np.kron(np.eye(N), pr.R)
@@ -283,8 +384,6 @@ class OsqpMpc:
         self._T = terminal_constraints(pr, np.zeros(N_Z))[0]  # the rows do not depend on z_ref
         linear = np.vstack([Gamma_b, self._T @ Gamma[-1].reshape(N_Z, N * m)])
         self._box = np.tile(pr.v_min, N), np.tile(pr.v_max, N)
-        # Safety coefficients are gathered from the dense (N*o, N*4) block at these positions.
-        self._safe_rc = safety_pattern(N, o)
         qp = QP_SOLVERS[qp_solver]
         self.free = qp(H, linear, N, 0, slack_weight=None, eps=eps, max_iter=max_qp_iter) if o else None
         self.hard = qp(H, linear, N, o, slack_weight=None, eps=eps, max_iter=max_qp_iter)
@@ -301,34 +400,61 @@ class OsqpMpc:
         """``q = Gamma' Qb (Phi_N z_0 - z_ref)``, the QP's linear cost in V."""
         return self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, self.N))
 
-    def _linearize(self, z0: np.ndarray, z_bar: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Safety rows expanded about ``z_bar`` (N+1, 14): coefficients (pattern order) and lower bounds.
+    def _tie_break(self, goal: np.ndarray) -> TieBreak:
+        """The head-on tie-break for ``goal`` (computed once per goal)."""
+        if self._tie is None or self._tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes():
+            self._tie = TieBreak(self.problem.spheres, goal)
+        return self._tie
 
-        Each row reads ``a . p_{k+1} + b . p_k >= c`` with ``p = Phi_N z_0 + Gamma V``,
-        divided by ``|a| = 2 |p_bar - c|`` so that margins are in metres.
+    def _linearize(self, p_free: np.ndarray, p_bar: np.ndarray, tie: TieBreak) -> tuple[np.ndarray, np.ndarray]:
+        """Safety rows expanded about the path ``p_bar`` (N+1, 3): coefficients (pattern order) and lower bounds.
+
+        ``p_free`` (N+1, 3) is the path under ``V = 0`` (``p_0`` measured). Each row reads
+        ``a . p_{k+1} + b . p_k >= c`` with ``p_{k+1} = p_free_{k+1} + sum_i beta_{k,i} v_i``
+        (:attr:`_beta`), divided by ``|a| = 2 |p_bar - c|`` so that margins are in metres. Its
+        coefficient on axis ``a`` of ``v_i`` is ``a_a beta_{k,i} + b_a beta_{k-1,i}``: a broadcast,
+        no matrix product.
         """
-        pr, N = self.problem, self.N
-        if self.o == 0:
+        pr, N, o = self.problem, self.N, self.o
+        if o == 0:
             return np.zeros(0), np.zeros(0)
-        p_bar = z_bar[:, list(Z_POSITION)]
         # H(p_{k+1}) is expanded about the tie-broken points: conservative for any point. The
         # concave -(1 - gamma) H(p_k) is expanded about the plan itself, so that the rows are exact
         # at a fixed point of the iteration.
-        g, h0 = linearize_barrier(tie_broken_points(p_bar, pr.spheres, goal), pr.spheres)  # (N+1, o, 3), (N+1, o)
-        p_free = np.vstack([z0[list(Z_POSITION)], (self.Phi_N[:, list(Z_POSITION)] @ z0)])  # (N+1, 3)
-        a = g[1:]  # (N, o, 3) on p_{k+1}
-        lower = -h0[1:] - np.einsum("koi,ki->ko", a, p_free[1:])
-        coef = np.einsum("koi,kiv->kov", a, self._Gamma_p)
+        g, h0 = linearize_barrier(tie.points(p_bar[1:]), pr.spheres)  # (N, o, 3), (N, o)
+        scale = 1.0 / np.maximum(np.linalg.norm(g, axis=2), 1e-6)
+        lower = -h0 - (g @ p_free[1:, :, None])[..., 0]
+        coef = (g * scale[..., None])[:, :, None, :] * self._beta[:, None, :, None]  # (N, o, N, 3)
         if pr.safety == "cbf":
             decay = 1.0 - pr.gamma
             lower[0] += decay * barrier(p_free[0], pr.spheres)  # p_0 is measured: H(p_0) is exact
-            g_k, h0_k = linearize_barrier(np.repeat(p_bar[1:N, None, :], self.o, axis=1), pr.spheres)
-            b = -decay * g_k  # on p_k, k = 1..N-1
-            lower[1:] -= -decay * h0_k + np.einsum("koi,ki->ko", b, p_free[1:N])
-            coef[1:] += np.einsum("koi,kiv->kov", b, self._Gamma_p[:-1])
-        scale = 1.0 / np.maximum(np.linalg.norm(a, axis=2), 1e-6)
-        flat = (coef * scale[..., None]).reshape(N * self.o, -1)
-        return flat[self._safe_rc], (lower * scale).ravel()
+            g_k, h0_k = linearize_barrier(np.repeat(p_bar[1:N, None, :], o, axis=1), pr.spheres)
+            lower[1:] += decay * (h0_k + (g_k @ p_free[1:N, :, None])[..., 0])
+            coef[1:] -= (decay * g_k * scale[1:, :, None])[:, :, None, :] * self._beta[:-1, None, :, None]
+        return coef.ravel()[self._safe_flat], (lower * scale).ravel()
+
+    def positions(self, p_free: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Planned positions ``p_0..p_N`` (N+1, 3) under inputs ``v`` (N, 4), from the free path."""
+        out = p_free.copy()
+        out[1:] += (self._Gamma_p_flat @ v.ravel()).reshape(self.N, 3)
+        return out
+
+    def _states(self, z0: np.ndarray, z_free: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """:meth:`predict` from the free response ``Phi_N z_0`` (N, 14) already computed."""
+        z = np.empty((self.N + 1, N_Z))
+        z[0], z[1:] = z0, z_free + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)
+        return z
+
+    def _shifted(self, z_ref: np.ndarray) -> np.ndarray:
+        """The last plan's inputs shifted by one sample (zeros before the first plan)."""
+        return shift(self.previous, self.problem, z_ref)[1] if self.previous is not None else np.zeros((self.N, N_V))
+
+    def _reference(self, z_ref: np.ndarray) -> SimpleNamespace:
+        """What depends only on ``z_ref``: it tiled over the horizon and the terminal rows' bounds (cached)."""
+        if self._ref is None or self._ref.key != z_ref.tobytes():
+            _, t_lo, t_hi = terminal_constraints(self.problem, z_ref)
+            self._ref = SimpleNamespace(key=z_ref.tobytes(), tiled=np.tile(z_ref, self.N), t_lo=t_lo, t_hi=t_hi)
+        return self._ref
 
     def warm_start(self, plan: Plan | None) -> None:
         """Linearize the next solve about ``plan`` shifted by one sample."""
@@ -338,98 +464,85 @@ class OsqpMpc:
         """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,)."""
         t0 = time.perf_counter()
         pr, N, m = self.problem, self.N, N_V
-        v_bar = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, m))
-        z_bar = self.predict(z0, v_bar)
-        q_v = self.linear_cost(z0, z_ref)
+        tie = self._tie_break(goal)
+        z_free = self.Phi_N @ z0
+        p_free = np.empty((N + 1, 3))
+        p_free[0], p_free[1:] = z0[P], z_free[:, P]
+        ref = self._reference(z_ref)
+        q_v = self._GtQ @ (z_free.ravel() - ref.tiled)
         zb = self._Phi_b @ z0
-        _, t_lo, t_hi = terminal_constraints(pr, z_ref)
-        zt = self._T @ (self.Phi_N[-1] @ z0)
-        fixed = (
-            q_v,
-            *self._box,
-            np.concatenate([self._lo_b - zb, t_lo - zt]),
-            np.concatenate([self._hi_b - zb, t_hi - zt]),
-        )
+        zt = self._T @ z_free[-1]
+        fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, ref.t_lo - zt]),
+                 np.concatenate([self._hi_b - zb, ref.t_hi - zt]))  # fmt: skip
         status, qp_iters, it, v, slack = "unsolved", 0, 0, None, np.zeros((N, self.o))
         self.certified_infeasible = False
         terminal_slack = 0.0
+        v_bar: np.ndarray | None = None  # the shifted plan: computed when needed (DAQP warm-starts without it)
         if self.free is not None:
             # The QP without safety rows is a relaxation: if its optimum meets the exact safety
             # constraints away from any head-on tie-break, the rows linearized about it hold at it, so
             # it is the fixed point the iteration below would reach, and no linearization is needed.
-            res = self.free.solve(*fixed, np.zeros(0), np.zeros(0), v_bar.ravel())
+            if self._primal_warm:
+                v_bar = self._shifted(z_ref)
+            res = self.free.solve(*fixed, self._none, self._none, None if v_bar is None else v_bar.ravel())
             qp_iters = res.info.iter
             if res.info.status == "solved":
                 v = res.x.reshape(N, m)
-                z = self.predict(z0, v)
-                margin, violation = exact_violation(pr, z)
-                p = z[1:, list(Z_POSITION)]
-                if (
-                    np.all(margin >= 0.0)
-                    and meets_constraints(pr, z, margin, self.verify_tol)
-                    and np.array_equal(tie_broken_points(p, pr.spheres, goal), np.repeat(p[:, None], self.o, 1))
-                ):
-                    return self._keep(
-                        Plan(
-                            v,
-                            slack,
-                            margin,
-                            violation,
-                            "solved (safety inactive)",
-                            0,
-                            int(qp_iters),
-                            time.perf_counter() - t0,
-                            True,
-                            z=z,
-                        )
-                    )
+                p = self.positions(p_free, v)
+                margin = constraint_margin(p, pr.spheres, pr.safety, pr.gamma)
+                if margin.min() >= 0.0 and not tie.turns(p[1:]).any():
+                    z = self._states(z0, z_free, v)
+                    _, violation = exact_violation(pr, z, margin)
+                    if meets_constraints(pr, z, margin, self.verify_tol):
+                        elapsed = time.perf_counter() - t0
+                        plan = Plan(v, slack, margin, violation, INACTIVE, 0, int(qp_iters), elapsed, True, z=z)
+                        return self._keep(plan)
             v = None
-        for it in range(1, self.scp_max_iter + 1):  # noqa: B007 - the count is the plan's
-            coef, lower = self._linearize(z0, z_bar, goal)
+        if v_bar is None:
+            v_bar = self._shifted(z_ref)
+        p_bar = self.positions(p_free, v_bar)
+        t_iter = time.perf_counter()
+        for it in range(1, self.scp_max_iter + 1):
+            if it > 1 and (now := time.perf_counter()) + (now - t_iter) / (it - 1) > t0 + self.time_budget:
+                status += f" {TIME_BUDGET}"  # the next iteration would not end within the budget
+                it -= 1
+                break
+            coef, lower = self._linearize(p_free, p_bar, tie)
             left = min(self.max_qp_iter, self.qp_budget - qp_iters)
-            res = self.hard.solve(*fixed, coef, lower, z_bar_v := v_bar.ravel() if v is None else v.ravel(), left)
+            v_warm = v_bar.ravel() if v is None else v.ravel()
+            res = self.hard.solve(*fixed, coef, lower, v_warm, left)
             qp_iters += res.info.iter
             status = res.info.status
-            used_slack = False
+            softened = False
             self.certified_infeasible = status == "primal infeasible"
             if status not in OSQP_SOLVED and qp_iters < self.qp_budget:
-                res = self.soft.solve(*fixed, coef, lower, z_bar_v, min(self.max_qp_iter, self.qp_budget - qp_iters))
+                res = self.soft.solve(*fixed, coef, lower, v_warm, min(self.max_qp_iter, self.qp_budget - qp_iters))
                 qp_iters += res.info.iter
                 status = res.info.status
-                used_slack = True
+                softened = True
             if status not in OSQP_SOLVED:
                 break
             v = res.x[: N * m].reshape(N, m)
             slack, terminal_slack = np.zeros((N, self.o)), 0.0
-            if used_slack:
+            if softened:
                 s_all = np.abs(res.x[N * m :])
                 slack = s_all[: N * self.o].reshape(N, self.o)
                 terminal_slack = float(np.max(s_all[N * self.o :], initial=0.0))  # bounds and terminal rows
-            z_new = self.predict(z0, v)
-            step = np.max(np.abs(z_new[:, list(Z_POSITION)] - z_bar[:, list(Z_POSITION)]))
-            z_bar = z_new
+            p_new = self.positions(p_free, v)
+            step = np.max(np.abs(p_new - p_bar))
+            p_bar = p_new
             if step < self.scp_tol or qp_iters >= self.qp_budget:
                 break
         ok = v is not None
         if v is None:  # no QP solved: keep the shifted plan
             v = v_bar
-        z = self.predict(z0, v)
+        z = self._states(z0, z_free, v)
         margin, violation = exact_violation(pr, z)
-        return self._keep(
-            Plan(
-                v,
-                slack,
-                margin,
-                violation,
-                status,
-                it,
-                int(qp_iters),
-                time.perf_counter() - t0,
-                ok,
-                z=z,
-                terminal_slack=terminal_slack,
-            )
+        elapsed = time.perf_counter() - t0
+        plan = Plan(
+            v, slack, margin, violation, status, it, int(qp_iters), elapsed, ok, z=z, terminal_slack=terminal_slack
         )
+        return self._keep(plan)
 
     def _keep(self, plan: Plan) -> Plan:
         self.previous = plan

@@ -29,6 +29,7 @@ from .protocol import Context, Observation
 if TYPE_CHECKING:
     from ..model.dfl import DFL
     from .cascade import Cascade, Direct
+    from .estimator import ChainKalman
 
 
 def _checked(problem: MpcProblem, fast_path: FastPath) -> Any:
@@ -174,8 +175,10 @@ def controller_for(
     max_slack: float,
     search_dir: str | Path | None = None,
     fast_path: FastPath | None = None,
+    estimator: ChainKalman | None = None,
 ) -> Cascade | Direct:
-    """The closed loop's controller for ``controller.solver = name``."""
+    """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's
+    planner reads instead of the measured ``z`` (a direct controller reads the measured state)."""
     from .cascade import Cascade, Direct
     from .fallback import FallbackChain
 
@@ -193,7 +196,8 @@ def controller_for(
         )
     if name in BACKENDS:
         chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
-        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, **common)
+        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, estimator=estimator,
+                       **common)  # fmt: skip
     user = resolve(name, search_dir)(Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles))
     if user.output == "u":
         return Direct(dfl, _user_direct(user, problem), ctrl_range=ctrl_range, stages=1, **common)
@@ -204,4 +208,4 @@ def controller_for(
         backend.obs = obs
         return chain.solve(obs.z, obs.z_ref, obs.goal)
 
-    return Cascade(dfl, planner, stages=chain.N, **common)
+    return Cascade(dfl, planner, stages=chain.N, estimator=estimator, **common)

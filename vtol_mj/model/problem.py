@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.linalg
@@ -103,6 +104,16 @@ class MpcProblem:
     delta: float
     terminal_horizon: int = 0
     bounded: tuple[int, ...] = Z_OUTPUT
+
+    @cached_property
+    def bounded_index(self) -> list[int]:
+        """``bounded`` as a list, for indexing."""
+        return list(self.bounded)
+
+    @cached_property
+    def bound_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """``max(1, |z_lo|)``, ``max(1, |z_hi|)``: the scale of a bound's relative tolerance."""
+        return np.maximum(1.0, np.abs(self.z_lo)), np.maximum(1.0, np.abs(self.z_hi))
 
     @property
     def A_K(self) -> np.ndarray:
@@ -240,12 +251,14 @@ def cost(problem: MpcProblem, z: np.ndarray, v: np.ndarray, z_ref: np.ndarray) -
     )
 
 
-def exact_violation(problem: MpcProblem, z: np.ndarray) -> tuple[np.ndarray, float]:
-    """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds."""
-    margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
-    bounded = z[1:, list(problem.bounded)]
-    bound_violation = np.maximum(problem.z_lo - bounded, bounded - problem.z_hi)
-    worst = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
+def exact_violation(problem: MpcProblem, z: np.ndarray, margin: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds
+    (``margin``, if given, is the plan's :func:`~vtol_mj.model.safety.constraint_margin`)."""
+    if margin is None:
+        margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
+    bounded = z[1:, problem.bounded_index]
+    worst = max(0.0, -float(margin.min(initial=0.0)), float((problem.z_lo - bounded).max()),
+                float((bounded - problem.z_hi).max()))  # fmt: skip
     return margin, worst
 
 
@@ -256,12 +269,12 @@ def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, to
     relative, ``violation <= tol * max(1, |bound|)`` (OSQP's own tolerance is relative too).
     """
     tol = VERIFY_TOL if tol is None else tol
-    if np.any(margin / (2.0 * problem.spheres.radii) < -tol):
+    if (margin / (2.0 * problem.spheres.radii)).min(initial=0.0) < -tol:
         return False
-    bounded = z[1:, list(problem.bounded)]
+    bounded = z[1:, problem.bounded_index]
+    scale_lo, scale_hi = problem.bound_scale
     return bool(
-        np.all(problem.z_lo - bounded <= tol * np.maximum(1.0, np.abs(problem.z_lo)))
-        and np.all(bounded - problem.z_hi <= tol * np.maximum(1.0, np.abs(problem.z_hi)))
+        ((problem.z_lo - bounded) / scale_lo).max() <= tol and ((bounded - problem.z_hi) / scale_hi).max() <= tol
     )
 
 

@@ -69,32 +69,63 @@ def constraint_margin(path: np.ndarray, spheres: Spheres, safety: Safety, gamma:
     return condition(H[1:], H[:-1], safety, gamma)
 
 
-def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) -> np.ndarray:
-    """Linearization points for each obstacle, shape (n_points, n_obstacles, 3).
+class TieBreak:
+    """The head-on tie-break of one goal's obstacles, its goal-dependent part computed once.
 
     In the plane normal to the turn axis (world z, or world y for a goal straight above or
     below the obstacle), a point within :data:`TIE_BREAK_ANGLE` of the ray from the obstacle
     away from the goal is rotated about the axis through the obstacle's centre onto that angle,
     in the positive sense. Elsewhere the point is kept exactly.
     """
-    d = points[:, None, :] - spheres.centers  # (n, o, 3)
-    away = spheres.centers - goal  # (o, 3): the far side of the obstacle, seen from the goal
-    vertical = np.hypot(away[:, 0], away[:, 1]) <= 1e-9 * np.maximum(np.linalg.norm(away, axis=1), 1e-300)
-    # In-plane coordinates (i, j) with e_i x e_j = axis: (x, y) about z, or (z, x) about y.
-    i = np.where(vertical, 2, 0)
-    j = np.where(vertical, 0, 1)
-    cols = np.arange(spheres.count)
-    di, dj = d[:, cols, i], d[:, cols, j]
-    bearing = np.arctan2(dj, di) - np.arctan2(away[cols, j], away[cols, i])
-    bearing = (bearing + np.pi) % (2.0 * np.pi) - np.pi
-    valid = (np.hypot(di, dj) > 1e-9) & (np.linalg.norm(away, axis=1) > 1e-9)
-    turn = np.where(valid & (np.abs(bearing) < TIE_BREAK_ANGLE), TIE_BREAK_ANGLE - bearing, 0.0)
-    c, s = np.cos(turn), np.sin(turn)
-    out = d.copy()
-    out[:, cols, i] = c * di - s * dj
-    out[:, cols, j] = s * di + c * dj
-    # Unturned points are returned bit for bit (not as (p - c) + c): callers test ``turned != p``.
-    return np.where((turn != 0.0)[..., None], out + spheres.centers, points[:, None, :])
+
+    def __init__(self, spheres: Spheres, goal: np.ndarray):
+        self.spheres, self.goal = spheres, np.array(goal, dtype=float)
+        away = spheres.centers - self.goal  # (o, 3): the far side of the obstacle, seen from the goal
+        far = np.linalg.norm(away, axis=1)
+        vertical = np.hypot(away[:, 0], away[:, 1]) <= 1e-9 * np.maximum(far, 1e-300)
+        # In-plane coordinates (i, j) with e_i x e_j = axis: (x, y) about z, or (z, x) about y.
+        self._cols = np.arange(spheres.count)
+        self._i, self._j = np.where(vertical, 2, 0), np.where(vertical, 0, 1)
+        self._away_angle = np.arctan2(away[self._cols, self._j], away[self._cols, self._i])
+        self._valid = far > 1e-9
+        # The far ray's in-plane direction, scaled so that the test below is cos(bearing) > cos(angle);
+        # slightly widened, so that the exact test on the angles decides at the edge.
+        a_i, a_j = away[self._cols, self._i], away[self._cols, self._j]
+        planar = np.maximum(np.hypot(a_i, a_j), 1e-300)
+        self._away_i, self._away_j = a_i / planar, a_j / planar
+        self._cos_angle = np.cos(TIE_BREAK_ANGLE) * (1.0 - 1e-9)
+
+    def _plane(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        d = points[:, None, :] - self.spheres.centers  # (n, o, 3)
+        return d, d[:, self._cols, self._i], d[:, self._cols, self._j]
+
+    def turns(self, points: np.ndarray) -> np.ndarray:
+        """The turn angle [rad] of each point (n, 3) for each obstacle, (n, o); 0 where untouched."""
+        _, di, dj = self._plane(points)
+        # Within the angle of the far ray: cos(bearing) > cos(angle), tested without the angles.
+        ahead = di * self._away_i + dj * self._away_j > self._cos_angle * np.hypot(di, dj)
+        if not ahead.any():
+            return np.zeros(di.shape)
+        bearing = (np.arctan2(dj, di) - self._away_angle + np.pi) % (2.0 * np.pi) - np.pi
+        head_on = (np.abs(bearing) < TIE_BREAK_ANGLE) & self._valid & (np.hypot(di, dj) > 1e-9)
+        return np.where(head_on, TIE_BREAK_ANGLE - bearing, 0.0)
+
+    def points(self, points: np.ndarray) -> np.ndarray:
+        """Linearization points for each obstacle, shape (n_points, n_obstacles, 3)."""
+        turn = self.turns(points)
+        if not turn.any():
+            return np.repeat(points[:, None, :], self.spheres.count, axis=1)
+        d, di, dj = self._plane(points)
+        c, s = np.cos(turn), np.sin(turn)
+        d[:, self._cols, self._i] = c * di - s * dj
+        d[:, self._cols, self._j] = s * di + c * dj
+        # Unturned points are returned bit for bit (not as (p - c) + c): callers test ``turned != p``.
+        return np.where((turn != 0.0)[..., None], d + self.spheres.centers, points[:, None, :])
+
+
+def tie_broken_points(points: np.ndarray, spheres: Spheres, goal: np.ndarray) -> np.ndarray:
+    """Linearization points for each obstacle, shape (n_points, n_obstacles, 3): :meth:`TieBreak.points`."""
+    return TieBreak(spheres, goal).points(points)
 
 
 def linearize_barrier(points: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np.ndarray]:

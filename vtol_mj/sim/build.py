@@ -12,13 +12,14 @@ from functools import lru_cache
 import numpy as np
 
 from ..control.cascade import Cascade, Direct
+from ..control.estimator import ChainKalman
 from ..control.registry import controller_for
 from ..model.dfl import DFL
 from ..model.problem import MpcProblem, build_problem
 from ..model.safety import Spheres
 from ..model.vehicle import PRESETS, VehiclePreset
 from .plant import Plant
-from .scenario import Scenario
+from .scenario import Scenario, ScenarioError
 from .scene import Scene, compose
 
 
@@ -40,15 +41,24 @@ def scene_for(sc: Scenario) -> Scene:
 
 
 def constrained_spheres(sc: Scenario, scene: Scene) -> tuple[float, Spheres]:
-    """The inflation (the vehicle's bounding radius, when ``controller.inflate``) and the spheres the
-    MPC keeps the centre of mass out of."""
-    inflation = scene.bounding_radius if sc.controller.inflate else 0.0
+    """The inflation and the spheres the MPC keeps the centre of mass out of. The inflation is the
+    vehicle's bounding radius (when ``controller.inflate``) plus the noise tightening
+    ``controller.noise_margin * sigma_position``."""
+    sigma_position = float(np.sqrt(sc.noise.variances()[:3].max()))
+    inflation = (scene.bounding_radius if sc.controller.inflate else 0.0) + sc.controller.noise_margin * sigma_position
     return inflation, Spheres(sc.spheres.centers, sc.spheres.radii + inflation)
 
 
 def problem_for(sc: Scenario, scene: Scene | None = None) -> MpcProblem:
     """The scenario's :class:`~vtol_mj.model.problem.MpcProblem` (obstacles inflated as flown)."""
     return build_problem(sc.controller.mpc_settings(), constrained_spheres(sc, scene or scene_for(sc))[1])
+
+
+def estimator_for(sc: Scenario, problem: MpcProblem, dfl: DFL) -> ChainKalman | None:
+    """The scenario's estimator (``[estimator]``), or None: the MPC reads the measured ``z``."""
+    if sc.estimator.kind == "none":
+        return None
+    return ChainKalman(dfl, problem.A, problem.B, sc.noise.variances(), np.array(sc.estimator.process_std))
 
 
 @dataclass(eq=False)
@@ -86,6 +96,10 @@ def build(sc: Scenario) -> Setup:
         max_slack=sc.controller.max_slack,
         search_dir=sc.source_dir or None,
         fast_path=sc.controller.fast_path(),
+        estimator=estimator_for(sc, problem, dfl_for(vehicle)),
     )
+    if sc.estimator.kind != "none" and not isinstance(controller, Cascade):
+        raise ScenarioError(f"estimator.kind: {sc.estimator.kind!r} filters z for the cascade; "
+                            f"controller.solver {sc.controller.solver!r} reads the measured state")  # fmt: skip
     plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
     return Setup(sc, vehicle, scene, plant, inflation, problem, controller)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..control.options import TIME_BUDGET
 from ..model.vehicle import PRESETS
 from .plant import Plant
 from .scenario import Scenario
@@ -77,6 +78,7 @@ class Summary:
     step_time_ms: TimeStats
     solve_time_ms: TimeStats
     deadline_misses: int
+    time_budget_cuts: int
     max_prediction_error: float
     max_constraint_violation: float
     max_slack: float
@@ -172,6 +174,7 @@ def summarize(
         step_time_ms=TimeStats.of(trace.step_time),
         solve_time_ms=TimeStats.of(trace.solve_time),
         deadline_misses=int(np.count_nonzero(trace.step_time > c.dt)),
+        time_budget_cuts=int(sum(TIME_BUDGET in str(s) for s in trace.status)),
         max_prediction_error=worst(pred),
         max_constraint_violation=worst(trace.violation),
         max_slack=worst(trace.slack),

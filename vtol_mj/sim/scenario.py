@@ -82,14 +82,20 @@ class Controller(_Section):
     slack_penalty: Positive = 1e6
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
     terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
+    #: Noise-aware tightening: the constrained spheres grow by ``noise_margin * sigma_position`` [m]
+    #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]).
+    noise_margin: NonNegative = 0.0
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
     max_slack: Annotated[float, Field(gt=0)] = 0.3
     #: The fast path (solver = "osqp"): the QP library of each convexification, the cap on
-    #: convexification iterations per sample, and whether a plan that fails the exact check is
-    #: re-solved on IPOPT inside the loop (vtol_mj.control.options.FastPath; README: performance).
+    #: convexification iterations per sample, the wall-time budget of a sample's iterations [s]
+    #: (default none: a cut depends on the machine, and a run's path would too), and whether a plan
+    #: that fails the exact check is re-solved on IPOPT inside the loop
+    #: (vtol_mj.control.options.FastPath; README: performance).
     qp_solver: Literal["daqp", "osqp"] = FastPath.qp_solver  # type: ignore[assignment]
     scp_iterations: Annotated[int, Field(ge=1, le=50)] = FastPath.scp_iterations
+    time_budget: Annotated[float, Field(gt=0)] = FastPath.time_budget
     exact_fallback: bool = FastPath.exact_fallback
 
     @model_validator(mode="after")
@@ -102,7 +108,7 @@ class Controller(_Section):
 
     def fast_path(self) -> FastPath:
         """The fast path's part of this section."""
-        return FastPath(self.qp_solver, self.scp_iterations, self.exact_fallback)
+        return FastPath(self.qp_solver, self.scp_iterations, self.exact_fallback, self.time_budget)
 
     def mpc_settings(self) -> MpcSettings:
         """The MPC part of this section."""
@@ -124,6 +130,16 @@ class Noise(_Section):
         """Per-state variances (12,) in the plant's state order ``[p, eta, v, omega]``."""
         groups = (self.position, self.attitude, self.velocity, self.rates)
         return np.repeat([self.variance if g is None else g for g in groups], 3).astype(float)
+
+
+class Estimator(_Section):
+    """What the MPC reads: the measured ``z`` (``none``, the paper's), or a Kalman filter's estimate on
+    the linear-equivalent chain (``kalman``, :mod:`vtol_mj.control.estimator`; the cascade only),
+    which knows the feedback noise of ``[noise]``."""
+
+    kind: Literal["none", "kalman"] = "none"
+    #: Unmodelled snap of the x, y, z chains [m/s^4] and yaw acceleration [rad/s^2], standard deviations.
+    process_std: tuple[Positive, Positive, Positive, Positive] = (1.0, 1.0, 1.0, 1.0)
 
 
 class Disturbance(_Section):
@@ -158,6 +174,7 @@ class Scenario(_Section):
     obstacles: list[Obstacle] = []
     controller: Controller = Controller()
     noise: Noise = Noise()
+    estimator: Estimator = Estimator()
     disturbance: Disturbance = Disturbance()
     physics: Physics = Physics()
     #: The file's text, kept for logs; not a TOML key.

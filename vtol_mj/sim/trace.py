@@ -116,7 +116,7 @@ class Trace:
 
 #: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
 #: exact solve (vtol_mj.control.checked.CheckedMpc), or a link of the fallback chain (vtol_mj.control.fallback).
-FALLBACK_KINDS = ("exact", "shifted", "lqr", "hover")
+FALLBACK_KINDS = ("exact", "own", "shifted", "lqr", "hover")
 
 
 class Recorder:

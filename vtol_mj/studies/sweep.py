@@ -35,6 +35,7 @@ TIMING_FIELDS = (
     "step_time_ms.",
     "solve_time_ms.",
     "deadline_misses",
+    "time_budget_cuts",
 )
 #: Columns of runs.csv before the summary's.
 ID_FIELDS = ("task", "config")
