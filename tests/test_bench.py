@@ -93,9 +93,12 @@ def test_one_real_row_and_the_table():
 
 def test_quick_set_holds_what_the_issue_names():
     rows = bench.rows_to_run(quick=True)
-    assert {("osqp", 20, 1, None), ("osqp", 20, 1, "osqp"), ("ipopt", 20, 1, None), ("nmpc", 20, 1, None)} <= set(rows)
+    named = {("osqp", 20, 1, None), ("osqp", 20, 1, "osqp"), ("ipopt", 20, 1, None), ("nmpc", 20, 1, None),
+             ("nmpc", 20, 1, "ipopt")}  # fmt: skip
+    assert named <= set(rows)
     full = bench.rows_to_run(quick=False)
-    assert len(full) == 3 * (3 * 3 + 2) and len(set(full)) == len(full)
+    # Per obstacle count: 3 methods x 3 horizons, the other QP and NLP solvers at N = 20, cbf-qp.
+    assert len(full) == 3 * (3 * 3 + 2 + 1) and len(set(full)) == len(full)
 
 
 def test_bench_rejects_a_bad_scenario_with_one_line(tmp_path):

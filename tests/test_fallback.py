@@ -5,6 +5,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pytest
 from test_mpc import problem
 
 import vtol_mj
@@ -172,3 +173,18 @@ def test_a_rejected_plan_whose_path_is_clear_is_flown_as_its_own():
     nxt = chain.solve(plan.z[1], ORIGIN, ORIGIN[P])
     assert nxt.fallback == "shifted"
     np.testing.assert_array_equal(nxt.v[: pr.horizon - 1], plan.v[1:])
+
+
+def test_the_default_slack_limit_keeps_the_hull_out_of_the_obstacle():
+    """``controller.max_slack`` defaults to the bounding radius less the hull's, both from MuJoCo's
+    geometry: the paper vehicle's hull box (half sizes 0.08, 0.06, 0.035 m about the centre of mass)."""
+    from vtol_mj.sim.build import max_slack_for, scene_for
+
+    sc = vtol_mj.load_scenario(PAPER)
+    scene = scene_for(sc)
+    hull = float(np.linalg.norm([0.08, 0.06, 0.035]))
+    assert scene.core_radius == pytest.approx(hull, rel=1e-9)
+    assert max_slack_for(sc, scene) == pytest.approx(scene.bounding_radius - hull, rel=1e-12)
+    data = sc.model_dump(mode="python")
+    data["controller"]["max_slack"] = 0.1
+    assert max_slack_for(vtol_mj.sim.scenario.from_dict(data), scene) == 0.1

@@ -28,7 +28,7 @@ KEYS = {
 def _report(tmp_path, solvers):
     out = tmp_path / "report"
     r = subprocess.run(
-        [sys.executable, "-m", "vtol_mj.cli", "report", "--solvers", solvers, "--out", str(out)],
+        [sys.executable, "-m", "vtol_mj.cli", "report", "--solvers", solvers, "--seeds", "6", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=1800,

@@ -94,7 +94,7 @@ def test_aggregate_counts_and_the_exact_upper_bound():
             "step_time_ms.p99": 3.0,
             "step_time_ms.max": 4.0,
         }
-        for o, c in [("collided", 3), ("reached", 0), ("timeout", 0), ("invalid", None)]
+        for o, c in [("collided", 3), ("reached", 0), ("timeout", 0), ("aborted", 0), ("invalid", None)]
     ]
     rows[-1] = {"config": b, "outcome": "invalid", "reason": "start.position: ..."}
     first, second = sweep.aggregate(rows, configs)
@@ -102,7 +102,10 @@ def test_aggregate_counts_and_the_exact_upper_bound():
     assert first["collision_rate_upper95"] == pytest.approx(binomtest(0, 8).proportion_ci(method="exact").high)
     assert first["collision_rate_upper95"] == pytest.approx(1 - 0.025 ** (1 / 8))  # closed form for 0 of n
     assert first["min_center_clearance.min"] == pytest.approx(0.8) and first["step_time_ms.p99"] == 10.0
-    assert second["runs"] == 4 and second["collided"] == 1 and second["success_rate"] == 0.25
+    # The invalid row (a scenario that could not be flown) is no run: not counted as collision-free.
+    assert second["runs"] == 4 and second["invalid"] == 1 and second["collided"] == 1 and second["success_rate"] == 0.25
+    assert second["aborted"] == 1 and second["failed"] == 2 and second["failure_rate"] == 0.5
+    assert second["failure_rate_upper95"] == pytest.approx(binomtest(2, 4).proportion_ci(method="exact").high)
 
 
 def _rows(path):

@@ -171,7 +171,7 @@ def _cmd_report(args) -> int:
 
     from .sim.build import scene_for
     from .sim.scenario import ScenarioError, load_scenario
-    from .studies import report
+    from .studies import campaign, report
 
     solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
     bad = [s for s in solvers if s not in report.SOLVERS]
@@ -186,20 +186,30 @@ def _cmd_report(args) -> int:
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
+    seeds = campaign.QUICK_SEEDS if args.quick else args.seeds
+    if seeds < 1:
+        print("vtol-mj: --seeds: must be >= 1", file=sys.stderr)
+        return 2
     if (out := _out_dir(args.out, "report")) is None:
         return 2
     n = len(report.variants()) * len(solvers)
     with tqdm(total=n, unit="run", desc="report", file=sys.stderr) as bar:
         results = report.run_set(scenario, solvers=solvers, workers=args.workers, progress=bar.update)
+    with tqdm(total=seeds, unit="run", desc="noise campaign", file=sys.stderr) as bar:
+        noise = report.run_campaign(scenario, seeds, workers=args.workers, progress=bar.update)
+    if args.quick:
+        print(
+            f"--quick: the noise campaign ran {seeds} seeds (a claim needs {campaign.DEFAULT_SEEDS})", file=sys.stderr
+        )
     inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
-    rep = report.write(results, scenario, inflation, out, solvers)
+    rep = report.write(results, scenario, inflation, out, solvers, noise_campaign=noise)
     for solver, claims in rep["claims"].items():
         for c in claims:
             print(f"[{solver}] {'yes' if c['reproduced'] else 'NO '}  {c['claim']}")
     if rep["backends_agree"]:
         a = rep["backends_agree"]
         print(f"backends agree within {a['tolerance']} m: {'yes' if a['ok'] else 'NO'} (max gap {a['max_gap']:.4f} m)")
-    print(f"wrote {out}/REPORT.md, report.json and fig1a..e.png")
+    print(f"wrote {out}/REPORT.md, report.json, fig1a..e.png, campaign_clearance.png and campaign_worst.png")
     return 0
 
 
@@ -358,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
     q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
     q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
+    q.add_argument("--seeds", type=int, default=1000,
+                   help="seeds of the noise campaign that decides the robustness claim (default: 1000)")  # fmt: skip
+    q.add_argument("--quick", action="store_true", help="a 100-seed noise campaign (and the report says so)")
     q.set_defaults(func=_cmd_report)
     b = sub.add_parser(
         "bench",

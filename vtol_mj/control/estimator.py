@@ -7,19 +7,23 @@ task), so a Kalman filter on ``z`` is exact in its model:
 .. math::
     z_{k+1} = A_d z_k + B_d v_k + w_k, \\quad w_k \\sim N(0, B_d \\Sigma_w B_d^T)
 
-    y_k = \\Phi(\\bar x_k^{meas}) = z_k + e_k, \\quad \\bar x^{meas} = \\bar x + n_k, \\quad n_k \\sim N(0, \\Sigma_x)
+    y_k = S\\, \\Phi(\\bar x_k + n_k), \\quad n_k \\sim N(0, \\Sigma_x) \\text{ on the 12 plant states}
 
-``Sigma_x`` is the feedback noise of the 12 plant states (``[noise]``); the thrust states
-``zeta, zeta_dot`` are the controller's own and exact. The covariance ``R_k`` of ``e_k`` is the
-noise carried through ``Phi`` by the unscented transform (:func:`unscented_covariance`), not by
-``Phi``'s Jacobian: at hover the z acceleration ``zeta cos(phi) cos(theta) / m - g`` depends on roll
-and pitch only to second order, so the Jacobian calls it noise-free and a filter built on it
-trusts it absolutely (measured on the paper's task at variance 0.05, 10 s: the Jacobian's filter
-had 1.4-16x the raw measurement's RMS error on the accelerations and jerks, the unscented one
-0.15-0.25x). ``Sigma_w = diag(process_std^2)`` stands for what the chain does not model (the
-physics step, disturbances), as an unmodelled snap [m/s^4] and yaw acceleration [rad/s^2] held over
-the sample. The filter starts at the first measurement with
-its covariance.
+``S`` selects the coordinates the filter reads (:data:`MEASURED`): the position and velocity of
+the x, y, z chains, the yaw and the yaw rate — nearly linear in the noise. The accelerations and
+jerks it infers through the chain from the known input: measured through the noisy attitude and
+body rates they carry non-Gaussian noise (products of noises; at hover the z acceleration
+``zeta cos(phi) cos(theta) / m - g`` depends on roll and pitch only to second order), and a filter
+that reads them did worse than none on the paper's task (variance 0.05, 10 s: 1.4-16x the raw
+measurement's RMS error on accelerations and jerks with the Jacobian's ``R``, 0.5-3x the raw error
+on the z chain with the unscented one; reading positions and velocities only: 0.1-0.4x everywhere).
+
+``R`` is the covariance of ``S Phi(xbar + n)`` by the unscented transform (:func:`unscented`) at the
+measured state; ``Sigma_x`` is the feedback noise of ``[noise]``; the thrust states ``zeta,
+zeta_dot`` are the controller's own and exact. ``Sigma_w = diag(process_std^2)`` stands for what
+the chain does not model (the physics step, disturbances), as an unmodelled snap [m/s^4] and yaw
+acceleration [rad/s^2] held over the sample. The filter starts at the first measurement's ``Phi``
+with its full unscented covariance.
 """
 
 from __future__ import annotations
@@ -27,7 +31,13 @@ from __future__ import annotations
 import numpy as np
 
 from ..model.dfl import DFL
-from ..model.state import XBAR_OF_X
+from ..model.state import XBAR_OF_X, Z_POSITION, Z_YAW
+
+#: The coordinates of z the filter reads: position and velocity of each chain, yaw and yaw rate.
+MEASURED = np.array(sorted([i for p in Z_POSITION for i in (p, p + 1)] + [Z_YAW, Z_YAW + 1]))
+#: Standard deviation of a measured coordinate even without feedback noise (m, m/s; rad, rad/s):
+#: keeps ``R`` invertible, so that on noise-free feedback the filter follows the measurement.
+RESOLUTION = 1e-6
 
 
 def kalman_predict(z: np.ndarray, P: np.ndarray, A: np.ndarray, B: np.ndarray, v: np.ndarray, W: np.ndarray):
@@ -35,26 +45,30 @@ def kalman_predict(z: np.ndarray, P: np.ndarray, A: np.ndarray, B: np.ndarray, v
     return A @ z + B @ v, A @ P @ A.T + W
 
 
-def kalman_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray):
-    """Measurement update of ``y = z + noise(R)``: gain ``K = P (P + R)^-1``, ``z <- z + K (y - z)``,
-    ``P <- (I - K) P (I - K)' + K R K'`` (Joseph form: symmetric and positive under rounding)."""
-    K = np.linalg.solve((P + R).T, P.T).T
-    I_K = np.eye(len(z)) - K
-    return z + K @ (y - z), I_K @ P @ I_K.T + K @ R @ K.T
+def kalman_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray, rows: np.ndarray):
+    """Measurement update of ``y = z[rows] + noise(R)``: ``K = P S' (S P S' + R)^-1``,
+    ``z <- z + K (y - S z)``, ``P <- (I - K S) P (I - K S)' + K R K'`` (Joseph form: symmetric and
+    positive under rounding)."""
+    PS = P[:, rows]
+    K = np.linalg.solve(PS[rows] + R, PS.T).T
+    I_KS = np.eye(len(z))
+    I_KS[:, rows] -= K
+    return z + K @ (y - z[rows]), I_KS @ P @ I_KS.T + K @ R @ K.T
 
 
-def unscented_covariance(f, x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """Covariance of ``f(x + n)`` for independent noise ``n`` of standard deviations ``sigma`` on the
-    entries ``noisy`` of ``x``: the symmetric unscented transform, points ``x +- sqrt(n) sigma_j e_j``,
-    weights ``1 / 2n`` (exact for a quadratic ``f``'s covariance up to the fourth moments)."""
+def unscented(f, x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of ``f(x + n)`` for independent noise ``n`` of standard deviations ``sigma``
+    on the entries ``noisy`` of ``x``: the symmetric unscented transform, points
+    ``x +- sqrt(n) sigma_j e_j``, weights ``1 / 2n`` (the mean exact for a quadratic ``f``)."""
     n = len(noisy)
     points = np.repeat(x[None, :], 2 * n, axis=0)
     spread = np.sqrt(n) * sigma
     points[np.arange(n), noisy] += spread
     points[n + np.arange(n), noisy] -= spread
     y = np.array([f(p) for p in points])
-    d = y - y.mean(axis=0)
-    return d.T @ d / (2 * n)
+    mean = y.mean(axis=0)
+    d = y - mean
+    return mean, d.T @ d / (2 * n)
 
 
 class ChainKalman:
@@ -67,18 +81,19 @@ class ChainKalman:
         self.z: np.ndarray | None = None
         self.P: np.ndarray | None = None
 
-    def measurement_covariance(self, xbar: np.ndarray) -> np.ndarray:
-        """``R`` (14, 14): the noise of the 12 plant states carried through ``Phi`` at ``xbar``."""
-        return unscented_covariance(self.dfl.Phi, xbar, XBAR_OF_X, self._sigma_x)
+    def covariance(self, xbar: np.ndarray) -> np.ndarray:
+        """Covariance (14, 14) of ``Phi`` at the measured ``xbar`` under the feedback noise, plus the
+        :data:`RESOLUTION` floor."""
+        _, R = unscented(self.dfl.Phi, xbar, XBAR_OF_X, self._sigma_x)
+        return R + RESOLUTION**2 * np.eye(len(R))
 
     def estimate(self, xbar_measured: np.ndarray, v_held: np.ndarray) -> np.ndarray:
         """The estimate of ``z`` at this sample from the measured ``xbar`` and the input held since
         the last sample."""
-        y = self.dfl.Phi(xbar_measured)
-        R = self.measurement_covariance(xbar_measured)
+        y, R = self.dfl.Phi(xbar_measured), self.covariance(xbar_measured)
         if self.z is None or self.P is None:
             self.z, self.P = y, R
         else:
             z, P = kalman_predict(self.z, self.P, self.A, self.B, v_held, self.W)
-            self.z, self.P = kalman_update(z, P, y, R)
+            self.z, self.P = kalman_update(z, P, y[MEASURED], R[np.ix_(MEASURED, MEASURED)], MEASURED)
         return self.z.copy()

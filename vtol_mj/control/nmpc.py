@@ -38,11 +38,23 @@ parameters; each solve is first attempted hard (slacks pinned at 0), and only if
 the slacks free; it is warm started from the previous solution shifted by one sample (the last
 stage extended by one more RK4 step under the last input), primal and dual, with
 ``mu_init = 1e-6``. The first solve starts from the hover input's roll-out from ``x_0``.
+
+``nlp_solver="fatrop"`` solves the same NLP with fatrop (CasADi's ``fatrop`` plugin, the OCP structure
+detected automatically): the same cost, dynamics and safety expressions, only ordered stage by stage,
+``(x_0, u_0, s_0, x_1, ..., x_N)``, the gap-closing rows ``x_{k+1} - RK4(x_k, u_k)`` of each stage followed by
+its safety rows. fatrop's stage-wise form needs two changes: ``x_0`` is a variable, pinned to the measurement
+by its bounds, and in safety row ``k`` the position ``p_{k+1}`` is replaced by the shooting map's
+``RK4(x_k, u_k)`` (so the row depends on stage ``k`` alone; where the dynamics hold, nothing changes). The
+objective is scaled as IPOPT scales it by default (gradient-based: ``min(1, 100 / |grad f(w_0)|_inf)``). Hard,
+then soft, as above; the hard problem has no slack variables at all (IPOPT too makes the pinned slacks
+parameters). fatrop takes no dual initial guess: the warm start is the shifted plan, primal only, with
+``mu_init = 1e-3`` and bound pushes of 1e-6 (:func:`fatrop_solver`).
 """
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -55,6 +67,15 @@ from ..model.safety import barrier, condition, constraint_margin
 from ..model.state import N_U, N_X
 from ..model.vehicle import GRAVITY, VehiclePreset
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
+
+#: The NLP solvers of :class:`Nmpc`: IPOPT (general sparse), fatrop (stage-wise, structure exploiting).
+NLP_SOLVERS = ("ipopt", "fatrop")
+#: IPOPT's ``nlp_scaling_max_gradient``: the fatrop variant scales its objective as IPOPT does by default.
+OBJECTIVE_MAX_GRADIENT = 100.0
+#: fatrop's return flags (``stats()["fatrop"]["return_flag"]``, its ``IpSolverReturnFlag``), by value.
+FATROP_FLAGS = ("Success", "MaxIterExceeded", "StopAtTinyStep", "StopAtAcceptablePoint", "LocalInfeasibility",
+                "FeasiblePointFound", "DivergingIterates", "ErrorInStepComputation", "InvalidOption",
+                "InternalError", "Unknown")  # fmt: skip
 
 #: Bound on |roll| and |pitch| [rad] of every predicted state: away from the Euler singularity at pi/2.
 MAX_TILT = 1.2
@@ -106,8 +127,64 @@ def _shift(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
     return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in blocks])
 
 
+def _stage_order(N: int, o: int, slack: bool) -> tuple[np.ndarray, np.ndarray]:
+    """fatrop's stage order ``(x_0, u_0, s_0, x_1, ..., u_{N-1}, s_{N-1}, x_N)`` (without the ``s_k`` unless
+    ``slack``) as indices into ``(x_0, vec(X), vec(U), s)``, and ``(gap_0, rows_0, ..., gap_{N-1}, rows_{N-1})``
+    as indices into ``(vec(dynamics), rows)``: the IPOPT variant's layout, the measured x_0 in front."""
+    x = [N_X * k + np.arange(N_X) for k in range(N + 1)]
+    u = [N_X * (N + 1) + N_U * k + np.arange(N_U) for k in range(N)]
+    s = [N_X * (N + 1) + N_U * N + o * k + np.arange(o if slack else 0) for k in range(N)]
+    z = np.concatenate([i for k in range(N) for i in (x[k], u[k], s[k])] + [x[N]])
+    g = np.concatenate([i for k in range(N) for i in (N_X * k + np.arange(N_X), N_X * N + o * k + np.arange(o))])
+    return z, g
+
+
+def fatrop_solver(
+    name: str, nlp: dict, equality: np.ndarray, *, tol: float, max_iter: int, **options: Any
+) -> ca.Function:
+    """A CasADi ``nlpsol`` on fatrop, quiet, its OCP structure detected from the stage-ordered ``nlp``.
+
+    ``equality`` flags the gap-closing rows ``x_{k+1} - F(x_k, u_k)`` of ``nlp["g"]``. fatrop takes no
+    dual initial guess, so a warm start is primal only: ``mu_init = 1e-3`` (fatrop's default 0.1 costs
+    5 iterations a sample in closed loop, 1e-6 strays to another local solution from an unsafe start)
+    and bound pushes of 1e-6 (measured on the paper's task, N = 20, 10). ``options``: further fatrop
+    options, overriding these.
+    """
+    fatrop: dict[str, Any] = {"print_level": 0, "tol": tol, "max_iter": max_iter, "mu_init": 1e-3,
+                              "bound_push": 1e-6, "bound_frac": 1e-6, **options}  # fmt: skip
+    opts: dict[str, Any] = {"structure_detection": "auto", "equality": [bool(e) for e in equality],
+                            "print_time": False, "fatrop": fatrop}  # fmt: skip
+    return ca.nlpsol(name, "fatrop", nlp, opts)
+
+
+class _FatropOcp:
+    """The NLP in ``z = (x_0, vec(X), vec(U), s)`` with cost ``cost`` and constraints ``g`` (the IPOPT
+    layout's rows), on fatrop in stage order (:func:`_stage_order`), the objective scaled as IPOPT does."""
+
+    def __init__(self, cost: ca.SX, g: ca.SX, z: ca.SX, p: ca.SX, N: int, o: int, slack: bool, options: dict):
+        self.z_order, self.g_order = _stage_order(N, o, slack)
+        w, scale = z[self.z_order], ca.SX.sym("scale")
+        self.cost_gradient = ca.Function("grad_f", [w, p], [ca.gradient(cost, w)])
+        nlp = {"x": w, "p": ca.vertcat(p, scale), "f": scale * cost, "g": g[self.g_order]}
+        self.solver = fatrop_solver("nmpc", nlp, self.g_order < N * N_X, **options)
+
+    def __call__(self, z0: np.ndarray, lbz: np.ndarray, ubz: np.ndarray, p: np.ndarray, lbg: np.ndarray,
+                 ubg: np.ndarray) -> tuple[np.ndarray, dict]:  # fmt: skip
+        """Solve from ``z0`` within ``lbz, ubz`` (all in the ``z`` layout); the solution in that layout (0 for
+        the slacks of the hard problem) and the statistics."""
+        zo, go = self.z_order, self.g_order
+        w0 = z0[zo]
+        # IPOPT's default gradient-based objective scaling (max gradient 100 at the initial point): fatrop has none.
+        gradient = float(np.max(np.abs(np.asarray(self.cost_gradient(w0, p)))))
+        scale = OBJECTIVE_MAX_GRADIENT / gradient if gradient > OBJECTIVE_MAX_GRADIENT else 1.0
+        sol = self.solver(x0=w0, p=np.append(p, scale), lbx=lbz[zo], ubx=ubz[zo], lbg=lbg[go], ubg=ubg[go])
+        z = np.zeros(len(z0))
+        z[zo] = np.asarray(sol["x"]).ravel()
+        return z, self.solver.stats()
+
+
 class Nmpc:
-    """NMPC-DCBF: multiple shooting, RK4, IPOPT through CasADi (see the module docstring).
+    """NMPC-DCBF: multiple shooting, RK4, IPOPT (or fatrop) through CasADi (see the module docstring).
 
     Parameters
     ----------
@@ -121,9 +198,13 @@ class Nmpc:
     rk4_steps : int
         RK4 sub-steps per sample.
     tol, max_iter : float, int
-        IPOPT's ``tol`` and ``max_iter``.
+        The NLP solver's ``tol`` and ``max_iter``.
     ipopt_options : dict, optional
         Further IPOPT options (without the ``ipopt.`` prefix), overriding the defaults.
+    nlp_solver : str
+        ``ipopt`` or ``fatrop`` (:data:`NLP_SOLVERS`; the module docstring).
+    fatrop_options : dict, optional
+        Further fatrop options (without the ``fatrop.`` prefix), overriding those of :func:`fatrop_solver`.
     """
 
     def __init__(
@@ -136,7 +217,12 @@ class Nmpc:
         tol: float = 1e-6,
         max_iter: int = 100,
         ipopt_options: dict | None = None,
+        nlp_solver: str = "ipopt",
+        fatrop_options: dict | None = None,
     ):
+        if nlp_solver not in NLP_SOLVERS:
+            raise ValueError(f"nlp_solver must be one of {', '.join(NLP_SOLVERS)}, not {nlp_solver!r}")
+        self.nlp_solver = nlp_solver
         self.vehicle, self.problem = vehicle, problem
         self.N, self.o = N, o = problem.horizon, problem.spheres.count
         self.delta = problem.delta
@@ -166,7 +252,8 @@ class Nmpc:
             + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2))
             + 0.5 * problem.slack_penalty * ca.sumsqr(s)
         )
-        dynamics = X - self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)
+        shot = self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)  # RK4(x_k, u_k), k = 0..N-1
+        dynamics = X - shot
         path = np.array([[x0[i] for i in range(3)]] + [[X[i, k] for i in range(3)] for k in range(N)], dtype=object)
         H = barrier(path, problem.spheres)  # (N+1, o) of SX: p_0..p_N
         rows = [
@@ -175,13 +262,6 @@ class Nmpc:
             for k in range(N)
             for j in range(o)
         ]
-        nlp = {
-            "x": ca.vertcat(ca.vec(X), ca.vec(U), s),
-            "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)),
-            "f": cost,
-            "g": ca.vertcat(ca.vec(dynamics), *rows),
-        }
-
         x_lo, x_hi = np.full(N_X, -np.inf), np.full(N_X, np.inf)
         x_lo[list(X_OUTPUT)], x_hi[list(X_OUTPUT)] = problem.z_lo[:4], problem.z_hi[:4]
         x_lo[3:5], x_hi[3:5] = -MAX_TILT, MAX_TILT
@@ -190,8 +270,30 @@ class Nmpc:
         g_bounds = {"lbg": np.zeros(N * (N_X + o)), "ubg": np.concatenate([np.zeros(N * N_X), np.full(N * o, np.inf)])}
         self._soft = dict(lbx=lbx, ubx=ubx, **g_bounds)
         self._hard = dict(lbx=lbx, ubx=np.concatenate([ubx[: N * (N_X + N_U)], np.zeros(N * o)]), **g_bounds)
-        self._solver = ipopt_solver("nmpc", nlp, tol=tol, max_iter=max_iter, hessian_approximation="exact",
-                                    **(ipopt_options or {}))  # fmt: skip
+        if nlp_solver == "ipopt":
+            nlp = {
+                "x": ca.vertcat(ca.vec(X), ca.vec(U), s),
+                "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)),
+                "f": cost,
+                "g": ca.vertcat(ca.vec(dynamics), *rows),
+            }
+            self._solver = ipopt_solver("nmpc", nlp, tol=tol, max_iter=max_iter, hessian_approximation="exact",
+                                        **(ipopt_options or {}))  # fmt: skip
+        else:
+            # The same expressions in stage order, x_0 a variable (pinned to the measurement by its bounds). Row
+            # k couples p_k and p_{k+1}; fatrop's stage k sees only (x_k, u_k, s_k): p_{k+1} = RK4(x_k, u_k) there.
+            staged = [ca.substitute(ca.vertcat(*rows[k * o : (k + 1) * o]), X[:, k], shot[:, k]) for k in range(N)]
+            z, p = ca.vertcat(x0, ca.vec(X), ca.vec(U), s), ca.vertcat(p_goal, psi_goal, ca.vec(P))
+            g = ca.vertcat(ca.vec(dynamics), *(staged if o else []))
+            options = dict(tol=tol, max_iter=max_iter, **(fatrop_options or {}))
+            # Two solvers of fixed structure: CasADi rebuilds its fatrop solver when the split into equalities and
+            # inequalities changes (as pinning the slacks by their bounds would), and the rebuilt one then solves as
+            # with fatrop's default tol 1e-8 (casadi 3.8.2, measured). Hard: no slacks (IPOPT makes them parameters).
+            no_slack = ca.SX.zeros(N * o)
+            self._fatrop = (
+                _FatropOcp(ca.substitute(cost, s, no_slack), ca.substitute(g, s, no_slack), z, p, N, o, False, options),
+                _FatropOcp(cost, g, z, p, N, o, True, options),
+            )
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -226,21 +328,23 @@ class Nmpc:
         x_guess, u_guess = self._guess(x0)
         params = np.concatenate([x0, goal_position, [goal_yaw], self.terminal_weight(goal_yaw).ravel()])
         w0 = np.concatenate([x_guess.ravel(), u_guess.ravel(), np.zeros(N * o)])
-        sol, stats = self._call(w0, params, self._hard)
-        iterations, used_slack = int(stats["iter_count"]), stats["return_status"] not in IPOPT_SOLVED
+        sol, stats = self._call(w0, params, soft=False)
+        iterations, used_slack = int(stats["iter_count"]), not self._solved(stats)
         if used_slack:
             path = np.vstack([x0, x_guess])[:, :3]
             s0 = np.maximum(-constraint_margin(path, pr.spheres, pr.safety, pr.gamma) / (2.0 * pr.spheres.radii), 0.0)
-            sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, self._soft)
+            sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, soft=True)
             iterations += int(stats["iter_count"])
         w = np.asarray(sol["x"]).ravel()
-        ok = stats["return_status"] in IPOPT_SOLVED and bool(np.all(np.isfinite(w)))
+        ok = self._solved(stats) and bool(np.all(np.isfinite(w)))
         if ok:
             # IPOPT relaxes bounds by 1e-8 relative (bound_relax_factor): clip to what the actuators apply.
             u = np.clip(w[N * N_X : N * (N_X + N_U)].reshape(N, N_U), *self.ctrl_range.T)
             slack = np.maximum(w[N * (N_X + N_U) :].reshape(N, o), 0.0) if used_slack else np.zeros((N, o))
-            lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-            self._multipliers = {"lam_x0": _shift(lam_x, (N_X, N_U, o), N), "lam_g0": _shift(lam_g, (N_X, o), N)}
+            if self.nlp_solver == "ipopt":  # fatrop takes no dual initial guess
+                lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+                self._multipliers = {"lam_x0": _shift(lam_x, (N_X, N_U, o), N),
+                                     "lam_g0": _shift(lam_g, (N_X, o), N)}  # fmt: skip
         else:  # keep the shifted plan, clipped to the input bounds
             u, slack, self._multipliers = np.clip(u_guess, *self.ctrl_range.T), np.zeros((N, o)), {}
         x = self.rollout(x0, u)
@@ -248,12 +352,33 @@ class Nmpc:
         out = x[1:, list(X_OUTPUT)]
         bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
         violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))
-        status, elapsed = stats["return_status"], time.perf_counter() - t0
+        status, elapsed = self._status(stats), time.perf_counter() - t0
         plan = Plan(u, slack, margin, violation, status, iterations, 0, elapsed, ok, x=x, softened=used_slack)
         self.previous = plan
         return plan
 
-    def _call(self, w0: np.ndarray, params: np.ndarray, bounds: dict) -> tuple[dict, dict]:
-        sol = self._solver(x0=w0, p=params, **bounds, **self._multipliers)
-        stats = ipopt_stats(self._solver)
-        return sol, stats
+    def _call(self, w0: np.ndarray, params: np.ndarray, soft: bool) -> tuple[dict, dict]:
+        """One solve of the hard or the soft problem from ``w0`` (the layout ``X, U, s``); the solution ``x`` in
+        that layout."""
+        bounds = self._soft if soft else self._hard
+        if self.nlp_solver == "ipopt":
+            sol = self._solver(x0=w0, p=params, **bounds, **self._multipliers)
+            return sol, ipopt_stats(self._solver)
+        x0 = params[:N_X]  # fatrop: a variable, pinned by its bounds
+        z, stats = self._fatrop[soft](np.concatenate([x0, w0]), np.concatenate([x0, bounds["lbx"]]),
+                                      np.concatenate([x0, bounds["ubx"]]), params[N_X:], bounds["lbg"],
+                                      bounds["ubg"])  # fmt: skip
+        return {"x": z[N_X:]}, stats
+
+    def _solved(self, stats: dict) -> bool:
+        """Whether a solve's ``stats`` tell a usable solution."""
+        if self.nlp_solver == "ipopt":
+            return stats["return_status"] in IPOPT_SOLVED
+        return bool(stats["success"])
+
+    def _status(self, stats: dict) -> str:
+        """The solver's word: IPOPT's return status, or fatrop's return flag by name."""
+        if self.nlp_solver == "ipopt":
+            return stats["return_status"]
+        flag = int(stats["fatrop"]["return_flag"])
+        return f"fatrop {FATROP_FLAGS[flag] if 0 <= flag < len(FATROP_FLAGS) else flag}"

@@ -50,10 +50,10 @@ def _cbfqp(problem: MpcProblem, fast_path: FastPath) -> Any:
     return CbfQp(problem)
 
 
-def _nmpc(vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray) -> Any:
+def _nmpc(vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray, nlp_solver: str = "fatrop") -> Any:
     from .nmpc import Nmpc
 
-    return Nmpc(vehicle, problem, ctrl_range)
+    return Nmpc(vehicle, problem, ctrl_range, nlp_solver=nlp_solver)
 
 
 #: The cascade's built-in planners of ``v``: factories of a problem and the fast path's settings (the
@@ -176,6 +176,7 @@ def controller_for(
     search_dir: str | Path | None = None,
     fast_path: FastPath | None = None,
     estimator: ChainKalman | None = None,
+    nlp_solver: str = "fatrop",
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's
     planner reads instead of the measured ``z`` (a direct controller reads the measured state)."""
@@ -186,7 +187,7 @@ def controller_for(
         problem=problem, obstacles=obstacles, goal_position=goal_position, goal_yaw=goal_yaw, start_yaw=start_yaw
     )
     if name in DIRECT:
-        nmpc = DIRECT[name](vehicle, problem, ctrl_range)
+        nmpc = DIRECT[name](vehicle, problem, ctrl_range, nlp_solver)
         return Direct(
             dfl,
             lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW]),

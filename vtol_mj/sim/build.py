@@ -49,6 +49,21 @@ def constrained_spheres(sc: Scenario, scene: Scene) -> tuple[float, Spheres]:
     return inflation, Spheres(sc.spheres.centers, sc.spheres.radii + inflation)
 
 
+def max_slack_for(sc: Scenario, scene: Scene) -> float:
+    """``controller.max_slack``, by default the vehicle's bounding radius less its hull's radius.
+
+    Slack ``s`` on a scaled safety row lets the planned centre of mass enter the constrained sphere
+    (the obstacle grown by the bounding radius) by about ``s``: the airframe's bounding sphere then
+    overlaps the obstacle by ``s``. Up to the bounding radius less the hull's, only the arms and rotors
+    can reach the obstacle — and only when they point at it; beyond, the hull itself would. So a plan
+    may never plan the hull into the obstacle (0.315 m for the paper's vehicle). The noise is not taken off
+    this limit: a smaller limit hands more samples to the fallback chain's braking links and was
+    measured to collide more (README: campaigns), the estimator is the remedy."""
+    if sc.controller.max_slack is not None:
+        return sc.controller.max_slack
+    return scene.bounding_radius - scene.core_radius
+
+
 def problem_for(sc: Scenario, scene: Scene | None = None) -> MpcProblem:
     """The scenario's :class:`~vtol_mj.model.problem.MpcProblem` (obstacles inflated as flown)."""
     return build_problem(sc.controller.mpc_settings(), constrained_spheres(sc, scene or scene_for(sc))[1])
@@ -93,10 +108,11 @@ def build(sc: Scenario) -> Setup:
         goal_position=sc.goal.position,
         goal_yaw=sc.goal.yaw,
         start_yaw=sc.start.yaw,
-        max_slack=sc.controller.max_slack,
+        max_slack=max_slack_for(sc, scene),
         search_dir=sc.source_dir or None,
         fast_path=sc.controller.fast_path(),
         estimator=estimator_for(sc, problem, dfl_for(vehicle)),
+        nlp_solver=sc.controller.nlp_solver,
     )
     if sc.estimator.kind != "none" and not isinstance(controller, Cascade):
         raise ScenarioError(f"estimator.kind: {sc.estimator.kind!r} filters z for the cascade; "

@@ -86,8 +86,9 @@ class Controller(_Section):
     #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]).
     noise_margin: NonNegative = 0.0
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
-    #: it (vtol_mj.control.fallback); inf = only failed solves fall back. 0.3 m: see the README (campaigns).
-    max_slack: Annotated[float, Field(gt=0)] = 0.3
+    #: it (vtol_mj.control.fallback); inf = only failed solves fall back. Default: the vehicle's
+    #: bounding radius less its hull's (vtol_mj.sim.build.max_slack_for; README: the slack rule).
+    max_slack: Annotated[float, Field(gt=0)] | None = None
     #: The fast path (solver = "osqp"): the QP library of each convexification, the cap on
     #: convexification iterations per sample, the wall-time budget of a sample's iterations [s]
     #: (default none: a cut depends on the machine, and a run's path would too), and whether a plan
@@ -97,6 +98,9 @@ class Controller(_Section):
     scp_iterations: Annotated[int, Field(ge=1, le=50)] = FastPath.scp_iterations
     time_budget: Annotated[float, Field(gt=0)] = FastPath.time_budget
     exact_fallback: bool = FastPath.exact_fallback
+    #: The NLP solver of the nmpc baseline: fatrop (structure exploiting, the faster one here: README,
+    #: performance) or ipopt.
+    nlp_solver: Literal["fatrop", "ipopt"] = "fatrop"
 
     @model_validator(mode="after")
     def _bounds_ordered(self):

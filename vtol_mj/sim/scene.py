@@ -60,6 +60,7 @@ class Scene:
     spheres: Spheres  # the real obstacles (centres, radii)
     bounding_radius: float  # radius about the CoM enclosing every vehicle collision geom [m]
     vehicle_body: int  # MuJoCo body id of the airframe (its mass, inertia and centre of mass)
+    core_radius: float  # radius about the CoM enclosing the collision geom nearest the CoM (the hull) [m]
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -125,5 +126,6 @@ def compose(
     )
     obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(spheres.count)], dtype=int)
     com = m.body_ipos[body]
-    bounding = float(max(np.linalg.norm(m.geom_pos[g] - com) + m.geom_rbound[g] for g in vehicle_geoms))
-    return Scene(arena, physics, vehicle_geoms, obstacle_geoms, spheres, bounding, body)
+    reach = {int(g): float(np.linalg.norm(m.geom_pos[g] - com) + m.geom_rbound[g]) for g in vehicle_geoms}
+    core = int(min(vehicle_geoms, key=lambda g: np.linalg.norm(m.geom_pos[g] - com)))
+    return Scene(arena, physics, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), body, reach[core])

@@ -27,28 +27,33 @@ from ..sim.scenario import Scenario, from_dict, with_overrides
 METHODS = ("osqp", "ipopt", "nmpc", "cbf-qp")
 HORIZONS = (10, 20, 40)
 OBSTACLE_COUNTS = (1, 4, 16)
-#: The fast path's QP solvers: the default one runs in every ``osqp`` row, the others beside it.
-QP_SOLVERS = ("daqp", "osqp")
+#: The inner solvers a method may run on, the scenario's default first: the fast path's QP solver
+#: (``controller.qp_solver``) and the NMPC's NLP solver (``controller.nlp_solver``). The default runs
+#: in every row of its method, the others beside it at N = 20.
+INNER = {"osqp": ("qp_solver", ("daqp", "osqp")), "nmpc": ("nlp_solver", ("fatrop", "ipopt"))}
 
 
 class Row(NamedTuple):
-    """One bench run: a method (``controller.solver``), N, the obstacle count, and for the fast path
-    optionally another QP solver than the scenario's (``controller.qp_solver``)."""
+    """One bench run: a method (``controller.solver``), N, the obstacle count, and optionally another
+    inner solver than the scenario's (:data:`INNER`)."""
 
     method: str
     horizon: int
     obstacles: int
-    qp_solver: str | None = None
+    inner: str | None = None
 
     @property
     def label(self) -> str:
-        return self.method if self.qp_solver is None else f"{self.method} (QP {self.qp_solver})"
+        if self.inner is None:
+            return self.method
+        kind = "QP" if INNER[self.method][0] == "qp_solver" else "NLP"
+        return f"{self.method} ({kind} {self.inner})"
 
 
-#: ``--quick``: the fast path against both baselines and with the other QP solver at N = 20 with one
-#: obstacle, and the two growth ratios of the fast path.
+#: ``--quick``: the fast path against both baselines and each with its other inner solver at N = 20
+#: with one obstacle, and the two growth ratios of the fast path.
 QUICK = (Row("osqp", 20, 1), Row("osqp", 20, 1, "osqp"), Row("ipopt", 20, 1), Row("nmpc", 20, 1),
-         Row("cbf-qp", 20, 1), Row("osqp", 40, 1), Row("osqp", 20, 16))  # fmt: skip
+         Row("nmpc", 20, 1, "ipopt"), Row("cbf-qp", 20, 1), Row("osqp", 40, 1), Row("osqp", 20, 16))  # fmt: skip
 PACKAGES = ("vtol-mj", "mujoco", "dm-control", "numpy", "scipy", "casadi", "osqp", "mcap", "rerun-sdk")
 
 
@@ -90,7 +95,7 @@ def rows_to_run(quick: bool, extra: tuple[str, ...] = ()) -> list[Row]:
     for o in OBSTACLE_COUNTS:
         for n in HORIZONS:
             rows += [Row(m, n, o) for m in METHODS if m not in SINGLE_STEP]
-        rows += [Row("osqp", 20, o, qp) for qp in QP_SOLVERS[1:]]
+        rows += [Row(m, 20, o, inner) for m, (_, solvers) in INNER.items() for inner in solvers[1:]]
         rows += [Row(m, 20, o) for m in (*SINGLE_STEP, *extra)]
     return rows
 
@@ -104,18 +109,20 @@ def measure(base: Scenario, row: Row) -> dict[str, Any]:
     """One bench row: a closed-loop run and its timing and safety figures."""
     from ..sim.runner import run
 
-    method, horizon, obstacles, qp = row
+    method, horizon, obstacles, inner = row
     sc = with_overrides(obstacle_field(base, obstacles), solver=method, horizon=horizon)
-    if qp is not None:
+    if inner is not None:
+        field = INNER[method][0]
         data = sc.model_dump(mode="python")
-        data["controller"]["qp_solver"] = qp
-        sc = from_dict(data, f"{sc.name} with qp_solver {qp}", sc.source_text, sc.source_dir)
+        data["controller"][field] = inner
+        sc = from_dict(data, f"{sc.name} with {field} {inner}", sc.source_text, sc.source_dir)
     result = run(sc)
     s, tr = result.summary, result.trace
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
         "method": row.label,
         "qp_solver": sc.controller.qp_solver if method == "osqp" else None,
+        "nlp_solver": sc.controller.nlp_solver if method == "nmpc" else None,
         "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
         "obstacles": obstacles,
         "outcome": s.outcome.value,

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from . import executor
+from . import campaign, executor
 
 #: Distance from the straight start-goal line that counts as "deviating" [m].
 DEVIATION = 0.1
@@ -25,7 +25,10 @@ DEVIATION = 0.1
 BACKEND_TOLERANCE = 0.02
 SOLVERS = ("osqp", "ipopt")
 NOISE_VARIANCE = 0.05
+#: Seeds of the noisy runs in the figures (c), (d).
 NOISE_SEEDS = (0, 1, 2)
+#: The noise claim's campaign starts at this seed (its seeds are not the figure's).
+CAMPAIGN_FIRST_SEED = 1000
 
 
 @dataclass(frozen=True)
@@ -286,8 +289,32 @@ def figures(results: list[dict[str, Any]], scenario, inflation: float, out: Path
 
 
 # -- claims -------------------------------------------------------------------------------------
-def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool, str, str]]:
-    """(claim, reproduced, evidence, why not) for each claim of the paper, on one solver's runs."""
+def _robustness_claim(c: dict[str, Any]) -> tuple[str, bool, str, str]:
+    """The noise claim from a Monte Carlo campaign (:mod:`vtol_mj.studies.campaign`): reproduced when the
+    failure rate's (collision or abort) exact 95 % upper bound is at most the campaign's bound."""
+    quick = " (a --quick campaign: fewer seeds than a claim needs)" if c["runs"] < campaign.DEFAULT_SEEDS else ""
+    evidence = (
+        f"{c['runs']} seeds {c['seeds'][0]}:{c['seeds'][1]}{quick}: {c['collided']} collided, {c['aborted']} aborted; "
+        f"failure rate {c['failure_rate']:.4f} (95 % upper {c['failure_rate_upper95']:.4f}, bound "
+        f"{c['failure_bound']}); geometric clearance min / 1 % / 5 % / median "
+        f"{c['min_geometric_clearance.min']:.3f} / {c['min_geometric_clearance.q01']:.3f} / "
+        f"{c['min_geometric_clearance.q05']:.3f} / {c['min_geometric_clearance.median']:.3f} m"
+    )
+    why = (
+        ""
+        if c["robust"]
+        else f"collided seeds {c['collided_seeds'][:20]}, aborted seeds {c['aborted_seeds'][:20]}: the failure rate's "
+        f"upper bound {c['failure_rate_upper95']:.4f} exceeds {c['failure_bound']} (campaign_clearance.png, "
+        f"campaign_worst.png: seed {c['worst_seed']})"
+    )
+    return (f"Robust to Gaussian feedback noise of variance {c['noise_variance']}", bool(c["robust"]), evidence, why)
+
+
+def _claims(
+    entries: list[dict[str, Any]], solver: str, noise: dict[str, Any] | None = None
+) -> list[tuple[str, bool, str, str]]:
+    """(claim, reproduced, evidence, why not) for each claim of the paper, on one solver's runs; the noise
+    claim from the ``noise`` campaign's summary when it ran on this solver."""
     by = {e["variant"]: e for e in entries if e["solver"] == solver}
     out = []
 
@@ -371,17 +398,8 @@ def _claims(entries: list[dict[str, Any]], solver: str) -> list[tuple[str, bool,
             )
         )
     noisy = [by[f"cbf-N20-g0.1-noise-s{s}"] for s in NOISE_SEEDS]
-    ok = all(e["contacts"] == 0 and e["min_geometric_clearance"] > 0 for e in noisy)
-    out.append(
-        (
-            f"Robust to Gaussian feedback noise of variance {NOISE_VARIANCE}",
-            ok,
-            f"{len(noisy)} seeds: contacts {[e['contacts'] for e in noisy]}, min centre clearance "
-            f"{min(e['min_center_clearance'] for e in noisy):.3f} m, min geometric clearance "
-            f"{min(e['min_geometric_clearance'] for e in noisy):.3f} m",
-            "" if ok else "; ".join(fate(f"cbf-N20-g0.1-noise-s{s}") for s in NOISE_SEEDS),
-        )
-    )
+    if noise is not None and noise["solver"] == solver:
+        out.append(_robustness_claim(noise))
     free = by["cbf-N20-g0.1"]
     ok = free["final_position_error"] < 0.05 and free["time_to_goal"] is not None
     out.append(
@@ -437,12 +455,36 @@ def _backend_rows(entries):
     return by
 
 
-def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, solvers=SOLVERS) -> dict[str, Any]:
-    """Figures, report.json and REPORT.md from the runs."""
+def run_campaign(scenario, seeds: int, *, workers: int | None = None, progress=None) -> tuple[dict[str, Any], list]:
+    """The noise claim's campaign: the base scenario at :data:`NOISE_VARIANCE` on the fast path, seeds
+    ``CAMPAIGN_FIRST_SEED`` onwards (disjoint from the figure's :data:`NOISE_SEEDS`); its summary and rows."""
+    from ..sim.scenario import with_overrides
+
+    base = with_overrides(scenario, solver="osqp", noise_var=NOISE_VARIANCE)
+    seed_range = range(CAMPAIGN_FIRST_SEED, CAMPAIGN_FIRST_SEED + seeds)
+    rows, wall = campaign.run(base, seed_range, workers=workers or os.cpu_count() or 1,
+                              on_row=(lambda _: progress()) if progress else None)  # fmt: skip
+    summary = campaign.summarize(rows, wall)
+    summary.update({"solver": "osqp", "noise_variance": NOISE_VARIANCE})
+    return summary, rows
+
+
+def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, solvers=SOLVERS,
+          noise_campaign: tuple[dict[str, Any], list] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Figures, report.json and REPORT.md from the runs (and the noise campaign's summary and rows)."""
+    from ..sim.runner import run
+    from ..sim.scenario import with_overrides
+
     out.mkdir(parents=True, exist_ok=True)
     entries = [r["entry"] for r in results]
     figures(results, scenario, inflation, out, solver=solvers[0])
-    claims = {solver: _claims(entries, solver) for solver in solvers}
+    summary = None
+    if noise_campaign is not None:
+        summary, rows = noise_campaign
+        worst = run(with_overrides(scenario, solver=summary["solver"], noise_var=NOISE_VARIANCE,
+                                   seed=summary["worst_seed"]))  # fmt: skip
+        campaign.figures(rows, worst, scenario, out, f"noise variance {NOISE_VARIANCE}, fast path")
+    claims = {solver: _claims(entries, solver, summary) for solver in solvers}
     rows = _backend_rows(entries)
     agree = None
     if len(solvers) > 1:
@@ -476,6 +518,7 @@ def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, 
             for s, cl in claims.items()
         },
         "backends_agree": agree,
+        "noise_campaign": summary,
     }
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
     (out / "REPORT.md").write_text(_markdown(report, rows, solvers, inflation))
@@ -502,6 +545,24 @@ def _markdown(report, rows, solvers, inflation) -> str:
             lines += [f"Where physics disagrees ({solver}):", ""]
             lines += [f"- *{c['claim']}*: {c['why_not']}" for c in misses]
             lines.append("")
+    c = report["noise_campaign"]
+    if c:
+        lines += [
+            f"## Noise campaign ({c['solver']}, variance {c['noise_variance']})",
+            "",
+            "| seeds | collided | aborted | failure rate (95 % upper) | geometric clearance min / 1 % / 5 % / "
+            "median [m] | final error median / 95 % [m] | near goal (<= 0.5 m) | runs/min |",
+            "|" + " --- |" * 8,
+            f"| {c['seeds'][0]}:{c['seeds'][1]} | {c['collided']} | {c['aborted']} | {c['failure_rate']:.4f} "
+            f"({c['failure_rate_upper95']:.4f}) | {c['min_geometric_clearance.min']:.3f} / "
+            f"{c['min_geometric_clearance.q01']:.3f} / {c['min_geometric_clearance.q05']:.3f} / "
+            f"{c['min_geometric_clearance.median']:.3f} | {c['final_position_error.median']:.3f} / "
+            f"{c['final_position_error.q95']:.3f} | {c['near_goal_rate']:.3f} | {c['runs_per_minute']:.0f} |",
+            "",
+            f"Robust means: the failure rate's exact (Clopper-Pearson) 95 % upper bound is at most "
+            f"{c['failure_bound']}. Worst run: seed {c['worst_seed']} (campaign_worst.png).",
+            "",
+        ]
     agree = report["backends_agree"]
     if agree:
         worst = sorted(agree["gaps"].items(), key=lambda kv: -kv[1])[:5]
@@ -545,7 +606,8 @@ def _markdown(report, rows, solvers, inflation) -> str:
     lines += [
         "",
         "Figures: fig1a.png (N, gamma pairs), fig1b.png (CBF vs ED), fig1c.png (noise), "
-        "fig1d.png (x, y errors), fig1e.png (distance to the obstacle).",
+        "fig1d.png (x, y errors), fig1e.png (distance to the obstacle); campaign_clearance.png (the noise "
+        "campaign's clearance histogram), campaign_worst.png (its worst run).",
         "",
     ]
     return "\n".join(lines)

@@ -212,32 +212,42 @@ def _float(v: Any) -> float:
 def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per configuration (in ``configs`` order, those with at least one run).
 
-    ``collided``: outcome ``collided`` or any contact; the collision rate's 95 % upper bound is
-    the exact Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over
-    the runs' minimum clearances; step times: the median of the runs' medians and the largest
-    p95 / p99 / max.
+    ``collided``: outcome ``collided`` or any contact; ``failed``: collided or aborted (an abort is a
+    crash: the vehicle flown into the singularity). Rates count the runs that ran (``invalid`` rows,
+    scenarios that could not be flown, are counted apart); their 95 % upper bounds are the exact
+    Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over the runs'
+    minimum clearances; step times: the median of the runs' medians and the largest p95 / p99 / max.
     """
     from scipy.stats import binomtest
 
     out = []
     for config in configs:
         cid = config_id(config)
-        mine = [r for r in rows if r["config"] == cid]
+        every = [r for r in rows if r["config"] == cid]
+        mine = [r for r in every if r["outcome"] != "invalid"]
         if not mine:
             continue
         n = len(mine)
         collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)
+        aborted = sum(r["outcome"] == "aborted" for r in mine)
         reached = sum(r["outcome"] == "reached" for r in mine)
-        ci = binomtest(collided, n).proportion_ci(confidence_level=0.95, method="exact")
+
+        def upper95(k: int, n: int = n) -> float:
+            return float(binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact").high)
+
         agg = {
             "config": cid,
             **config,
             "runs": n,
+            "invalid": len(every) - n,
             "collided": collided,
             "collision_rate": collided / n,
-            "collision_rate_upper95": float(ci.high),
+            "collision_rate_upper95": upper95(collided),
+            "aborted": aborted,
+            "failed": collided + aborted,
+            "failure_rate": (collided + aborted) / n,
+            "failure_rate_upper95": upper95(collided + aborted),
             "success_rate": reached / n,
-            "aborted": sum(r["outcome"] == "aborted" for r in mine),
         }
         for metric in ("min_center_clearance", "min_geometric_clearance"):
             vals = np.array([_float(r.get(metric)) for r in mine])
