@@ -26,7 +26,7 @@ METRICS = ("min_center_clearance", "min_geometric_clearance")
 #: gain moved seed 1's clearance by 2.2 cm, OSQP's eps 1e-6 -> 1e-7 moved seed 0's by 0.9 m. Their
 #: golden values are recorded for information and their safety (no contact, positive clearance, the
 #: outcome) is checked; the clearance *distribution* under noise is a campaign's to measure.
-SAMPLE_PATHS = ("paper-cbf-noise-s1-osqp",)
+SAMPLE_PATHS = ("paper-cbf-noise-s1-osqp", "paper-robust-s1-osqp")
 
 #: case name -> (scenario file, overrides, slow)
 CASES: dict[str, tuple[str, dict, bool]] = {
@@ -36,6 +36,7 @@ CASES: dict[str, tuple[str, dict, bool]] = {
     "paper-ed-ipopt": ("paper-ed.toml", {"solver": "ipopt"}, True),
     "paper-cbf-N10-g0.05-osqp": ("paper.toml", {"horizon": 10, "gamma": 0.05}, False),
     "paper-cbf-noise-s1-osqp": ("paper.toml", {"noise_var": 0.05, "seed": 1}, True),
+    "paper-robust-s1-osqp": ("paper-robust.toml", {"seed": 1}, True),
     "offset-cbf-osqp": ("offset.toml", {}, False),
     "multi-cbf-osqp": ("multi.toml", {}, False),
     "multi-ed-osqp": ("multi.toml", {"safety": "ed"}, False),
