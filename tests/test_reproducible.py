@@ -27,7 +27,7 @@ def _summary(tmp_path: Path, name: str, **env: str) -> dict:
         "--noise-var",
         "0.05",
         "--seed",
-        "3",
+        "4",
         "--duration",
         "6",
         "--json",
