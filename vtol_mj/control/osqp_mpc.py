@@ -174,7 +174,6 @@ class _DaqpQP:
         self.nv, self.max_iter, self.eps = nv, max_iter, eps
         self.soft = slack_weight is not None
         self.weight = slack_weight
-        self.ns = n_safe + n_lin if self.soft else 0
         self.linear, self.H, self.n_safe = linear, H, n_safe
         self._safe_rows, self._safe_cols = safety_pattern(N, o)
         self.full = self._model(np.vstack([linear, np.zeros((n_safe, nv))]))
@@ -396,9 +395,11 @@ class OsqpMpc:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
         return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
 
-    def linear_cost(self, z0: np.ndarray, z_ref: np.ndarray) -> np.ndarray:
-        """``q = Gamma' Qb (Phi_N z_0 - z_ref)``, the QP's linear cost in V."""
-        return self._GtQ @ ((self.Phi_N @ z0).ravel() - np.tile(z_ref, self.N))
+    def linear_cost(self, z0: np.ndarray, z_ref: np.ndarray, z_free: np.ndarray | None = None) -> np.ndarray:
+        """``q = Gamma' Qb (Phi_N z_0 - z_ref)``, the QP's linear cost in V (``z_free = Phi_N z_0`` if
+        already computed)."""
+        z_free = self.Phi_N @ z0 if z_free is None else z_free
+        return self._GtQ @ (z_free.ravel() - self._reference(z_ref).tiled)
 
     def _tie_break(self, goal: np.ndarray) -> TieBreak:
         """The head-on tie-break for ``goal`` (computed once per goal)."""
@@ -469,7 +470,7 @@ class OsqpMpc:
         p_free = np.empty((N + 1, 3))
         p_free[0], p_free[1:] = z0[P], z_free[:, P]
         ref = self._reference(z_ref)
-        q_v = self._GtQ @ (z_free.ravel() - ref.tiled)
+        q_v = self.linear_cost(z0, z_ref, z_free)
         zb = self._Phi_b @ z0
         zt = self._T @ z_free[-1]
         fixed = (q_v, *self._box, np.concatenate([self._lo_b - zb, ref.t_lo - zt]),

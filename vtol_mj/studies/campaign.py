@@ -85,14 +85,15 @@ def figures(rows: list[dict[str, Any]], worst, scenario: Scenario, out: Path, la
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    clearance = np.array([_clearance(r) for r in rows if r["outcome"] != "invalid"])
+    ran = [r for r in rows if r["outcome"] != "invalid"]
+    clearance = np.array([_clearance(r) for r in ran])
     finite = clearance[np.isfinite(clearance)]
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.hist(finite, bins=60, color="tab:blue", alpha=0.8)
     ax.axvline(0.0, color="k", lw=1)
     ax.set_xlabel("minimum geometric clearance of a run [m] (MuJoCo, every physics step)")
     ax.set_ylabel("runs")
-    aborted = int(np.sum(~np.isfinite(clearance)))
+    aborted = sum(r["outcome"] == "aborted" for r in ran)
     ax.set_title(f"{label}: {len(clearance)} seeds, {int(np.sum(finite < 0))} below 0, {aborted} aborted", fontsize=9)
     fig.tight_layout()
     paths = [out / "campaign_clearance.png"]
