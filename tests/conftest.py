@@ -2,17 +2,19 @@ import numpy as np
 import pytest
 
 from vtol_mj.model.dfl import DFL
-from vtol_mj.model.vehicle import PRESETS
+from vtol_mj.sim.build import vehicle_for_preset
+from vtol_mj.sim.vehicles import PRESETS
 
 
 @pytest.fixture(scope="session", params=sorted(PRESETS))
 def vehicle(request):
-    return PRESETS[request.param]
+    """Each preset's vehicle as identified from its compiled model."""
+    return vehicle_for_preset(request.param)
 
 
 @pytest.fixture(scope="session")
 def dfls():
-    return {name: DFL(v) for name, v in PRESETS.items()}
+    return {name: DFL(vehicle_for_preset(name)) for name in PRESETS}
 
 
 def random_xbar(rng: np.random.Generator, vehicle, n: int) -> np.ndarray:

@@ -13,7 +13,7 @@ from vtol_mj.model.dfl import linear_equivalent
 from vtol_mj.model.problem import build_problem, discretize
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin
 from vtol_mj.model.state import N_Z, Z_POSITION, goal_state
-from vtol_mj.sim.build import problem_for, scene_for
+from vtol_mj.sim.build import agility_for, problem_for, scene_for
 from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
@@ -24,7 +24,9 @@ def paper_problem(spheres: Spheres | None = None, safety: str | None = None):
     """The MpcProblem of scenarios/paper.toml as a run builds it, optionally with other constrained spheres."""
     sc = with_overrides(load_scenario(PAPER), safety=safety)
     pr = problem_for(sc)
-    return sc, pr if spheres is None else build_problem(sc.controller.mpc_settings(), spheres)
+    return sc, pr if spheres is None else build_problem(
+        sc.controller.mpc_settings(agility_for(sc, scene_for(sc).vehicle)), spheres
+    )
 
 
 def inflation() -> float:

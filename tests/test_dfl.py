@@ -125,14 +125,13 @@ def test_held_law_is_second_order(dfls):
 
 
 def test_decoupling_determinant_closed_form(dfls, vehicle):
-    """det Abar = d^3 zeta^2 cos(phi) / (m^3 Ix Iy Iz cos(theta)): singular at zeta = 0."""
+    """det Abar = zeta^2 cos(phi) / (m^3 det(J) cos(theta)) (full inertia tensor J): singular at zeta = 0."""
     dfl = dfls[vehicle.name]
-    m, d = vehicle.mass, vehicle.arm_length
-    Ix, Iy, Iz = vehicle.inertia
+    m, det_J = vehicle.mass, np.linalg.det(vehicle.J)
     rng = np.random.default_rng(7)
     for xb in random_xbar(rng, vehicle, 20):
         A, _ = dfl.decoupling(xb)
-        expected = d**3 * xb[9] ** 2 * np.cos(xb[3]) / (m**3 * Ix * Iy * Iz * np.cos(xb[4]))
+        expected = xb[9] ** 2 * np.cos(xb[3]) / (m**3 * det_J * np.cos(xb[4]))
         assert np.linalg.det(A) == pytest.approx(expected, rel=1e-9)
 
 

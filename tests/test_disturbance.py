@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 import vtol_mj
-from vtol_mj.model.vehicle import PRESETS
-from vtol_mj.sim.build import scene_for
+from vtol_mj.sim.build import scene_for, vehicle_for_preset
 from vtol_mj.sim.scenario import ScenarioError, from_dict, load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,7 +27,7 @@ def test_mass_error_leaves_the_steady_state_offset_dfl_predicts():
     heavy = vtol_mj.run(_with(duration=20.0, mass_error_percent=20))
     light = vtol_mj.run(_with(duration=20.0, mass_error_percent=-20))
     assert heavy.trace.position[-1, 2] < -1.0 < 1.0 < light.trace.position[-1, 2]
-    m_nom = PRESETS[PAPER.vehicle.preset].mass
+    m_nom = vehicle_for_preset("paper").mass
     assert heavy.trace.xbar[-1, 9] == pytest.approx(1.2 * m_nom * 9.81, rel=1e-3)  # thrust holds the true weight
     assert heavy.summary.contacts == 0
 
@@ -100,10 +99,11 @@ def test_sensing_delay_reads_the_state_of_k_steps_ago():
 
     tr = vtol_mj.run(_with(duration=0.5)).trace
     velocity = np.arange(6.0 * len(tr.pose)).reshape(-1, 6)
-    x = _state_at(10, tr, velocity)  # after 10 steps: pose[9], qvel[9]
+    com = (0.0, 0.0, 0.0)  # the paper's vehicle: centre of mass at the body origin
+    x = _state_at(10, tr, velocity, com)  # after 10 steps: pose[9], qvel[9]
     np.testing.assert_array_equal(x[:3], tr.pose[9, :3])
     np.testing.assert_array_equal(x[6:], velocity[9])
-    start = _state_at(0, tr, velocity)
+    start = _state_at(0, tr, velocity, com)
     np.testing.assert_array_equal(start[:3], tr.start_pose[:3])
     np.testing.assert_array_equal(start[6:], 0)
     late = vtol_mj.run(_with(duration=6.0, sensing_delay_steps=25))  # one MPC sample late

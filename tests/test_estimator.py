@@ -8,7 +8,7 @@ import pytest
 import vtol_mj
 from vtol_mj.control.estimator import MEASURED, ChainKalman, kalman_update, unscented
 from vtol_mj.model.state import XBAR_OF_X
-from vtol_mj.sim.build import dfl_for, problem_for
+from vtol_mj.sim.build import dfl_for, problem_for, scene_for
 from vtol_mj.sim.scenario import from_dict, load_scenario
 
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
@@ -27,7 +27,7 @@ def clean_run():
     """The paper's task without noise, 8 s: the true chain states and the inputs held."""
     sc = _scenario()
     r = vtol_mj.run(sc, duration=8.0)
-    dfl = dfl_for(vtol_mj.model.vehicle.PRESETS[sc.vehicle.preset])
+    dfl = dfl_for(scene_for(sc).vehicle)
     return sc, dfl, r.trace
 
 

@@ -12,12 +12,12 @@ from vtol_mj.control.nmpc import Nmpc
 from vtol_mj.control.solvers import IPOPT_SOLVED as SUCCESS
 from vtol_mj.model.dynamics import rigid_body
 from vtol_mj.model.safety import Spheres, barrier, constraint_margin
-from vtol_mj.model.vehicle import GRAVITY, PRESETS
-from vtol_mj.sim.build import problem_for
+from vtol_mj.model.vehicle import GRAVITY
+from vtol_mj.sim.build import problem_for, vehicle_for_preset
 from vtol_mj.sim.scenario import load_scenario, with_overrides
 
 SCENARIO = load_scenario(Path(__file__).parents[1] / "scenarios" / "paper.toml")
-PAPER = PRESETS["paper"]
+PAPER = vehicle_for_preset("paper")
 START = np.array([7.0, 7.0, 0.0])
 GOAL = np.zeros(3)
 
@@ -42,17 +42,22 @@ def test_rk4_step_matches_accurate_integration(vehicle):
     """
     pr = dataclasses.replace(paper_problem(horizon=2), spheres=Spheres(np.zeros((0, 3)), np.zeros(0)))
     x = np.array([1.0, -2.0, 0.5, 0.3, -0.2, 0.7, 1.0, -0.5, 0.3, 0.5, -0.4, 0.3])
-    lo, hi = vehicle.ctrl_range.T
+    lo, hi = vehicle.ranges.T
     u = (lo + hi) / 2 + 0.3 * (hi - lo) * np.array([0.2, 0.3, -0.2, 0.1])
     model = rigid_body(vehicle)
     f = ca.Function("f", [model.x, model.u], [model.rhs()])
     delta = SCENARIO.controller.dt
     ref = solve_ivp(
-        lambda t, y: np.asarray(f(y, u)).ravel(), (0.0, delta), x, method="DOP853", rtol=1e-13, atol=1e-13
+        lambda t, y: np.asarray(f(y, vehicle.wrench(u))).ravel(),
+        (0.0, delta),
+        x,
+        method="DOP853",
+        rtol=1e-13,
+        atol=1e-13,
     ).y[:, -1]
     assert np.abs(ref - x).max() > 0.5  # a non-trivial step
     err = [
-        np.abs(np.asarray(Nmpc(vehicle, pr, vehicle.ctrl_range, rk4_steps=s).step(x, u)).ravel() - ref).max()
+        np.abs(np.asarray(Nmpc(vehicle, pr, vehicle.ranges, rk4_steps=s).step(x, u)).ravel() - ref).max()
         for s in (1, 2)
     ]
     assert err[0] < 5e-5
@@ -64,7 +69,7 @@ def test_first_solve_from_hover(safety):
     """From hover at (7, 7, 0) towards the origin past the inflated sphere: a feasible plan that heads for the goal."""
     pr = paper_problem(safety=safety)
     N = pr.horizon
-    mpc = Nmpc(PAPER, pr, PAPER.ctrl_range)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges)
     assert mpc.delta == SCENARIO.controller.dt
     x0 = hover(START)
     plan = mpc.solve(x0, GOAL, 0.0)
@@ -75,7 +80,7 @@ def test_first_solve_from_hover(safety):
     np.testing.assert_allclose(plan.x, mpc.rollout(x0, plan.v), atol=1e-12)
     np.testing.assert_allclose(plan.margin, constraint_margin(plan.x[:, :3], pr.spheres, safety, pr.gamma))
     assert plan.margin.min() >= -1e-6 and plan.violation <= 1e-6
-    lo, hi = PAPER.ctrl_range.T
+    lo, hi = PAPER.ranges.T
     assert np.all((lo <= plan.v) & (plan.v <= hi))
     assert np.all(np.abs(plan.x[:, 3:5]) <= 1.2 + 1e-6)
     assert (plan.x[1, :3] - START) @ (GOAL - START) > 0  # the first step already heads for the goal
@@ -91,7 +96,7 @@ def test_closed_loop_on_the_model(horizon):
     N = 20, 2.3 m at N = 10).
     """
     pr = paper_problem(horizon=horizon)
-    mpc = Nmpc(PAPER, pr, PAPER.ctrl_range)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges)
     x = hover(START)
     path = [x[:3]]
     for _ in range(60):
@@ -115,17 +120,17 @@ def test_unsafe_start_falls_back_to_slack():
     which is below ``(1 - gamma) H(p_0)``: the first CBF row cannot hold for any input.
     """
     pr = paper_problem()
-    mpc = Nmpc(PAPER, pr, PAPER.ctrl_range)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges)
     x0 = hover(pr.spheres.centers[0] + [2.0, 0.0, 0.0])
     x0[6] = -5.0
     delta, r, c = mpc.delta, pr.spheres.radii[0], pr.spheres.centers[0]
     free = x0[:3] + x0[6:9] * delta - np.array([0.0, 0.0, GRAVITY]) * delta**2 / 2
-    rho = PAPER.ctrl_range[0, 1] / PAPER.mass * delta**2 / 2
+    rho = PAPER.ranges[0, 1] / PAPER.mass * delta**2 / 2
     assert (np.linalg.norm(free - c) + rho) ** 2 - r**2 < (1 - pr.gamma) * barrier(x0[:3], pr.spheres)[0]
     plan = mpc.solve(x0, GOAL, 0.0)
     assert plan.ok and plan.used_slack and plan.status in SUCCESS
     assert plan.slack.max() > 0.0 and plan.violation > 0.0 and plan.margin[0, 0] < 0.0
     # The softened rows hold: margin / (2 r) + s >= 0.
     assert np.min(plan.margin / (2 * r) + plan.slack) >= -1e-6
-    lo, hi = PAPER.ctrl_range.T
+    lo, hi = PAPER.ranges.T
     assert np.all((lo <= plan.v) & (plan.v <= hi))

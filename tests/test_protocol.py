@@ -48,14 +48,14 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
             output = "u"
 
             def __init__(self, context):
-                self.m, self.d = context.vehicle.mass, context.vehicle.arm_length
+                self.m, self.to_ctrl = context.vehicle.mass, context.vehicle.to_ctrl
                 self.calls = 0
 
             def __call__(self, obs):
                 self.calls += 1
                 x = obs.x
                 thrust = self.m * (9.81 - 4.0 * (x[2] - 1.0) - 3.0 * x[8])
-                return np.array([thrust, *(-(20.0 * x[3:6] + 5.0 * x[9:12]) / self.d)])
+                return self.to_ctrl(np.array([thrust, *(-(20.0 * x[3:6] + 5.0 * x[9:12]))]))
         """)
     )
     hold = {"name": "hold", "duration": 2.0, "start": {"position": [0, 0, 1]}, "goal": {"position": [0, 0, 1]},

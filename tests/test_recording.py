@@ -148,8 +148,13 @@ def test_rrd_reads_back_and_verifies(run_dir, summary, tmp_path, which):
     assert rows["/world/vehicle"] == m + 1  # the start pose and every physics step
     assert rows["/world/plan"] == rows["/world/trail"] == rows["/timing/solve_ms"] == n
     assert rows["/clearance/center/obstacle_0"] == m and rows["/clearance/geometric/obstacle_0"] == n
-    for static in ("/world/obstacles", "/world/goal", "/world/vehicle/rotors"):
+    for static in (
+        "/world/obstacles",
+        "/world/goal",
+        *(f"/world/vehicle/body/{k}" for k in ("boxes", "ellipsoids", "capsules")),
+    ):
         assert rows[static] == 1
+    assert rows["/controls/thrust_N"] == rows["/actuators/thrust"] == m
     v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stderr
 

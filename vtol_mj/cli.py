@@ -51,11 +51,30 @@ def _print_summary(s: dict, out: Path) -> None:
         f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}",
         f"  solver          failed solves {s['failed_solves']}, slack at {s['slack_steps']} samples, fallbacks "
         f"{s['fallbacks']}" + "".join(f", {k} {n}" for k, n in s["fallback_kinds"].items() if n),
+        f"  actuators       {_actuators(s)}",
+        f"  physics         {_physics(s['physics_settings'])}",
         f"  timing          step {_fmt(s['step_time_ms']['median'], ' ms', 2)} median / "
         f"{_fmt(s['step_time_ms']['p95'], ' ms', 2)} p95, real-time factor {_fmt(s['real_time_factor'], 'x', 1)}",
         f"  written         {out / 'summary.json'}",
     ]
     print("\n".join(lines))
+
+
+def _actuators(s: dict) -> str:
+    """Per actuator: the largest command as a fraction of its limit, and saturated steps where any."""
+    parts = []
+    for name, fraction in s["max_actuator_fraction"].items():
+        steps = s["actuator_saturated_steps"][name]
+        parts.append(f"{name} {_fmt(None if fraction is None else 100 * fraction, '%', 0)}"
+                     + (f" (saturated {steps} steps)" if steps else ""))  # fmt: skip
+    return "largest command / limit: " + ", ".join(parts)
+
+
+def _physics(p: dict) -> str:
+    """MuJoCo's settings, and what the harness replaced of the vehicle file's."""
+    replaced = ", ".join(f"{k} {v}" for k, v in p["replaced_from_vehicle_file"].items())
+    return (f"{p['integrator']} at {p['timestep']} s, air density {p['density']} kg/m^3, viscosity "
+            f"{p['viscosity']} Pa s" + (f" (the vehicle file's {replaced} replaced)" if replaced else ""))  # fmt: skip
 
 
 def _out_dir(arg: str | None, name: str) -> Path | None:

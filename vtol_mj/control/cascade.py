@@ -123,9 +123,9 @@ class Cascade(_Loop):
 
 
 class Direct(_Loop):
-    """A planner of the actuator command itself (the ``nmpc`` baseline, a user's ``"u"`` controller),
-    held over the sample. No DFL in the loop; the reported ``xbar`` carries the held thrust as
-    ``zeta`` (``zeta_dot`` = 0) and ``v`` is NaN. The prediction error is that of the planner's own
+    """A planner of the actuators' controls themselves (the ``nmpc`` baseline, a user's ``"u"`` controller),
+    held over the sample. No DFL in the loop; the reported ``xbar`` carries the held thrust (``B u``'s
+    first row) as ``zeta`` (``zeta_dot`` = 0) and ``v`` is NaN. The prediction error is that of the planner's own
     model on the 12 states (a plan without a prediction holds the measured state).
     """
 
@@ -135,13 +135,18 @@ class Direct(_Loop):
         super().__init__(*args, **kwargs)
         self.ctrl_range = np.asarray(ctrl_range, dtype=float)
         self.v = np.full(4, np.nan)
-        self._u = np.array([self.dfl.vehicle.hover_thrust, 0.0, 0.0, 0.0])
+        self._u = self.dfl.vehicle.hover_ctrl
         self._x_pred: np.ndarray | None = None
 
     def read(self, x: np.ndarray) -> np.ndarray:
         xb = super().read(x)
-        xb[ZETA], xb[ZETA_DOT] = self._u[0], 0.0
+        xb[ZETA], xb[ZETA_DOT] = self.thrust, 0.0
         return xb
+
+    @property
+    def thrust(self) -> float:
+        """The held controls' thrust [N]."""
+        return float(self.dfl.vehicle.wrench(self._u)[0])
 
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:
         """Ask the planner from the measured state (yaw unwrapped) and hold its first input, clipped to
@@ -150,7 +155,7 @@ class Direct(_Loop):
         plan = self.planner(self.observe(xb, t))
         self._u[:] = np.clip(plan.v[0], self.ctrl_range[:, 0], self.ctrl_range[:, 1])
         self._x_pred = plan.x[1]
-        xb[ZETA], xb[ZETA_DOT] = self._u[0], 0.0  # the log's z: the command just held
+        xb[ZETA], xb[ZETA_DOT] = self.thrust, 0.0  # the log's z: the command just held
         return self.dfl.Phi(xb), plan
 
     def prediction_error(self, xbar: np.ndarray) -> float:

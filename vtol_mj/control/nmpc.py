@@ -1,7 +1,8 @@
 """Baseline: nonlinear MPC with a discrete-time CBF on the full 12-state rigid-body model (NMPC-DCBF).
 
 The competitor of the DFL + linear MPC cascade: no linearization, the optimizer sees the
-rigid body of :func:`~vtol_mj.model.dynamics.rigid_body` itself. Multiple shooting with RK4, on
+rigid body of :func:`~vtol_mj.model.dynamics.rigid_body` itself, driven by the four actuators'
+controls ``u`` through the vehicle's allocation (wrench ``B u``). Multiple shooting with RK4, on
 IPOPT through CasADi (exact Hessian)::
 
     min   sum_{k=1}^{N-1} |x_k - x_ref|_Qx^2 + |x_N - x_ref|_Qf^2 + sum_{k=0}^{N-1} |u_k - u_hover|_Ru^2
@@ -12,18 +13,19 @@ IPOPT through CasADi (exact Hessian)::
           margin_kj / (2 r_j) + s_kj >= 0,  s_kj >= 0                    (cbf: H(p_{k+1}) - (1 - gamma) H(p_k);
                                                                           ed: H(p_{k+1}); k = 0..N-1)
 
-with ``x_ref = (p_goal, 0, 0, psi_goal, 0, ..., 0)``, ``u_hover = (m g, 0, 0, 0)`` and ``H`` of
+with ``x_ref = (p_goal, 0, 0, psi_goal, 0, ..., 0)``, ``u_hover = B^-1 (m g, 0, 0, 0)`` and ``H`` of
 :func:`~vtol_mj.model.safety.barrier`. ``RK4`` takes ``rk4_steps`` classical RK4 sub-steps of
 ``delta / rk4_steps``, the input held (zero-order hold, as MuJoCo applies ``ctrl``).
 
 Weights (:func:`weights`): the linear MPC's ``Q`` and ``R`` mapped through the hover linearization
 of its chains (at psi = 0: ``a_x = g theta``, ``a_y = -g phi``, jerk ``(g q, -g p)``, snap
-``(g d u3 / Iy, -g d u2 / Ix)``, ``a_z = (u1 - m g) / m``, ``psi_ddot = d u4 / Iz``), so both
+``(g tau_y / Iy, -g tau_x / Ix)``, ``a_z = (T - m g) / m``, ``psi_ddot = tau_z / Iz``), so both
 controllers price the same motion alike to first order. ``Qx``: the chains' position and velocity
 weights on ``p, v``, their acceleration weight ``* g^2`` on ``phi, theta`` and jerk weight ``* g^2`` on
-the body rates ``p, q``, ``q_yaw`` on ``psi`` and ``r``. ``Ru``: the z-acceleration weight ``/ m^2``
-on the thrust, the snap weight ``* (g d / I)^2`` on ``u2, u3``, the yaw-acceleration weight
-``* (d / Iz)^2`` on ``u4``. The z jerk (a thrust rate) has no counterpart. ``Qf`` solves the DARE
+the body rates ``p, q``, ``q_yaw`` on ``psi`` and ``r``. On the wrench ``w = B u``: the z-acceleration
+weight ``/ m^2`` on the thrust, the snap weight ``* (g / I)^2`` on ``tau_x, tau_y``, the yaw-acceleration
+weight ``/ Iz^2`` on ``tau_z`` (``I``: the diagonal of ``J``); on the controls ``Ru = B^T diag(.) B``. The z
+jerk (a thrust rate) has no counterpart. ``Qf`` solves the DARE
 of ``(A, B, Qx, Ru)``, the RK4 model linearized at hover with the goal's yaw: the infinite-horizon
 cost of the LQR there, as the linear MPC's ``Qbar`` is for its chains. Measured in closed loop on the
 model, the paper's task: within 0.1 m of the goal after 5.7 s (N = 20) and 5.8 s (N = 10); with
@@ -65,7 +67,7 @@ from ..model.plan import Plan
 from ..model.problem import MpcProblem
 from ..model.safety import barrier, condition, constraint_margin
 from ..model.state import N_U, N_X
-from ..model.vehicle import GRAVITY, VehiclePreset
+from ..model.vehicle import GRAVITY, Vehicle
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
 #: The NLP solvers of :class:`Nmpc`: IPOPT (general sparse), fatrop (stage-wise, structure exploiting).
@@ -95,11 +97,12 @@ def rk4(f: ca.Function, x: ca.SX, u: ca.SX, delta: float, steps: int) -> ca.SX:
     return x
 
 
-def weights(vehicle: VehiclePreset, problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
-    """Diagonal stage weights ``Qx`` (12,) and ``Ru`` (4,) from the linear MPC's ``Q``, ``R`` (module docstring)."""
+def weights(vehicle: Vehicle, problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonal stage weights ``Qx`` (12,) and the controls' ``Ru`` (4, 4) from the linear MPC's ``Q``, ``R``
+    (module docstring)."""
     q, r = np.diag(problem.Q), np.diag(problem.R)
-    g2, d, m = GRAVITY**2, vehicle.arm_length, vehicle.mass
-    Ix, Iy, Iz = vehicle.inertia
+    g2, m = GRAVITY**2, vehicle.mass
+    Ix, Iy, Iz = np.diag(vehicle.J)
     # Chains: x at z[0:4], y at z[4:8], z at z[8:12] (position, velocity, acceleration, jerk); psi at z[12:14].
     Qx = np.array(
         [
@@ -117,8 +120,8 @@ def weights(vehicle: VehiclePreset, problem: MpcProblem) -> tuple[np.ndarray, np
             q[13],
         ]
     )  # p (jerk y), q (jerk x), r (yaw rate)
-    Ru = np.array([q[10] / m**2, r[1] * (GRAVITY * d / Ix) ** 2, r[0] * (GRAVITY * d / Iy) ** 2, r[3] * (d / Iz) ** 2])
-    return Qx, Ru
+    Rw = np.array([q[10] / m**2, r[1] * (GRAVITY / Ix) ** 2, r[0] * (GRAVITY / Iy) ** 2, r[3] / Iz**2])
+    return Qx, vehicle.B.T @ np.diag(Rw) @ vehicle.B
 
 
 def _shift(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
@@ -188,13 +191,13 @@ class Nmpc:
 
     Parameters
     ----------
-    vehicle : VehiclePreset
-        Mass, inertia and arm length of the model; ``hover_thrust`` for the input reference.
+    vehicle : Vehicle
+        Mass, inertia, allocation (four actuators) of the model; ``hover_ctrl`` for the input reference.
     problem : MpcProblem
         Horizon, sample time ``delta``, weights, obstacles, safety form, gamma,
         slack penalty and the x, y, z, psi bounds.
     ctrl_range : ndarray (4, 2)
-        Input bounds: thrust, then u2, u3, u4 (MuJoCo's actuator ranges).
+        Input bounds: the actuators' ranges as MuJoCo clamps them.
     rk4_steps : int
         RK4 sub-steps per sample.
     tol, max_iter : float, int
@@ -209,7 +212,7 @@ class Nmpc:
 
     def __init__(
         self,
-        vehicle: VehiclePreset,
+        vehicle: Vehicle,
         problem: MpcProblem,
         ctrl_range: np.ndarray,
         *,
@@ -226,11 +229,15 @@ class Nmpc:
         self.vehicle, self.problem = vehicle, problem
         self.N, self.o = N, o = problem.horizon, problem.spheres.count
         self.delta = problem.delta
+        if vehicle.n_actuators != N_U:
+            raise ValueError(f"the nmpc baseline plans {N_U} actuator controls; this vehicle has {vehicle.n_actuators}")
         model = rigid_body(vehicle)
-        f = ca.Function("f", [model.x, model.u], [model.rhs()])
-        self.step = ca.Function("rk4", [model.x, model.u], [rk4(f, model.x, model.u, self.delta, rk4_steps)])
+        u_act = ca.SX.sym("u", N_U)
+        wrench = ca.mtimes(ca.sparsify(ca.DM(vehicle.B)), u_act)
+        f = ca.Function("f", [model.x, u_act], [ca.substitute(model.rhs(), model.u, wrench)])
+        self.step = ca.Function("rk4", [model.x, u_act], [rk4(f, model.x, u_act, self.delta, rk4_steps)])
         self._rollout = self.step.mapaccum("rollout", N)
-        self.u_hover = np.array([vehicle.hover_thrust, 0.0, 0.0, 0.0])
+        self.u_hover = vehicle.hover_ctrl
         self.ctrl_range = np.asarray(ctrl_range, dtype=float).reshape(N_U, 2)
 
         x_sym, u_sym = ca.SX.sym("x", N_X), ca.SX.sym("u", N_U)
@@ -249,7 +256,7 @@ class Nmpc:
         cost = (
             ca.sum2(ca.mtimes(ca.DM(self.Qx).T, E[:, :-1] ** 2))
             + ca.bilin(P, E[:, -1], E[:, -1])
-            + ca.sum2(ca.mtimes(ca.DM(self.Ru).T, D**2))
+            + ca.sum2(ca.sum1(D * ca.mtimes(ca.sparsify(ca.DM(self.Ru)), D)))
             + 0.5 * problem.slack_penalty * ca.sumsqr(s)
         )
         shot = self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)  # RK4(x_k, u_k), k = 0..N-1
@@ -307,7 +314,7 @@ class Nmpc:
             x_ref = np.zeros(N_X)
             x_ref[5] = goal_yaw
             A, B = (np.asarray(M) for M in self._linearization(x_ref, self.u_hover))
-            self._terminal = float(goal_yaw), scipy.linalg.solve_discrete_are(A, B, np.diag(self.Qx), np.diag(self.Ru))
+            self._terminal = float(goal_yaw), scipy.linalg.solve_discrete_are(A, B, np.diag(self.Qx), self.Ru)
         return self._terminal[1]
 
     def _guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..model.problem import MpcProblem
 from ..model.safety import Spheres
-from ..model.vehicle import VehiclePreset
+from ..model.vehicle import Vehicle
 
 
 @dataclass(frozen=True)
@@ -40,16 +40,17 @@ class Context:
         The scenario's MPC description: ``delta`` (sample time), ``horizon``, ``A`` and ``B``
         (the exact discretization of the chains), ``Q``, ``R``, the LQR gain ``K``, input and
         state bounds, ``safety``, ``gamma`` and the constrained (inflated) spheres.
-    vehicle : VehiclePreset
-        Mass, arm length, inertia and actuator ranges of the controller's model.
-    ctrl_range : ndarray (4, 2)
+    vehicle : Vehicle
+        Mass, inertia tensor, centre of mass, allocation ``B`` (controls to the wrench about the
+        centre of mass) and actuator ranges, identified from the MuJoCo model.
+    ctrl_range : ndarray (n, 2)
         The actuators' ranges as compiled into the MuJoCo model.
     obstacles : Spheres
         The real obstacles.
     """
 
     problem: MpcProblem
-    vehicle: VehiclePreset
+    vehicle: Vehicle
     ctrl_range: np.ndarray
     obstacles: Spheres
 

@@ -22,7 +22,7 @@ from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
 from ..model.safety import Spheres, constraint_margin
 from ..model.state import Z_YAW
-from ..model.vehicle import VehiclePreset
+from ..model.vehicle import Vehicle
 from .options import FastPath
 from .protocol import Context, Observation
 
@@ -50,7 +50,7 @@ def _cbfqp(problem: MpcProblem, fast_path: FastPath) -> Any:
     return CbfQp(problem)
 
 
-def _nmpc(vehicle: VehiclePreset, problem: MpcProblem, ctrl_range: np.ndarray, nlp_solver: str = "fatrop") -> Any:
+def _nmpc(vehicle: Vehicle, problem: MpcProblem, ctrl_range: np.ndarray, nlp_solver: str = "fatrop") -> Any:
     from .nmpc import Nmpc
 
     return Nmpc(vehicle, problem, ctrl_range, nlp_solver=nlp_solver)
@@ -166,7 +166,7 @@ def controller_for(
     *,
     dfl: DFL,
     problem: MpcProblem,
-    vehicle: VehiclePreset,
+    vehicle: Vehicle,
     ctrl_range: np.ndarray,
     obstacles: Spheres,
     goal_position,

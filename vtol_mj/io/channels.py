@@ -68,7 +68,11 @@ CONTROL_SCHEMA = {
         "xbar": {"type": "array", "items": {"type": "number"}, "description": "true extended state (14)"},
         "z": {"type": "array", "items": {"type": "number"}, "description": "z = Phi(xbar) read by the MPC (14)"},
         "v": {"type": "array", "items": {"type": "number"}, "description": "MPC input, held over the sample (4)"},
-        "u": {"type": "array", "items": {"type": "number"}, "description": "thrust [N], u2..u4 [N] (4)"},
+        "u": {
+            "type": "array",
+            "items": {"type": "number"},
+            "description": "wrench about the centre of mass: thrust [N], torque [N m] (4)",
+        },
         "center_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
         "geometric_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
         "margin": {"type": "array", "items": {"type": "number"}, "description": "first-stage safety margin [m^2]"},
@@ -183,6 +187,6 @@ def unpack(packed: tuple, o: int) -> dict[str, Any]:
         rec[name] = floats[at] if width == 1 else floats[at : at + n]
         at += n
     rec.update(zip((name for name, _ in FIELDS), fields))
-    rec.update(plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8], physics_ctrl=physics[:, 8:12],
-               physics_contacts=physics[:, 12].astype(int))  # fmt: skip
+    rec.update(plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8], physics_ctrl=physics[:, 8:-1],
+               physics_contacts=physics[:, -1].astype(int))  # fmt: skip
     return rec

@@ -145,7 +145,7 @@ def trace_of_records(
         plan_position=plan_position,
         t_physics=t_phys[:m],
         pose=poses[:m],
-        ctrl=np.array(ctrl, dtype=float).reshape(m, 4),
+        ctrl=np.array(ctrl, dtype=float).reshape(m, len(begin["ctrl_range"])),
         contacts=np.array(contacts, dtype=int),
         start_pose=np.array(begin["start_pose"], dtype=float),
     )

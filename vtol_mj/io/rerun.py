@@ -3,14 +3,65 @@ record and the trace — by the writer process during a run, by ``vtol-mj replay
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..model.readout import com_positions
 from ..sim.trace import Trace
+
+#: Colour of the vehicle's collision geometry.
+VEHICLE_RGBA = [64, 77, 89, 230]
+
+
+def log_shapes(rec, entity: str, shapes: list[dict[str, Any]]) -> None:
+    """The vehicle's collision geoms (body frame) as static Rerun primitives: boxes (and meshes, by
+    their bounding box), spheres and ellipsoids, cylinders as flat ellipsoids, capsules."""
+    import rerun as rr
+
+    def xyzw(q):
+        return [q[1], q[2], q[3], q[0]]
+
+    boxes, ellipsoids, capsules = [], [], []
+    for g in shapes:
+        size, pos, quat = g["size"], g["pos"], g["quat"]
+        kind = g["type"]
+        if kind == "box":
+            boxes.append((pos, size, quat))
+        elif kind == "mesh":
+            aabb = g["aabb"]
+            rot = rotation_matrix(quat)
+            boxes.append((list(np.asarray(pos) + rot @ np.asarray(aabb[:3])), aabb[3:], quat))
+        elif kind == "sphere":
+            ellipsoids.append((pos, [size[0]] * 3, quat))
+        elif kind == "ellipsoid":
+            ellipsoids.append((pos, size, quat))
+        elif kind == "cylinder":
+            ellipsoids.append((pos, [size[0], size[0], size[1]], quat))
+        elif kind == "capsule":
+            start = np.asarray(pos) - rotation_matrix(quat) @ [0.0, 0.0, size[1]]
+            capsules.append((start.tolist(), size[0], 2.0 * size[1], quat))
+    if boxes:
+        rec.log(f"{entity}/boxes", rr.Boxes3D(centers=[b[0] for b in boxes], half_sizes=[b[1] for b in boxes],
+                quaternions=[xyzw(b[2]) for b in boxes], colors=VEHICLE_RGBA, fill_mode="solid"),
+                static=True)  # fmt: skip
+    if ellipsoids:
+        rec.log(f"{entity}/ellipsoids", rr.Ellipsoids3D(centers=[e[0] for e in ellipsoids],
+                half_sizes=[e[1] for e in ellipsoids], quaternions=[xyzw(e[2]) for e in ellipsoids],
+                colors=[150, 150, 165, 200], fill_mode="solid"), static=True)  # fmt: skip
+    if capsules:
+        rec.log(f"{entity}/capsules", rr.Capsules3D(translations=[c[0] for c in capsules],
+                radii=[c[1] for c in capsules], lengths=[c[2] for c in capsules],
+                quaternions=[xyzw(c[3]) for c in capsules], colors=[40, 40, 40]), static=True)  # fmt: skip
+
+
+def rotation_matrix(q) -> np.ndarray:
+    """Rotation matrix of a unit quaternion (w, x, y, z)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
 
 
 def blueprint():
@@ -67,34 +118,13 @@ class RrdFile:
             rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230], labels=["start"]),
             static=True,
         )
-        d, rr_ = b["arm_length"], b["rotor_radius"]
-        tips = d / math.sqrt(2.0) * np.array([[1, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
-        rec.log(
-            "world/vehicle/arms",
-            rr.LineStrips3D([[t, -t] for t in tips[:2]], radii=0.012, colors=[40, 40, 40]),
-            static=True,
-        )
-        rec.log(
-            "world/vehicle/rotors",
-            rr.Ellipsoids3D(
-                centers=tips + [0, 0, 0.02],
-                half_sizes=[[rr_, rr_, 0.005]] * 4,
-                colors=[150, 150, 165, 160],
-                fill_mode="solid",
-            ),
-            static=True,
-        )
-        rec.log(
-            "world/vehicle/hull",
-            rr.Boxes3D(half_sizes=[0.08, 0.06, 0.035], colors=[64, 77, 89], fill_mode="solid"),
-            static=True,
-        )
+        log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))
 
     def finish(self, trace: Trace) -> None:
         """Log the trace as columns, close the recording and move it into place."""
         import rerun as rr
 
-        rec, tr, d = self.rec, trace, self.begin["arm_length"]
+        rec, tr, b = self.rec, trace, self.begin
         poses = np.vstack([tr.start_pose, tr.pose])
         t_phys = np.concatenate([[0.0], tr.t_physics])
         rec.send_columns(
@@ -112,7 +142,7 @@ class RrdFile:
                     strips=list(tr.plan_position), colors=[[51, 153, 255]] * n, radii=[0.02] * n
                 ).partition([1] * n),
             )
-            trail = tr.xbar[:, :3]
+            trail = tr.xbar[:, :3]  # the centre of mass
             rec.send_columns(
                 "world/trail",
                 indexes=samples,
@@ -125,10 +155,11 @@ class RrdFile:
                 rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
 
             phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
+            com = com_positions(tr.pose, b.get("com", (0.0, 0.0, 0.0)))
             for j in range(len(self.radii)):
                 scalars(
                     f"clearance/center/obstacle_{j}",
-                    np.linalg.norm(tr.pose[:, :3] - self.centers[j], axis=1) - self.radii[j],
+                    np.linalg.norm(com - self.centers[j], axis=1) - self.radii[j],
                     phys_steps,
                 )
                 scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j])
@@ -136,9 +167,13 @@ class RrdFile:
                 scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j])
             scalars("timing/solve_ms", 1e3 * tr.solve_time)
             scalars("timing/step_ms", 1e3 * tr.step_time)
-            scalars("controls/thrust_N", tr.ctrl[:, 0], phys_steps)
+            lo, hi = np.array(b["ctrl_range"], dtype=float).T
+            wrench = np.clip(tr.ctrl, lo, hi) @ np.array(b["allocation"], dtype=float).T  # as MuJoCo applies it
+            scalars("controls/thrust_N", wrench[:, 0], phys_steps)
             for a, axis in enumerate("xyz"):
-                scalars(f"controls/torque_{axis}_Nm", d * tr.ctrl[:, 1 + a], phys_steps)
+                scalars(f"controls/torque_{axis}_Nm", wrench[:, 1 + a], phys_steps)
+            for i, name in enumerate(b.get("actuators", [])):
+                scalars(f"actuators/{name}", tr.ctrl[:, i], phys_steps)
         rec.flush()
         rec.disconnect()
         os.replace(self.tmp, self.path)

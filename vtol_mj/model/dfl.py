@@ -25,7 +25,7 @@ from . import dynamics
 from .codegen import compile_function
 from .readout import extend, state_of_pose
 from .state import N_V, N_XBAR, N_Z, OUTPUT_INDEX, RELATIVE_DEGREE, Z_OUTPUT, ZETA, ZETA_DOT
-from .vehicle import VehiclePreset
+from .vehicle import Vehicle
 
 #: Thrust below this fraction of hover makes Abar ill-conditioned (det ~ zeta^2).
 MIN_THRUST_FRACTION = 1e-3
@@ -62,7 +62,7 @@ class LieTerms:
     b: ca.SX
 
 
-def lie_terms(vehicle: VehiclePreset) -> LieTerms:
+def lie_terms(vehicle: Vehicle) -> LieTerms:
     """Derive ``Phi``, ``Abar``, ``b`` for the extended model of ``vehicle`` (exact AD)."""
     model = dynamics.extended(vehicle)
     xbar = model.x
@@ -77,15 +77,15 @@ def lie_terms(vehicle: VehiclePreset) -> LieTerms:
     return LieTerms(model, ca.vertcat(*chains), ca.vertcat(*rows_A), ca.vertcat(*rows_b))
 
 
-#: Layout of :meth:`DFL.step`'s output: the actuator command, the state read, the state after the
-#: step (thrust states advanced), and the two regularity flags.
-STEP_CTRL, STEP_READ, STEP_NEXT, STEP_FLAGS = slice(0, 4), slice(4, 18), slice(18, 32), slice(32, 34)
+#: Layout of :meth:`DFL.step`'s output: the state read, the state after the step (thrust states
+#: advanced), the two regularity flags, then the actuators' controls (as many as the vehicle has).
+STEP_READ, STEP_NEXT, STEP_FLAGS, STEP_CTRL = slice(0, 14), slice(14, 28), slice(28, 30), slice(30, None)
 
 
 def regularity(xbar: ca.SX, min_thrust: float) -> ca.SX:
     """The guard of the DFL law: ``[thrust_ok, attitude_ok]`` (1.0 or 0.0).
 
-    ``det Abar = d^3 zeta^2 cos(phi) / (m^3 Ix Iy Iz cos(theta))`` vanishes with the thrust
+    ``det Abar = zeta^2 cos(phi) / (m^3 det(J) cos(theta))`` vanishes with the thrust
     ``zeta`` and with ``cos(phi)``; the ZYX kinematics ``W(eta)^-1`` need ``cos(theta) != 0``
     (Assumption 2). Regular: ``zeta > min_thrust`` and ``|cos phi|, |cos theta| > MIN_COS``.
     """
@@ -110,12 +110,13 @@ class DFL:
     """Numeric DFL for one vehicle: ``Phi``, ``Abar``, ``b`` and the law, compiled once.
 
     :meth:`step` is the whole physics-rate law and runs at every physics step; ``Phi`` a few
-    times per sample. Both run as generated C code (see :mod:`vtol_mj.model.codegen`), so a call
-    costs a few microseconds instead of a CasADi call's 60-70; the compiled inner loop
-    (:mod:`vtol_mj.sim.inner`) runs the C of :attr:`step_fn` itself.
+    times per sample. The law's wrench ``[u1, tau]`` goes to the actuators through the vehicle's
+    inverse allocation ``B^+`` inside :meth:`step`. Both run as generated C code (see
+    :mod:`vtol_mj.model.codegen`), so a call costs a few microseconds instead of a CasADi call's
+    60-70; the compiled inner loop (:mod:`vtol_mj.sim.inner`) runs the C of :attr:`step_fn` itself.
     """
 
-    vehicle: VehiclePreset
+    vehicle: Vehicle
     terms: LieTerms = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -137,16 +138,16 @@ class DFL:
         self._held = compile_function(self.held_fn)
         self._phi_c = compile_function(self._phi)
         self._regularity = compile_function(ca.Function("dfl_regularity", [xbar], [regularity(xbar, self.min_thrust)]))
-        # The physics-rate law in one function: read the pose, guard, held law, thrust integrator.
+        # The physics-rate law in one function: read the centre of mass from the pose, guard, held law,
+        # thrust integrator, allocation to the actuators.
         pose, qvel, xbar_prev = ca.SX.sym("pose", 7), ca.SX.sym("qvel", 6), ca.SX.sym("xbar_prev", N_XBAR)
-        xr = extend(state_of_pose(pose, qvel), xbar_prev)
+        xr = extend(state_of_pose(pose, qvel, self.vehicle.com), xbar_prev)
         u_step = self.held_fn(xr, v, h)
         mean, zeta_next, zeta_dot_next = thrust_integrator(xr[ZETA], xr[ZETA_DOT], u_step[0], h)
         xn = ca.vertcat(xr[:ZETA], zeta_next, zeta_dot_next, xr[ZETA_DOT + 1 :])
+        ctrl = ca.mtimes(ca.sparsify(ca.DM(self.vehicle.B_pinv)), ca.vertcat(mean, u_step[1:]))
         self.step_fn = ca.Function(
-            "vtol_step_law",
-            [pose, qvel, xbar_prev, v, h],
-            [ca.vertcat(mean, u_step[1:], xr, xn, regularity(xr, self.min_thrust))],
+            "vtol_step_law", [pose, qvel, xbar_prev, v, h], [ca.vertcat(xr, xn, regularity(xr, self.min_thrust), ctrl)]
         )
         self._step = compile_function(self.step_fn)
 
@@ -194,7 +195,7 @@ class DFL:
     def step(self, pose: np.ndarray, qvel: np.ndarray, xbar: np.ndarray, v: np.ndarray, h: float) -> np.ndarray:
         """The physics-rate law of one step: from the free joint's ``pose`` (7) and ``qvel`` (6) and
         the previous ``xbar`` (yaw to unwrap near, thrust states), the state read, the guard, the
-        held law and the thrust integrator. Returns a (34,) buffer (reused), laid out as
-        :data:`STEP_CTRL`, :data:`STEP_READ`, :data:`STEP_NEXT`, :data:`STEP_FLAGS`.
+        held law, the thrust integrator and the allocation. Returns a (30 + n_actuators,) buffer
+        (reused), laid out as :data:`STEP_READ`, :data:`STEP_NEXT`, :data:`STEP_FLAGS`, :data:`STEP_CTRL`.
         """
         return self._step(pose, qvel, xbar, v, h)

@@ -5,18 +5,20 @@ State (12), as the plant reports it::
     x = [p (world, m), eta = (phi, theta, psi) ZYX Euler (rad),
          v (world, m/s), omega (body, rad/s)]
 
-Input ``u = [u1, u2, u3, u4]``: thrust u1 [N] along body z, torques ``d * u_i``.
-Newton-Euler (paper eqs. 18-19), written in body rates rather than the printed
-mix of Euler and body rates::
+of the centre of mass. Input ``u = [u1, tau]``: thrust u1 [N] along body z and the torque tau
+[N m] about the centre of mass in body axes (the paper's ``d [u2, u3, u4]``; the actuators' controls
+make it through the vehicle's allocation, :mod:`vtol_mj.model.vehicle`). Newton-Euler (paper eqs.
+18-19), written in body rates rather than the printed mix of Euler and body rates, with the full
+inertia tensor ``J`` (off-diagonal terms where the principal axes are not the body axes)::
 
     p_dot     = v
     eta_dot   = W(eta)^-1 omega
     v_dot     = -g e3 + R(eta) e3 u1 / m
-    omega_dot = J^-1 (d [u2, u3, u4] - omega x J omega)
+    omega_dot = J^-1 (tau - omega x J omega)
 
 Dynamic extension (Sec. IV-B): thrust becomes the state ``zeta = u1`` with
 ``zeta_ddot = U1``, giving the 14-state ``xbar = [p, eta, v, zeta, zeta_dot, omega]``
-and input ``ubar = [U1, u2, u3, u4]``. Both models are control affine,
+and input ``ubar = [U1, tau]``. Both models are control affine,
 ``x_dot = f(x) + G(x) u``.
 """
 
@@ -25,9 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import casadi as ca
+import numpy as np
 
 from .state import ETA, N_U, N_X, N_XBAR, OMEGA, X_ETA, X_OMEGA, X_V, ZETA, ZETA_DOT, V
-from .vehicle import GRAVITY, VehiclePreset
+from .vehicle import GRAVITY, Vehicle
 
 
 def rotation_zyx(eta: ca.SX) -> ca.SX:
@@ -65,37 +68,38 @@ class AffineModel:
         return self.f + ca.mtimes(self.G, self.u)
 
 
-def _rigid_body_terms(vehicle: VehiclePreset, eta, v, omega):
-    m, d, g = vehicle.mass, vehicle.arm_length, GRAVITY
-    J = ca.diag(ca.DM(vehicle.inertia))
-    Jinv = ca.diag(1.0 / ca.DM(vehicle.inertia))
-    e3 = ca.DM([0.0, 0.0, 1.0])
-    thrust_dir = ca.mtimes(rotation_zyx(eta), e3) / m  # acceleration per newton of thrust
+def _rigid_body_terms(vehicle: Vehicle, eta, omega):
+    """``-g e3``, the acceleration per newton of thrust ``R e3 / m``, ``J^-1`` and the free rotation
+    ``-J^-1 (omega x J omega)``. Constant matrices enter sparse: a diagonal ``J`` gives the diagonal model."""
+    J = ca.sparsify(ca.DM(vehicle.J))
+    Jinv = ca.sparsify(ca.DM(np.linalg.inv(vehicle.J)))
+    gravity = ca.DM([0.0, 0.0, -GRAVITY])
+    thrust_dir = ca.mtimes(rotation_zyx(eta), ca.DM([0.0, 0.0, 1.0])) / vehicle.mass
     omega_dot_free = -ca.mtimes(Jinv, ca.cross(omega, ca.mtimes(J, omega)))
-    return m, d, g, e3, Jinv, thrust_dir, omega_dot_free
+    return gravity, thrust_dir, Jinv, omega_dot_free
 
 
-def rigid_body(vehicle: VehiclePreset) -> AffineModel:
-    """12-state rigid-body model (eq. 201, derived from eqs. 18-19)."""
+def rigid_body(vehicle: Vehicle) -> AffineModel:
+    """12-state rigid-body model of the centre of mass (eq. 201, derived from eqs. 18-19)."""
     x = ca.SX.sym("x", N_X)
     u = ca.SX.sym("u", N_U)
     eta, v, omega = x[X_ETA], x[X_V], x[X_OMEGA]
-    _, d, g, e3, Jinv, thrust_dir, omega_dot_free = _rigid_body_terms(vehicle, eta, v, omega)
-    f = ca.vertcat(v, euler_rates(eta, omega), -g * e3, omega_dot_free)
+    gravity, thrust_dir, Jinv, omega_dot_free = _rigid_body_terms(vehicle, eta, omega)
+    f = ca.vertcat(v, euler_rates(eta, omega), gravity, omega_dot_free)
     G = ca.SX.zeros(N_X, N_U)
     G[X_V, 0] = thrust_dir
-    G[X_OMEGA, 1:4] = d * Jinv
+    G[X_OMEGA, 1:4] = Jinv
     return AffineModel(x, u, f, G)
 
 
-def extended(vehicle: VehiclePreset) -> AffineModel:
+def extended(vehicle: Vehicle) -> AffineModel:
     """14-state dynamic extension with thrust ``zeta`` and input ``U1 = zeta_ddot``."""
     x = ca.SX.sym("xbar", N_XBAR)
     u = ca.SX.sym("ubar", N_U)
     eta, v, zeta, zeta_dot, omega = x[ETA], x[V], x[ZETA], x[ZETA_DOT], x[OMEGA]
-    _, d, g, e3, Jinv, thrust_dir, omega_dot_free = _rigid_body_terms(vehicle, eta, v, omega)
-    f = ca.vertcat(v, euler_rates(eta, omega), -g * e3 + thrust_dir * zeta, zeta_dot, 0, omega_dot_free)
+    gravity, thrust_dir, Jinv, omega_dot_free = _rigid_body_terms(vehicle, eta, omega)
+    f = ca.vertcat(v, euler_rates(eta, omega), gravity + thrust_dir * zeta, zeta_dot, 0, omega_dot_free)
     G = ca.SX.zeros(N_XBAR, N_U)
     G[ZETA_DOT, 0] = 1.0
-    G[OMEGA, 1:4] = d * Jinv
+    G[OMEGA, 1:4] = Jinv
     return AffineModel(x, u, f, G)

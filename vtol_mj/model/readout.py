@@ -11,6 +11,13 @@ the C loop itself — one quaternion-to-Euler map and one yaw unwrap wherever th
       theta = asin(clip(2 (w y - z x), -1, 1))
       psi   = atan2(2 (w z + x y), 1 - 2 (y^2 + z^2))
 
+* the centre of mass ``c`` (body frame) of a body at ``(p, q)`` moving at ``(v, omega)`` (MuJoCo's
+  free joint: ``p, v`` of the body frame's origin, in world axes; ``omega`` in body axes)::
+
+      p_c = p + R(q) c,      v_c = v + R(q) (omega x c)
+
+  with ``R(q)`` the rotation matrix of the unit quaternion (:func:`rotation_of_quaternion`);
+
 * yaw unwrapping: ``unwrap(psi, near) = near + wrap(psi - near)`` with ``wrap(a)`` in
   [-pi, pi) (Python's float ``%``: ``fmod``, plus ``2 pi`` where negative).
 """
@@ -40,6 +47,16 @@ def euler_zyx(q: ca.SX) -> ca.SX:
     )
 
 
+def rotation_of_quaternion(q: ca.SX) -> ca.SX:
+    """Body-to-world rotation matrix of the unit quaternion ``q = (w, x, y, z)``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return ca.vertcat(
+        ca.horzcat(1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        ca.horzcat(2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        ca.horzcat(2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
 def wrap(a: ca.SX) -> ca.SX:
     """``a`` wrapped into [-pi, pi) as Python's ``(a + pi) % (2 pi) - pi``."""
     r = ca.fmod(a + math.pi, TWO_PI)
@@ -51,9 +68,14 @@ def unwrap_sx(angle: ca.SX, near: ca.SX) -> ca.SX:
     return near + wrap(angle - near)
 
 
-def state_of_pose(pose: ca.SX, qvel: ca.SX) -> ca.SX:
-    """``x`` (12) of a free joint's ``qpos`` (p, quaternion) and ``qvel`` (world v, body omega)."""
-    return ca.vertcat(pose[0:3], euler_zyx(pose[3:7]), qvel[0:3], qvel[3:6])
+def state_of_pose(pose: ca.SX, qvel: ca.SX, com=(0.0, 0.0, 0.0)) -> ca.SX:
+    """``x`` (12) of the centre of mass at body-frame offset ``com``, from a free joint's ``qpos``
+    (p, quaternion) and ``qvel`` (world v, body omega). ``com = 0``: the body origin itself."""
+    p, v, omega = pose[0:3], qvel[0:3], qvel[3:6]
+    if any(com):
+        R, c = rotation_of_quaternion(pose[3:7]), ca.DM(com)
+        p, v = p + ca.mtimes(R, c), v + ca.mtimes(R, ca.cross(omega, c))
+    return ca.vertcat(p, euler_zyx(pose[3:7]), v, omega)
 
 
 def extend(x: ca.SX, xbar_prev: ca.SX) -> ca.SX:
@@ -68,25 +90,41 @@ def extend(x: ca.SX, xbar_prev: ca.SX) -> ca.SX:
 
 @lru_cache(maxsize=1)
 def _compiled():
-    pose, qvel, x, xbar = ca.SX.sym("pose", 7), ca.SX.sym("qvel", 6), ca.SX.sym("x", N_X), ca.SX.sym("xbar", N_XBAR)
+    x, xbar = ca.SX.sym("x", N_X), ca.SX.sym("xbar", N_XBAR)
     a, b = ca.SX.sym("a"), ca.SX.sym("b")
     return (
-        compile_function(ca.Function("vtol_state_of_pose", [pose, qvel], [state_of_pose(pose, qvel)])),
         compile_function(ca.Function("vtol_extend", [x, xbar], [extend(x, xbar)])),
         compile_function(ca.Function("vtol_unwrap", [a, b], [unwrap_sx(a, b)])),
     )
 
 
-def pose_to_state(pose: np.ndarray, qvel: np.ndarray) -> np.ndarray:
-    """``x`` (12,) of a pose (7: p, quaternion w x y z) and free-joint velocity (6); a new array."""
-    return _compiled()[0](pose, qvel).copy()
+@lru_cache(maxsize=8)
+def _state_of_pose(com: tuple[float, float, float]):
+    pose, qvel = ca.SX.sym("pose", 7), ca.SX.sym("qvel", 6)
+    fn = ca.Function("vtol_state_of_pose", [pose, qvel], [state_of_pose(pose, qvel, com)])
+    return compile_function(fn), fn
+
+
+def pose_to_state(pose: np.ndarray, qvel: np.ndarray, com=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """``x`` (12,) of the centre of mass at ``com`` from a pose (7: p, quaternion w x y z) and
+    free-joint velocity (6); a new array."""
+    return _state_of_pose(tuple(float(c) for c in com))[0](pose, qvel).copy()
+
+
+def com_positions(poses: np.ndarray, com=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Centre-of-mass positions (m, 3) of body poses (m, 7): ``p + R(q) c``, by :func:`state_of_pose`."""
+    poses = np.asarray(poses, dtype=float).reshape(-1, 7)
+    if not any(com) or len(poses) == 0:
+        return poses[:, :3].copy()
+    fn = _state_of_pose(tuple(float(c) for c in com))[1]
+    return np.asarray(fn.map(len(poses))(poses.T, np.zeros((6, len(poses)))))[:3].T
 
 
 def extend_state(x: np.ndarray, xbar_prev: np.ndarray) -> np.ndarray:
     """``xbar`` (14,) from ``x`` and the previous ``xbar`` (see :func:`extend`); a new array."""
-    return _compiled()[1](x, xbar_prev).copy()
+    return _compiled()[0](x, xbar_prev).copy()
 
 
 def unwrap(angle: float, near: float) -> float:
     """The angle equal to ``angle`` modulo 2 pi nearest ``near``."""
-    return float(_compiled()[2](angle, near)[0])
+    return float(_compiled()[1](angle, near)[0])

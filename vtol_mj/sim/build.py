@@ -15,29 +15,53 @@ from ..control.cascade import Cascade, Direct
 from ..control.estimator import ChainKalman
 from ..control.registry import controller_for
 from ..model.dfl import DFL
+from ..model.envelope import Agility, agility
 from ..model.problem import MpcProblem, build_problem
 from ..model.safety import Spheres
-from ..model.vehicle import PRESETS, VehiclePreset
+from ..model.vehicle import Vehicle
 from .plant import Plant
 from .scenario import Scenario, ScenarioError
 from .scene import Scene, compose
+from .vehicles import PRESETS, VehicleFile, user_file
 
 
 @lru_cache(maxsize=8)
-def dfl_for(vehicle: VehiclePreset) -> DFL:
+def dfl_for(vehicle: Vehicle) -> DFL:
     """The compiled DFL of a vehicle (derivation and C build take about a second)."""
     return DFL(vehicle)
 
 
+def vehicle_file(sc: Scenario) -> VehicleFile:
+    """The scenario's vehicle: a preset (default ``paper``) or its ``vehicle.mjcf``."""
+    v = sc.vehicle
+    return PRESETS[v.preset or "paper"] if v.mjcf is None else user_file(v.mjcf, v.body, sc.source_dir)
+
+
 def scene_for(sc: Scenario) -> Scene:
-    """The MuJoCo scene of a scenario: its vehicle preset and real obstacles."""
+    """The MuJoCo scene of a scenario: its vehicle and real obstacles (the vehicle identified)."""
+    p = sc.physics
     return compose(
-        PRESETS[sc.vehicle.preset],
+        vehicle_file(sc),
         sc.spheres,
-        timestep=sc.physics.timestep,
-        floor_height=sc.physics.floor_height,
+        timestep=p.timestep,
+        floor_height=p.floor_height,
         motor_tau=sc.disturbance.motor_tau,
+        density=p.density,
+        viscosity=p.viscosity,
     )
+
+
+@lru_cache(maxsize=8)
+def vehicle_for_preset(name: str) -> Vehicle:
+    """A preset's :class:`~vtol_mj.model.vehicle.Vehicle`, identified from its compiled model."""
+    return compose(PRESETS[name], Spheres(np.zeros((0, 3)), np.zeros(0)), timestep=0.002).vehicle
+
+
+def agility_for(sc: Scenario, vehicle: Vehicle) -> Agility:
+    """The MPC's acceleration, snap and yaw-acceleration bounds: the scenario's where given, else
+    derived from the vehicle's actuators (:func:`vtol_mj.model.envelope.agility`)."""
+    c = sc.controller
+    return agility(vehicle, c.acc_max, c.snap_max, c.yaw_acc_max)
 
 
 def constrained_spheres(sc: Scenario, scene: Scene) -> tuple[float, Spheres]:
@@ -66,7 +90,9 @@ def max_slack_for(sc: Scenario, scene: Scene) -> float:
 
 def problem_for(sc: Scenario, scene: Scene | None = None) -> MpcProblem:
     """The scenario's :class:`~vtol_mj.model.problem.MpcProblem` (obstacles inflated as flown)."""
-    return build_problem(sc.controller.mpc_settings(), constrained_spheres(sc, scene or scene_for(sc))[1])
+    scene = scene or scene_for(sc)
+    settings = sc.controller.mpc_settings(agility_for(sc, scene.vehicle))
+    return build_problem(settings, constrained_spheres(sc, scene)[1])
 
 
 def estimator_for(sc: Scenario, problem: MpcProblem, dfl: DFL) -> ChainKalman | None:
@@ -81,7 +107,7 @@ class Setup:
     """Everything a run is built from."""
 
     scenario: Scenario
-    vehicle: VehiclePreset
+    vehicle: Vehicle
     scene: Scene
     plant: Plant
     inflation: float
@@ -91,31 +117,34 @@ class Setup:
 
 def build(sc: Scenario) -> Setup:
     """Scene and plant (with the plant-side mass and inertia mismatch), problem, controller."""
-    vehicle = PRESETS[sc.vehicle.preset]
     scene = scene_for(sc)
+    vehicle = scene.vehicle
     plant = Plant(scene)
     dist = sc.disturbance
     plant.scale_inertia(1.0 + dist.mass_error_percent / 100.0, 1.0 + dist.inertia_error_percent / 100.0)
     inflation, constrained = constrained_spheres(sc, scene)
-    problem = build_problem(sc.controller.mpc_settings(), constrained)
-    controller = controller_for(
-        sc.controller.solver,
-        dfl=dfl_for(vehicle),
-        problem=problem,
-        vehicle=vehicle,
-        ctrl_range=plant.ctrl_range(),
-        obstacles=sc.spheres,
-        goal_position=sc.goal.position,
-        goal_yaw=sc.goal.yaw,
-        start_yaw=sc.start.yaw,
-        max_slack=max_slack_for(sc, scene),
-        search_dir=sc.source_dir or None,
-        fast_path=sc.controller.fast_path(),
-        estimator=estimator_for(sc, problem, dfl_for(vehicle)),
-        nlp_solver=sc.controller.nlp_solver,
-    )
+    problem = build_problem(sc.controller.mpc_settings(agility_for(sc, vehicle)), constrained)
+    try:
+        controller = controller_for(
+            sc.controller.solver,
+            dfl=dfl_for(vehicle),
+            problem=problem,
+            vehicle=vehicle,
+            ctrl_range=plant.ctrl_range(),
+            obstacles=sc.spheres,
+            goal_position=sc.goal.position,
+            goal_yaw=sc.goal.yaw,
+            start_yaw=sc.start.yaw,
+            max_slack=max_slack_for(sc, scene),
+            search_dir=sc.source_dir or None,
+            fast_path=sc.controller.fast_path(),
+            estimator=estimator_for(sc, problem, dfl_for(vehicle)),
+            nlp_solver=sc.controller.nlp_solver,
+        )
+    except ValueError as err:  # a controller that cannot drive this vehicle (nmpc: four actuators)
+        raise ScenarioError(f"controller.solver: {err}") from None
     if sc.estimator.kind != "none" and not isinstance(controller, Cascade):
         raise ScenarioError(f"estimator.kind: {sc.estimator.kind!r} filters z for the cascade; "
                             f"controller.solver {sc.controller.solver!r} reads the measured state")  # fmt: skip
-    plant.reset(np.array(sc.start.position), sc.start.yaw, np.array([vehicle.hover_thrust, 0, 0, 0]))
+    plant.reset(np.array(sc.start.position), sc.start.yaw, vehicle.hover_ctrl)
     return Setup(sc, vehicle, scene, plant, inflation, problem, controller)

@@ -35,6 +35,8 @@ from .trace import Trace
 
 #: The loop around the generated law (appended to CasADi's source of ``vtol_step_law``).
 LOOP_SOURCE = Path(__file__).with_name("inner_loop.c")
+#: The most actuators the compiled loop drives (``VTOL_MAX_NU`` of ``inner_loop.c``).
+MAX_ACTUATORS = 64
 
 
 class PythonSubsteps:
@@ -92,6 +94,8 @@ class CompiledSubsteps:
 
     def __init__(self, plant: Plant, controller: Cascade, trace: Trace, velocity: np.ndarray, compiler: str):
         dfl = controller.dfl
+        if plant.m.nu > MAX_ACTUATORS:
+            raise OSError(f"the compiled loop drives at most {MAX_ACTUATORS} actuators, not {plant.m.nu}")
         self._fn = _loop_function(dfl, compiler)
         self.plant, self.controller, self.trace, self.velocity = plant, controller, trace, velocity
         m = plant.m
@@ -108,6 +112,7 @@ class CompiledSubsteps:
             ctypes.c_void_p(plant.d._address),
             ctypes.c_int(int(m.jnt_qposadr[free])),
             ctypes.c_int(int(m.jnt_dofadr[free])),
+            ctypes.c_int(int(m.nu)),
         )
         for name, a, dtype in (
             ("t_physics", trace.t_physics, np.float64),

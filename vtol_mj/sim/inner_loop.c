@@ -1,8 +1,8 @@
 /* The physics-rate loop of one MPC sample, for vtol_mj.sim.inner.CompiledSubsteps.
 
    CasADi's C of vtol_step_law (vtol_mj.model.dfl.DFL.step_fn: read the pose into xbar with the
-   yaw unwrapped, the regularity guard, the held DFL law, the thrust integrator) is prepended to
-   this file, which adds only what runs around it: MuJoCo's step and the records. */
+   centre of mass and the yaw unwrapped, the regularity guard, the held DFL law, the thrust
+   integrator, the allocation to the nu actuators) is prepended to this file, which adds only what runs around it: MuJoCo's step and the records. */
 #include <string.h>
 #include <time.h>
 #include <mujoco/mujoco.h>
@@ -13,28 +13,36 @@ static double now(void) {
   return ts.tv_sec + 1e-9 * ts.tv_nsec;
 }
 
+/* The law's output: xbar read (14), xbar next (14), two flags, then the nu controls. */
+#define VTOL_READ 0
+#define VTOL_NEXT 14
+#define VTOL_FLAGS 28
+#define VTOL_CTRL 30
+#define VTOL_MAX_NU 64
+
 /* n physics steps of the cascade. xbar (14, in/out): the controller's extended state (thrust
    states and unwrapped yaw kept across calls). geom_kind: 1 vehicle, 2 obstacle, else 0.
    Returns the number of steps done, or -(j + 1) if Abar is singular before step j (not taken;
    xbar then holds the state read, for the error message). */
-int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int n, double h, const double* v,
+int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, double h, const double* v,
                   double* xbar, const unsigned char* geom_kind, double* w, long long* iw, double* t_out,
                   double* pose_out, double* qvel_out, double* ctrl_out, long long* contacts_out,
                   double* law_time) {
-  double out[34], hh = h;
+  double out[VTOL_CTRL + VTOL_MAX_NU], hh = h;
+  if (nu > VTOL_MAX_NU) return 0;
   const casadi_real* arg[5] = {d->qpos + qa, d->qvel + va, xbar, v, &hh};
   casadi_real* res[1] = {out};
   for (int j = 0; j < n; j++) {
     double t0 = now();
     vtol_step_law(arg, res, iw, w, 0);
-    if (!(out[32] != 0.0 && out[33] != 0.0)) {
-      memcpy(xbar, out + 4, 14 * sizeof(double));
+    if (!(out[VTOL_FLAGS] != 0.0 && out[VTOL_FLAGS + 1] != 0.0)) {
+      memcpy(xbar, out + VTOL_READ, 14 * sizeof(double));
       return -(j + 1);
     }
-    memcpy(xbar, out + 18, 14 * sizeof(double));
-    for (int i = 0; i < 4; i++) d->ctrl[i] = out[i];
+    memcpy(xbar, out + VTOL_NEXT, 14 * sizeof(double));
+    for (int i = 0; i < nu; i++) d->ctrl[i] = out[VTOL_CTRL + i];
     *law_time += now() - t0;
-    for (int i = 0; i < 4; i++) ctrl_out[4 * j + i] = d->ctrl[i];
+    for (int i = 0; i < nu; i++) ctrl_out[nu * j + i] = d->ctrl[i];
     mj_step(m, d);
     t_out[j] = d->time;
     for (int i = 0; i < 7; i++) pose_out[7 * j + i] = d->qpos[qa + i];

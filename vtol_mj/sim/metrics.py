@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import __version__
 from ..control.options import TIME_BUDGET
-from ..model.vehicle import PRESETS
+from ..model.envelope import agility
 from .plant import Plant
 from .scenario import Scenario
 from .trace import FALLBACK_KINDS, Trace
@@ -91,6 +91,10 @@ class Summary:
     max_thrust: float | None
     max_torque: list[float] | None
     saturated_steps: int
+    actuator_saturated_steps: dict[str, int]
+    max_actuator_fraction: dict[str, float | None]
+    mpc_bounds: dict[str, Any]
+    physics_settings: dict[str, Any]
     samples: int
     physics_steps: int
     physics_timestep: float
@@ -119,8 +123,9 @@ def summarize(
 ) -> Summary:
     """The summary of a (possibly truncated) trace."""
     c, o = sc.controller, sc.spheres.count
+    vehicle = plant.vehicle
     poses = np.vstack([trace.start_pose, trace.pose])
-    positions, quaternions = poses[:, :3], poses[:, 3:]
+    positions, quaternions = plant.com_positions(poses), poses[:, 3:]
     times = np.concatenate([[0.0], trace.t_physics])
     goal = np.array(sc.goal.position)
     final_error = float(np.linalg.norm(positions[-1] - goal))
@@ -131,11 +136,15 @@ def summarize(
     min_center = float(plant.center_clearance(positions).min()) if o else None
     min_geom = float(plant.min_geometric_clearance(positions, quaternions).min()) if o else None
     lo, hi = plant.ctrl_range().T
-    saturated = int(np.count_nonzero(np.any((trace.ctrl < lo) | (trace.ctrl > hi), axis=1)))
+    outside = (trace.ctrl < lo) | (trace.ctrl > hi)
+    saturated = int(np.count_nonzero(np.any(outside, axis=1)))
     contact_steps = int(np.count_nonzero(trace.contacts))
-    d = PRESETS[sc.vehicle.preset].arm_length
     applied = trace.ctrl[np.all(np.isfinite(trace.ctrl), axis=1)]  # MuJoCo refuses a non-finite control
-    torques = d * np.abs(applied[:, 1:])
+    wrench = vehicle.wrench(np.clip(applied, lo, hi))  # what MuJoCo applied (it clamps to ctrlrange)
+    torques = np.abs(wrench[:, 1:])
+    limit = np.maximum(np.abs(lo), np.abs(hi))
+    fraction = np.abs(applied).max(axis=0) / limit if len(applied) else np.full(len(lo), np.nan)
+    bounds = agility(vehicle, c.acc_max, c.snap_max, c.yaw_acc_max)
     if reason is not None:
         outcome = Outcome.ABORTED
     elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
@@ -152,7 +161,7 @@ def summarize(
 
     return Summary(
         scenario=sc.name,
-        vehicle=sc.vehicle.preset,
+        vehicle=sc.vehicle.name,
         safety=c.safety,
         solver=c.solver,
         horizon=c.horizon,
@@ -184,9 +193,18 @@ def summarize(
         fallback_kinds={kind: int(np.count_nonzero(trace.fallback == kind)) for kind in FALLBACK_KINDS},
         terminal_horizon=c.terminal_horizon,
         terminal_cbf_failures=int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
-        max_thrust=float(applied[:, 0].max()) if len(applied) else None,
+        max_thrust=float(wrench[:, 0].max()) if len(applied) else None,
         max_torque=torques.max(axis=0).tolist() if len(applied) else None,
         saturated_steps=saturated,
+        actuator_saturated_steps={a: int(n) for a, n in zip(vehicle.actuators, np.count_nonzero(outside, axis=0))},
+        max_actuator_fraction={a: (float(f) if np.isfinite(f) else None) for a, f in zip(vehicle.actuators, fraction)},
+        mpc_bounds={
+            "acc_max": list(bounds.acc_max),
+            "snap_max": bounds.snap_max,
+            "yaw_acc_max": bounds.yaw_acc_max,
+            "derived_scale": bounds.scale,
+        },  # fmt: skip
+        physics_settings=plant.scene.physics_settings,
         samples=len(trace.t),
         physics_steps=len(trace.t_physics),
         physics_timestep=sc.physics.timestep,

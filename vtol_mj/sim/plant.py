@@ -2,9 +2,9 @@
 safety measurements at every physics step.
 
 Only this module knows ``qpos``/``qvel``/``ctrl`` layout and MuJoCo's quaternion
-order (w, x, y, z). For a free joint MuJoCo stores the linear velocity in the
-world frame and the angular velocity in the body frame, which is exactly the
-paper's ``v`` and ``omega``.
+order (w, x, y, z). For a free joint MuJoCo stores the position and linear velocity of the body
+frame's origin in the world frame and the angular velocity in the body frame; the controller's
+``p`` and ``v`` are those of the centre of mass (:func:`~vtol_mj.model.readout.state_of_pose`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import math
 import mujoco
 import numpy as np
 
-from ..model.readout import pose_to_state
+from ..model.readout import com_positions, pose_to_state
 from .scene import Scene
 
 
@@ -31,7 +31,9 @@ class Plant:
         if len(free) != 1:
             raise ValueError(f"scene must have exactly one free joint, found {len(free)}")
         self.free_joint = free[0]
-        self._body = scene.vehicle_body
+        self.vehicle = scene.vehicle
+        self._com = np.asarray(scene.vehicle.com)
+        self._bodies = np.asarray(scene.vehicle_bodies, dtype=int)
         qa, va = self.m.jnt_qposadr[free[0]], self.m.jnt_dofadr[free[0]]
         self._scratch = mujoco.MjData(self.m)
         self._qpos = self.d.qpos[qa : qa + 7]  # views: stay valid for the MjData's lifetime
@@ -51,9 +53,12 @@ class Plant:
         return float(self.m.opt.timestep)
 
     def reset(self, position: np.ndarray, yaw: float, control: np.ndarray) -> None:
-        """Rest at ``position`` with heading ``yaw``, zero velocity, actuators at ``control``."""
+        """Rest with the centre of mass at ``position``, heading ``yaw``, zero velocity, actuators at
+        ``control``."""
         mujoco.mj_resetData(self.m, self.d)
-        self._qpos[:3] = position
+        c, s = math.cos(yaw), math.sin(yaw)
+        offset = np.array([c * self._com[0] - s * self._com[1], s * self._com[0] + c * self._com[1], self._com[2]])
+        self._qpos[:3] = np.asarray(position, dtype=float) - offset
         self._qpos[3:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
         self._ctrl[:] = control
         if self.m.na:  # lagged actuators start at their control
@@ -62,9 +67,13 @@ class Plant:
 
     # -- named read-outs -------------------------------------------------------------------------
     def pose(self) -> np.ndarray:
-        """Centre-of-mass position [m] and attitude quaternion (w, x, y, z), body to world:
-        ``[p, q]`` (7,), a view valid until the next step."""
+        """The free joint's pose: the body frame's origin [m] and attitude quaternion (w, x, y, z),
+        body to world: ``[p, q]`` (7,), a view valid until the next step."""
         return self._qpos
+
+    def com_positions(self, poses: np.ndarray) -> np.ndarray:
+        """Centre-of-mass positions (m, 3) of free-joint poses (m, 7)."""
+        return com_positions(poses, self._com)
 
     def qvel(self) -> np.ndarray:
         """Linear velocity in the world frame [m/s] and angular velocity in the body frame [rad/s]
@@ -72,27 +81,31 @@ class Plant:
         return self._qvel
 
     def state(self) -> np.ndarray:
-        """``x = [p, (phi, theta, psi), v, omega]`` (12,) (:func:`~vtol_mj.model.readout.pose_to_state`)."""
-        return pose_to_state(self._qpos, self._qvel)
+        """``x = [p, (phi, theta, psi), v, omega]`` (12,) of the centre of mass
+        (:func:`~vtol_mj.model.readout.pose_to_state`)."""
+        return pose_to_state(self._qpos, self._qvel, self._com)
 
     # -- actuation and stepping ------------------------------------------------------------------
     def actuate(self, u: np.ndarray) -> None:
-        """Write ``[u1, u2, u3, u4]`` to the actuators (MuJoCo clamps them to ``ctrlrange``)."""
+        """Write the actuators' controls (MuJoCo clamps them to ``ctrlrange``)."""
         self._ctrl[:] = u
 
     def apply_force(self, force: np.ndarray) -> None:
-        """A world-frame force [N] on the vehicle's centre of mass, held until changed (``xfrc_applied``)."""
-        self.d.xfrc_applied[self._body, :3] = force
+        """A world-frame force [N] on the vehicle's centre of mass, held until changed: each body's
+        share ``F m_b / m`` at its own centre of mass (``xfrc_applied``), which sums to ``F`` with no
+        moment about the vehicle's centre of mass."""
+        masses = self.m.body_mass[self._bodies]
+        self.d.xfrc_applied[self._bodies, :3] = np.outer(masses / masses.sum(), force)
 
     def scale_inertia(self, mass_scale: float, inertia_scale: float) -> None:
-        """Scale the vehicle body's mass and principal inertia (plant mismatch), then MuJoCo's constants."""
-        self.m.body_mass[self._body] *= mass_scale
-        self.m.body_inertia[self._body] *= inertia_scale
+        """Scale the vehicle bodies' masses and principal inertias (plant mismatch), then MuJoCo's constants."""
+        self.m.body_mass[self._bodies] *= mass_scale
+        self.m.body_inertia[self._bodies] *= inertia_scale
         mujoco.mj_setConst(self.m, self.d)
 
     def ctrl_range(self) -> np.ndarray:
-        """Actuator ranges (4, 2) as compiled into the model."""
-        return self.m.actuator_ctrlrange.copy()
+        """Actuator ranges (n, 2) as MuJoCo clamps them (unlimited: +-inf)."""
+        return self.vehicle.ranges.copy()
 
     def step(self) -> None:
         mujoco.mj_step(self.m, self.d)

@@ -46,10 +46,10 @@ class _Abort(Exception):
     pass
 
 
-def _state_at(j: int, tr: Trace, velocity: np.ndarray) -> np.ndarray:
+def _state_at(j: int, tr: Trace, velocity: np.ndarray, com) -> np.ndarray:
     """The plant state ``x`` (12) after ``j`` physics steps (before the first: the start, at rest)."""
     pose, qvel = (tr.pose[j - 1], velocity[j - 1]) if j > 0 else (tr.start_pose, np.zeros(6))
-    return pose_to_state(pose, qvel)
+    return pose_to_state(pose, qvel, com)
 
 
 def run(
@@ -116,7 +116,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     sc, plant, controller = setup.scenario, setup.plant, setup.controller
     dist = sc.disturbance
     h, sub, o = plant.timestep, sc.substeps, sc.spheres.count
-    tr = Trace.empty(n, n * sub, o, controller.N, start_pose)
+    tr = Trace.empty(n, n * sub, o, controller.N, start_pose, plant.m.nu)
     velocity = np.full((n * sub, 6), np.nan)  # qvel after each physics step, for a delayed read
     substeps = substeps_for(plant, controller, tr, velocity, compiled=compiled)
     delay = dist.sensing_delay_steps
@@ -140,12 +140,12 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             xb_true = controller.read(x)
             if k > 0:
                 tr.prediction_error[k] = controller.prediction_error(xb_true)
-            sensed = x if delay == 0 else _state_at(i - delay, tr, velocity)
+            sensed = x if delay == 0 else _state_at(i - delay, tr, velocity, setup.vehicle.com)
             z, plan = controller.sample(sensed + sigma * rng.standard_normal(12) if noisy else sensed, plant.time)
             mpc_time = time.perf_counter() - t_step
             pose = plant.pose()
             tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, z, controller.v
-            tr.center_clearance[k] = plant.center_clearance(pose[:3])
+            tr.center_clearance[k] = plant.center_clearance(xb_true[:3])
             tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
@@ -165,7 +165,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
                 raise _Abort(f"non-finite control from the DFL law at t = {plant.time:.3f} s")
             if singular is not None:
                 raise SingularDecouplingError(singular)
-            tr.u[k] = tr.ctrl[i0]
+            tr.u[k] = setup.vehicle.wrench(tr.ctrl[i0])
             tr.step_time[k] = mpc_time + dfl_time
             recorder.sample(tr, k, slice(i0, i))
             if progress is not None:

@@ -18,13 +18,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..control import registry
 from ..control.options import FastPath
+from ..model.envelope import Agility
 from ..model.problem import MpcSettings
 from ..model.safety import Spheres
-from ..model.vehicle import PRESETS
+from .errors import ScenarioError
+from .vehicles import PRESETS
 
-
-class ScenarioError(ValueError):
-    """A scenario (or an override) is invalid; the message is one line."""
+__all__ = ["ScenarioError"]
 
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -38,7 +38,25 @@ class _Section(BaseModel):
 
 
 class Vehicle(_Section):
-    preset: Literal[tuple(PRESETS)] = "paper"  # type: ignore[valid-type]
+    """The vehicle flown: a preset of ``models/`` (default ``paper``), or a user's MJCF file (``mjcf``,
+    relative to the scenario file; ``body`` names its free body when it has several)."""
+
+    preset: Literal[tuple(PRESETS)] | None = None  # type: ignore[valid-type]
+    mjcf: Annotated[str, Field(min_length=1)] | None = None
+    body: Annotated[str, Field(min_length=1)] | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if self.preset is not None and self.mjcf is not None:
+            raise ValueError("give vehicle.preset or vehicle.mjcf, not both")
+        if self.body is not None and self.mjcf is None:
+            raise ValueError("vehicle.body names a free body of vehicle.mjcf, which is not given")
+        return self
+
+    @property
+    def name(self) -> str:
+        """What the summary calls it: the preset's name, or the MJCF file's."""
+        return Path(self.mjcf).name if self.mjcf is not None else (self.preset or "paper")
 
 
 class Pose(_Section):
@@ -70,13 +88,16 @@ class Controller(_Section):
     q_chain: tuple[NonNegative, NonNegative, NonNegative, NonNegative] = (1.0, 1.0, 0.2, 0.01)
     q_yaw: tuple[NonNegative, NonNegative] = (1.0, 0.5)
     r: tuple[Positive, Positive] = (0.01, 0.1)
-    snap_max: Positive = 40.0
-    yaw_acc_max: Positive = 4.0
+    #: Bounds on |snap| [m/s^4] and |yaw acceleration| [rad/s^2] (the chains' input v); default:
+    #: derived from the vehicle's actuators (vtol_mj.model.envelope; README: motor limits).
+    snap_max: Positive | None = None
+    yaw_acc_max: Positive | None = None
     position_min: Vec3 = (-50.0, -50.0, -50.0)
     position_max: Vec3 = (50.0, 50.0, 50.0)
     #: Bound on |x, y, z acceleration| [m/s^2] (z3, z7, z11): keeps the tilt below pi/2 and the
-    #: thrust positive (Assumption 2). A very large value gives the paper's formulation.
-    acc_max: tuple[Positive, Positive, Positive] = (6.0, 6.0, 6.0)
+    #: thrust positive (Assumption 2). A very large value gives the paper's formulation. Default:
+    #: derived from the vehicle's actuators, at most 6 (vtol_mj.model.envelope).
+    acc_max: tuple[Positive, Positive, Positive] | None = None
     yaw_min: FiniteFloat = -2 * math.pi
     yaw_max: FiniteFloat = 2 * math.pi
     slack_penalty: Positive = 1e6
@@ -114,9 +135,12 @@ class Controller(_Section):
         """The fast path's part of this section."""
         return FastPath(self.qp_solver, self.scp_iterations, self.exact_fallback, self.time_budget)
 
-    def mpc_settings(self) -> MpcSettings:
-        """The MPC part of this section."""
-        return MpcSettings(**{f: getattr(self, f) for f in MpcSettings.__dataclass_fields__})
+    def mpc_settings(self, bounds: Agility) -> MpcSettings:
+        """The MPC part of this section, with the agility ``bounds`` (vtol_mj.model.envelope.agility
+        of these fields and the vehicle) in place of the ones not given."""
+        fields = {f: getattr(self, f) for f in MpcSettings.__dataclass_fields__}
+        fields.update(acc_max=bounds.acc_max, snap_max=bounds.snap_max, yaw_acc_max=bounds.yaw_acc_max)
+        return MpcSettings(**fields)
 
 
 class Noise(_Section):
@@ -165,8 +189,14 @@ class Disturbance(_Section):
 
 
 class Physics(_Section):
+    """MuJoCo's settings. The timestep and the RK4 integrator are the harness's (a vehicle file's own are
+    replaced, and the summary says so); the air's ``density`` [kg/m^3] and ``viscosity`` [Pa s] (MuJoCo's
+    fluid drag) are the vehicle file's ``<option>`` unless given here."""
+
     timestep: Annotated[float, Field(gt=0, le=0.05, allow_inf_nan=False)] = 0.002
     floor_height: FiniteFloat | None = None
+    density: NonNegative | None = None
+    viscosity: NonNegative | None = None
 
 
 class Scenario(_Section):

@@ -1,15 +1,19 @@
-"""Scene composition with ``dm_control.mjcf``: the quadrotor attached into an arena.
+"""Scene composition with ``dm_control.mjcf``: the vehicle attached into an arena.
 
-The arena holds one sphere geom per obstacle (and a floor plane only when the
-scenario asks for one). The quadrotor's free joint is moved from the model's
-base body onto the attachment frame, since MuJoCo allows free joints only on
-top-level bodies. The selected vehicle preset is written into the model here.
+The arena holds one sphere geom per obstacle (and a floor plane only when the scenario asks for
+one). The vehicle's free joint is moved from its free body onto the attachment frame, since MuJoCo
+allows free joints only on top-level bodies; what else the vehicle file's worldbody holds besides
+that body (other bodies, geoms, sites) and its keyframes are left out. The harness sets the
+timestep and the RK4 integrator; the air's density and viscosity are the vehicle file's
+``<option>`` unless the scenario gives them. The vehicle (:class:`~vtol_mj.model.vehicle.Vehicle`)
+is identified from the compiled scene (:mod:`vtol_mj.sim.identify`).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 # vtol-mj never renders: tell dm_control not to probe for an OpenGL backend (headless machines).
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -19,48 +23,33 @@ import numpy as np
 from dm_control import mjcf
 
 from ..model.safety import Spheres
-from ..model.vehicle import ACTUATORS, GRAVITY, MODEL_PATH, VehiclePreset
+from ..model.vehicle import GRAVITY, Vehicle
+from .identify import VehicleError, identify, reference_data, subtree
+from .vehicles import VehicleFile, load
 
 PREFIX = "quadrotor"
-ROTORS = ("fl", "rl", "rr", "fr")
-
-
-def _apply_preset(model: mjcf.RootElement, vehicle: VehiclePreset) -> None:
-    """Write a preset into the model: mass and inertia, each arm and rotor (collision geom and its
-    visual twin) moved to the arm length along the arm's own direction in the file, gears, ranges."""
-    base = model.find("body", "base")
-    base.inertial.mass = vehicle.mass
-    base.inertial.diaginertia = list(vehicle.inertia)
-    for name in ROTORS:
-        for suffix in ("", "_visual"):
-            arm = model.find("geom", f"arm_{name}{suffix}")
-            direction = np.asarray(arm.fromto[3:5], dtype=float)
-            tip = vehicle.arm_length * direction / np.linalg.norm(direction)
-            arm.fromto = [0, 0, 0, tip[0], tip[1], 0]
-            rotor = model.find("geom", f"rotor_{name}{suffix}")
-            rotor.pos = [tip[0], tip[1], rotor.pos[2]]
-            rotor.size = [vehicle.rotor_radius, rotor.dclass.geom.size[1] if rotor.size is None else rotor.size[1]]
-    for i, (name, rng) in enumerate(zip(ACTUATORS, vehicle.ctrl_range)):
-        act = model.find("actuator", name)
-        act.ctrlrange = list(rng)
-        if i > 0:
-            gear = np.zeros(6)
-            gear[2 + i] = vehicle.arm_length
-            act.gear = list(gear)
+#: The vehicle file's ``<option>`` attributes the harness replaces (the summary names those a file set).
+HARNESS_OPTIONS = ("timestep", "integrator")
+#: Its fluid attributes, kept unless the scenario gives them.
+FLUID_OPTIONS = ("density", "viscosity")
 
 
 @dataclass(frozen=True)
 class Scene:
-    """A compiled scene and the names/ids the plant needs."""
+    """A compiled scene, the vehicle identified from it, and the names/ids the plant needs."""
 
     mjcf_model: mjcf.RootElement
     physics: mjcf.Physics
+    vehicle: Vehicle  # what the controller knows, identified from the compiled model
     vehicle_geoms: np.ndarray  # MuJoCo geom ids of the vehicle's collision geoms
     obstacle_geoms: np.ndarray  # one sphere geom id per obstacle
     spheres: Spheres  # the real obstacles (centres, radii)
     bounding_radius: float  # radius about the CoM enclosing every vehicle collision geom [m]
-    vehicle_body: int  # MuJoCo body id of the airframe (its mass, inertia and centre of mass)
+    vehicle_body: int  # MuJoCo body id of the free body (the frame carrying the free joint)
+    vehicle_bodies: tuple[int, ...]  # every body of the vehicle (the free body's subtree)
     core_radius: float  # radius about the CoM enclosing the collision geom nearest the CoM (the hull) [m]
+    physics_settings: dict[str, Any] = field(default_factory=dict)  # what MuJoCo runs with, and who set it
+    shapes: list[dict[str, Any]] = field(default_factory=list)  # the collision geoms in the body frame (drawing)
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -71,33 +60,56 @@ class Scene:
         return self.physics.data.ptr
 
 
+def _detach(quad: mjcf.RootElement, body_name: str) -> dict[str, Any]:
+    """Leave the vehicle's free body only (joint removed: the frame gets it), drop keyframes, and take
+    the file's ``<option>`` out (returned: the arena sets the options)."""
+    for element in [*quad.worldbody.body, *quad.worldbody.geom, *quad.worldbody.site]:
+        if element.tag != "body" or element.name != body_name:
+            element.remove()
+    body = quad.find("body", body_name)
+    for joint in [*body.joint, *([body.freejoint] if body.freejoint is not None else [])]:
+        joint.remove()
+    for key in quad.keyframe.all_children():
+        key.remove()
+    given = {a: getattr(quad.option, a) for a in (*HARNESS_OPTIONS, *FLUID_OPTIONS)}
+    for a in given:
+        setattr(quad.option, a, None)
+    return {a: v for a, v in given.items() if v is not None}
+
+
 def compose(
-    vehicle: VehiclePreset,
+    source: VehicleFile,
     spheres: Spheres,
     *,
     timestep: float,
     floor_height: float | None = None,
     motor_tau: float = 0.0,
+    density: float | None = None,
+    viscosity: float | None = None,
 ) -> Scene:
-    """Arena + quadrotor (preset applied) + sphere obstacles, compiled.
+    """Arena + vehicle + sphere obstacles, compiled, and the vehicle identified.
 
     Uses MuJoCo's RK4 integrator at ``timestep`` and gravity ``-GRAVITY e3``. ``motor_tau > 0``
-    makes every actuator a first-order filter of its control (MJCF ``dyntype="filter"``).
+    makes every actuator a first-order filter of its control (MJCF ``dyntype="filter"``). Raises
+    :class:`~vtol_mj.sim.identify.VehicleError` (one line naming the file) for a vehicle that cannot
+    be compiled or flown.
     """
-    quad = mjcf.from_path(str(MODEL_PATH))
+    quad, body_name = load(source)
     quad.model = PREFIX
-    _apply_preset(quad, vehicle)
     if motor_tau > 0:
         for act in quad.actuator.all_children():
             act.dyntype, act.dynprm = "filter", [motor_tau]
-    quad.find("joint", "root").remove()
-    for key in quad.keyframe.all_children():
-        key.remove()
+    file_options = _detach(quad, body_name)
 
     arena = mjcf.RootElement(model="arena")
     arena.option.timestep = timestep
     arena.option.integrator = "RK4"
     arena.option.gravity = [0.0, 0.0, -GRAVITY]
+    fluid = {"density": density, "viscosity": viscosity}
+    for a in FLUID_OPTIONS:
+        if fluid[a] is None:
+            fluid[a] = float(file_options.get(a, 0.0))
+        setattr(arena.option, a, fluid[a])
     arena.visual.headlight.ambient = [0.4, 0.4, 0.4]
     arena.worldbody.add("light", name="sun", pos=[0, 0, 20], dir=[0, 0, -1], directional=True)
     if floor_height is not None:
@@ -117,15 +129,55 @@ def compose(
         )
     frame = arena.worldbody.attach(quad)
     frame.add("freejoint", name="root")
-    physics = mjcf.Physics.from_mjcf_model(arena)
+    label = f"vehicle.mjcf: {source.path}"
+    try:
+        physics = mjcf.Physics.from_mjcf_model(arena)
+    except Exception as err:  # MuJoCo's compiler: a missing mesh or texture, a bad attribute
+        text = str(err).strip().splitlines()
+        raise VehicleError(
+            f"{label}: MuJoCo cannot compile it ({(text[0] if text else type(err).__name__)[:200]})"
+        ) from None
     m = physics.model.ptr
-
-    body = m.body(f"{PREFIX}/base").id
+    root = m.body(f"{PREFIX}/").id
+    try:
+        vehicle = identify(m, root, source.name, source.source)
+    except VehicleError as err:
+        raise VehicleError(f"{label}: {err}") from None
+    bodies = subtree(m, root)
     vehicle_geoms = np.array(
-        [g for g in range(m.ngeom) if m.geom_bodyid[g] == body and m.geom_contype[g] | m.geom_conaffinity[g]]
+        [g for g in range(m.ngeom) if m.geom_bodyid[g] in bodies and m.geom_contype[g] | m.geom_conaffinity[g]],
+        dtype=int,
     )
+    if len(vehicle_geoms) == 0:
+        raise VehicleError(f"{label}: the vehicle has no collision geom (contype or conaffinity): clearance needs one")
     obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(spheres.count)], dtype=int)
-    com = m.body_ipos[body]
-    reach = {int(g): float(np.linalg.norm(m.geom_pos[g] - com) + m.geom_rbound[g]) for g in vehicle_geoms}
-    core = int(min(vehicle_geoms, key=lambda g: np.linalg.norm(m.geom_pos[g] - com)))
-    return Scene(arena, physics, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), body, reach[core])
+    d = reference_data(m, root)
+    com = np.asarray(vehicle.com)
+    reach = {int(g): float(np.linalg.norm(d.geom_xpos[g] - com) + m.geom_rbound[g]) for g in vehicle_geoms}
+    core = int(min(vehicle_geoms, key=lambda g: np.linalg.norm(d.geom_xpos[g] - com)))
+    shapes = [
+        {
+            "type": mujoco.mjtGeom(int(m.geom_type[g])).name.removeprefix("mjGEOM_").lower(),
+            "size": m.geom_size[g].tolist(),
+            "pos": d.geom_xpos[g].tolist(),
+            "quat": _quaternion(d.geom_xmat[g]).tolist(),
+            "aabb": m.geom_aabb[g].tolist(),
+        }
+        for g in vehicle_geoms
+    ]
+    settings = {
+        "timestep": timestep,
+        "integrator": "RK4",
+        **fluid,
+        "replaced_from_vehicle_file": {a: str(v) for a, v in file_options.items() if a in HARNESS_OPTIONS},
+    }
+    return Scene(
+        arena, physics, vehicle, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), root,
+        tuple(bodies), reach[core], settings, shapes,
+    )  # fmt: skip
+
+
+def _quaternion(xmat: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.asarray(xmat, dtype=float))
+    return q

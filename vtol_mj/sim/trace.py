@@ -20,17 +20,19 @@ class Trace:
     """Everything a run produced, as arrays; rebuilt from an MCAP log by :mod:`vtol_mj.io.reader`.
 
     Control rate, one row per MPC sample (``n``), at the sample's start: ``t``, ``xbar``
-    (n, 14) true extended state, ``z`` (n, 14) what the MPC read, ``v`` (n, 4), ``u`` (n, 4:
-    thrust and u2..u4 applied over the sample's first physics step), ``center_clearance`` and
-    ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact first-stage safety margin of
-    the plan), ``slack`` (n, n_obs: largest over the horizon), ``violation`` (n), ``prediction_error``
-    (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0), ``ok``, ``used_slack``, ``fallback``
+    (n, 14) true extended state, ``z`` (n, 14) what the MPC read, ``v`` (n, 4), ``u`` (n, 4: the
+    wrench ``[T, tau]`` about the centre of mass commanded over the sample's first physics step),
+    ``center_clearance`` and ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact
+    first-stage safety margin of the plan), ``slack`` (n, n_obs: largest over the horizon),
+    ``violation`` (n), ``prediction_error`` (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0),
+    ``ok``, ``used_slack``, ``fallback``
     (n strings: "" or what replaced the solver's plan, :data:`FALLBACK_KINDS`), ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
     ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
     MPC's predicted path.
-    Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7:
-    position, quaternion w x y z), ``ctrl`` (m, 4), ``contacts`` (m: vehicle-obstacle contacts).
+    Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the free
+    joint's position and quaternion w x y z), ``ctrl`` (m, n_actuators: the controls written, before
+    MuJoCo clamps them), ``contacts`` (m: vehicle-obstacle contacts).
     ``start_pose`` (7,) is the pose before the first step.
     """
 
@@ -62,7 +64,7 @@ class Trace:
     start_pose: np.ndarray
 
     @classmethod
-    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray) -> Trace:
+    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray, n_ctrl: int = 4) -> Trace:
         def f(*shape):
             return np.full(shape, np.nan)
 
@@ -90,7 +92,7 @@ class Trace:
             plan_position=f(n, horizon + 1, 3),
             t_physics=f(m),
             pose=f(m, 7),
-            ctrl=f(m, 4),
+            ctrl=f(m, n_ctrl),
             contacts=np.zeros(m, int),
             start_pose=np.asarray(start_pose),
         )
