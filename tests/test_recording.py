@@ -146,15 +146,18 @@ def test_rrd_reads_back_and_verifies(run_dir, summary, tmp_path, which):
     rows = _rrd_rows(path)
     n, m = summary["samples"], summary["physics_steps"]
     assert rows["/world/vehicle"] == m + 1  # the start pose and every physics step
-    assert rows["/world/plan"] == rows["/world/trail"] == rows["/timing/solve_ms"] == n
-    assert rows["/clearance/center/obstacle_0"] == m and rows["/clearance/geometric/obstacle_0"] == n
+    assert rows["/world/plan"] == rows["/world/trail"] == n
+    # A time series also holds its static style (name, colour): one row more.
+    assert rows["/timing/solve_ms"] == rows["/clearance/geometric/obstacle_0"] == n + 1
+    assert rows["/clearance/center/obstacle_0"] == m + 1
     for static in (
         "/world/obstacles",
         "/world/goal",
         *(f"/world/vehicle/body/{k}" for k in ("boxes", "ellipsoids", "capsules")),
     ):
         assert rows[static] == 1
-    assert rows["/controls/thrust_N"] == rows["/actuators/thrust"] == m
+    assert rows["/controls/thrust/total"] == rows["/controls/torque/x"] == rows["/actuators/thrust"] == m + 1
+    assert rows["/timing/sample_period_ms"] == 2 + 1
     v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stderr
 
@@ -181,25 +184,27 @@ def test_an_exception_mid_run_leaves_a_finalized_log(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_run_cleanly(tmp_path, sig):
+    out = tmp_path / "D"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--duration", "300", "--out", str(tmp_path)],
+        [sys.executable, "-m", "vtol_mj.cli", "run", str(PAPER), "--duration", "300", "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+    staging = tmp_path / f"D.partial-{proc.pid}"  # where the run writes until it ends (vtol_mj.io.outdir)
     deadline = time.time() + 120
-    while time.time() < deadline and not (tmp_path / "run.mcap").exists():
+    while time.time() < deadline and not (staging / "run.mcap").exists():
         time.sleep(0.1)
     time.sleep(2.0)
     proc.send_signal(sig)
-    out, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, (proc.returncode, err)
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["outcome"] == "aborted"
     assert summary["reason"] == f"interrupted ({sig.name})"
-    log = read_log(tmp_path / "run.mcap")
+    log = read_log(out / "run.mcap")
     assert log.end is not None and 0 < len(log.trace.t) == summary["samples"]
-    assert (tmp_path / "run.rrd").exists()
+    assert (out / "run.rrd").exists() and not staging.exists()
 
 
 def test_a_writer_that_falls_behind_loses_nothing(tmp_path):
@@ -231,3 +236,29 @@ def test_a_writer_that_falls_behind_loses_nothing(tmp_path):
     log = read_log(tmp_path / "run.mcap")
     assert log.counts[POSE] == result.summary.physics_steps and len(log.trace.t) == result.summary.samples
     np.testing.assert_array_equal(log.trace.pose, result.trace.pose)
+
+
+def _layout_panels(node):
+    """The panels of a Foxglove layout tree (splits, tabs, stacks)."""
+    if node.get("type") == "panel":
+        yield node
+    for item in node.get("items", []):
+        yield from _layout_panels(item["content"])
+
+
+def test_the_foxglove_layout_names_what_the_log_holds(run_dir):
+    """docs/foxglove-layout.json: its 3D topics are channels of a run's MCAP, and every plotted path is a
+    field of the control channel's schema (its index within the field's width)."""
+    from vtol_mj.io.channels import CONTROL_SCHEMA
+
+    layout = json.loads((Path(__file__).resolve().parents[1] / "docs" / "foxglove-layout.json").read_text())
+    panels = list(_layout_panels(layout["content"]))
+    with open(run_dir / "run.mcap", "rb") as f:
+        topics = {c.topic for c in make_reader(f).get_summary().channels.values()}
+    three_d = [p for p in panels if p["panelType"] == "ThreeDee"]
+    assert len(three_d) == 1 and set(three_d[0]["config"]["topics"]) == {POSE, OBSTACLES, PLAN} <= topics
+    plotted = [s["value"] for p in panels if p["panelType"] == "Plot" for s in p["config"]["paths"]]
+    assert len(plotted) >= 6
+    for value in plotted:
+        topic, _, path = value.partition(".")
+        assert topic == CONTROL and path.split("[")[0] in CONTROL_SCHEMA["properties"], value

@@ -8,6 +8,7 @@ aborted); 2 invalid input (one line on stderr, nothing written).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -26,38 +27,80 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _write_json(path: Path, data) -> None:
-    """Write JSON atomically (temp file + rename): never a half-written file."""
+    """Write JSON atomically (temp file + rename): never a half-written file, no temporary left on
+    failure (a full disk); mode 0644 like the logs."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2)
+            f.write("\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def _fmt(v, unit="", digits=3):
     return "n/a" if v is None else f"{v:.{digits}f}{unit}"
 
 
+#: Width of the printed summary (an 80-column terminal).
+WIDTH = 80
+#: What each fallback kind did, for the summary's words.
+FALLBACK_WORDS = {"exact": "re-solved exactly", "own": "flown as planned after the exact check",
+                  "shifted": "flown on the previous plan", "lqr": "flown on the LQR law",
+                  "hover": "braked to hover"}  # fmt: skip
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+
+
+def _summary_lines(s: dict, written: list[Path]) -> list[str]:
+    """The readable summary, wrapped to :data:`WIDTH` columns under 18-column labels."""
+    import textwrap
+
+    gamma = f", gamma = {s['gamma']}" if s["safety"] == "cbf" else ""
+    kinds = [f"{n} {FALLBACK_WORDS.get(k, k)}" for k, n in s["fallback_kinds"].items() if n]
+    fallbacks = f"{_plural(s['fallbacks'], 'plan')} replaced ({', '.join(kinds)})" if s["fallbacks"] else "none"
+    rows = [
+        ("controller", f"MPC-{s['safety'].upper()} on {s['solver']}, N = {s['horizon']}{gamma}; "
+                       f"vehicle {s['vehicle']}"),
+        ("clearance", f"centre {_fmt(s['min_center_clearance'], ' m')}, geometric "
+                      f"{_fmt(s['min_geometric_clearance'], ' m')}, {_plural(s['contacts'], 'contact step')}"),
+        ("goal", f"final error {_fmt(s['final_position_error'], ' m', 4)}, time to goal "
+                 f"{_fmt(s['time_to_goal'], ' s', 2)}"),
+        ("linear model", f"max prediction error {s['max_prediction_error']:.2e}, max constraint violation "
+                         f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}"),
+        ("solver", f"{_plural(s['failed_solves'], 'failed solve')}, slack at {_plural(s['slack_steps'], 'sample')}"),
+        ("fallbacks", fallbacks),
+        ("actuators", _actuators(s)),
+        ("physics", _physics(s["physics_settings"])),
+        ("timing", f"step {_fmt(s['step_time_ms']['median'], ' ms', 2)} median / "
+                   f"{_fmt(s['step_time_ms']['p95'], ' ms', 2)} p95, real-time factor "
+                   f"{_fmt(s['real_time_factor'], 'x', 1)}"),
+        ("written", _files(written)),
+    ]  # fmt: skip
+    head = f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else "")
+    lines = textwrap.wrap(head, WIDTH, subsequent_indent="  ", break_long_words=False, break_on_hyphens=False)
+    for label, text in rows:
+        lines += textwrap.wrap(text, WIDTH, initial_indent=f"  {label:<16}", subsequent_indent=" " * 18,
+                               break_long_words=False, break_on_hyphens=False)  # fmt: skip
+    return lines
+
+
+def _files(paths: list[Path]) -> str:
+    """Files as ``FOLDER/: a, b, c`` (one folder) or each path (several)."""
+    folders = {p.parent for p in paths}
+    if len(folders) == 1:
+        return f"{folders.pop()}/: " + ", ".join(p.name for p in paths)
+    return ", ".join(str(p) for p in paths) or "nothing"
+
+
 def _print_summary(s: dict, out: Path) -> None:
-    lines = [
-        f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else ""),
-        f"  controller      MPC-{s['safety'].upper()} on {s['solver']}, N = {s['horizon']}, gamma = {s['gamma']}, "
-        f"vehicle {s['vehicle']}",
-        f"  clearance       centre {_fmt(s['min_center_clearance'], ' m')}, geometric "
-        f"{_fmt(s['min_geometric_clearance'], ' m')}, contacts {s['contacts']}",
-        f"  goal            final error {_fmt(s['final_position_error'], ' m', 4)}, time to goal "
-        f"{_fmt(s['time_to_goal'], ' s', 2)}",
-        f"  linear model    max prediction error {s['max_prediction_error']:.2e}, max constraint violation "
-        f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}",
-        f"  solver          failed solves {s['failed_solves']}, slack at {s['slack_steps']} samples, fallbacks "
-        f"{s['fallbacks']}" + "".join(f", {k} {n}" for k, n in s["fallback_kinds"].items() if n),
-        f"  actuators       {_actuators(s)}",
-        f"  physics         {_physics(s['physics_settings'])}",
-        f"  timing          step {_fmt(s['step_time_ms']['median'], ' ms', 2)} median / "
-        f"{_fmt(s['step_time_ms']['p95'], ' ms', 2)} p95, real-time factor {_fmt(s['real_time_factor'], 'x', 1)}",
-        f"  written         {out / 'summary.json'}",
-    ]
-    print("\n".join(lines))
+    written = [out / name for name in ("summary.json", "run.mcap", "run.rrd") if (out / name).exists()]
+    print("\n".join(_summary_lines(s, written)))
 
 
 def _actuators(s: dict) -> str:
@@ -66,7 +109,7 @@ def _actuators(s: dict) -> str:
     for name, fraction in s["max_actuator_fraction"].items():
         steps = s["actuator_saturated_steps"][name]
         parts.append(f"{name} {_fmt(None if fraction is None else 100 * fraction, '%', 0)}"
-                     + (f" (saturated {steps} steps)" if steps else ""))  # fmt: skip
+                     + (f" (saturated {_plural(steps, 'step')})" if steps else ""))  # fmt: skip
     return "largest command / limit: " + ", ".join(parts)
 
 
@@ -77,35 +120,74 @@ def _physics(p: dict) -> str:
             f"{p['viscosity']} Pa s" + (f" (the vehicle file's {replaced} replaced)" if replaced else ""))  # fmt: skip
 
 
+def _default_out(name: str) -> Path:
+    """A new folder under ``logs/`` named by the time and the scenario (``-2``, ``-3``, ... if taken)."""
+    base = Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-{name}"
+    out, n = base, 1
+    while out.exists():
+        n += 1
+        out = base.with_name(f"{base.name}-{n}")
+    return out
+
+
 def _out_dir(arg: str | None, name: str) -> Path | None:
     """``--out`` (default: a new folder under ``logs/``), or None after a one-line error."""
-    out = Path(arg) if arg else Path("logs") / f"{datetime.now():%Y%m%d-%H%M%S}-{name}"
+    out = Path(arg) if arg else _default_out(name)
     if out.exists() and not out.is_dir():
         print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
         return None
     return out
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Send what solver libraries print from C to stdout (OSQP's errors) to stderr while a run runs, so
+    stdout carries only vtol-mj's own output (``--json`` stays parseable)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 class _StopOnSignal:
     """Records SIGINT/SIGTERM; the run polls it at every sample and stops cleanly.
 
-    (Raising from the handler is not safe: an exception that lands in a finalizer is lost.)
+    (Raising from the handler is not safe once the run flies: an exception that lands in a finalizer
+    is lost.) With ``setup=True`` a signal before :meth:`ready` raises ``KeyboardInterrupt`` instead:
+    a long setup (a solver's build) is cut short, and nothing has been written yet.
     """
 
-    def __init__(self):
+    def __init__(self, setup: bool = False):
         self.signal: str | None = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, self._handle)
+        self._raise = setup
+        self._previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore(self) -> None:
+        """Put the handlers back that were there before."""
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def ready(self) -> None:
+        """The setup is done: from now on a signal is recorded for the loop to poll."""
+        self._raise = False
+        if self.signal:
+            raise KeyboardInterrupt(self.signal)
 
     def _handle(self, signum, frame):
         self.signal = signal.Signals(signum).name
+        if self._raise:
+            raise KeyboardInterrupt(self.signal)
 
     def __call__(self) -> str | None:
         return f"interrupted ({self.signal})" if self.signal else None
 
 
 def _cmd_run(args) -> int:
-    from .io.writer import McapRecorder
     from .sim.scenario import OVERRIDES, ScenarioError, load_scenario, with_overrides
 
     try:
@@ -114,23 +196,36 @@ def _cmd_run(args) -> int:
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    if (out := _out_dir(args.out, scenario.name)) is None:
-        return 2
-    top = out  # the top-most folder this run creates, removed again if the scenario is refused
-    while not top.parent.exists():
-        top = top.parent
-    created = top if not top.exists() else None
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
-        return 2
+    from .io.outdir import OutDirError, RunFolder
 
+    folder = RunFolder(Path(args.out) if args.out else _default_out(scenario.name), force=args.force)
     # SIGINT and SIGTERM end the run cleanly (logs finalized, outcome aborted), also where SIGINT
-    # was inherited as ignored (background jobs of non-interactive shells).
-    stop = _StopOnSignal()
+    # was inherited as ignored (background jobs of non-interactive shells); during the setup they cut it
+    # short, nothing written. The previous handlers come back when the command ends.
+    stop = _StopOnSignal(setup=True)
+    try:
+        try:
+            staging = folder.open()
+        except OutDirError as err:
+            print(f"vtol-mj: --out: {err}", file=sys.stderr)
+            return 2
+        return _fly_run(args, scenario, folder, staging, stop)
+    except KeyboardInterrupt:  # during the setup (stop.ready not reached): nothing to keep
+        folder.discard()
+        print(f"vtol-mj: interrupted ({stop.signal or 'SIGINT'}) during the setup; nothing written", file=sys.stderr)
+        return 130
+    finally:
+        stop.restore()
+
+
+def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
+    """The run proper of ``vtol-mj run``, into the claimed folder's staging copy."""
+    from .io.writer import McapRecorder
+    from .sim.scenario import ScenarioError
+
+    out = folder.path
     # Start the log writer before importing MuJoCo, CasADi and OSQP: its own imports overlap ours.
-    recorder = McapRecorder(out, rrd=not args.no_rrd)
+    recorder = McapRecorder(staging, rrd=not args.no_rrd)
     from tqdm import tqdm
 
     from .sim.runner import run
@@ -144,22 +239,30 @@ def _cmd_run(args) -> int:
             disable=None,
             leave=False,
         ) as bar:
-            result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder, stop=stop)
+            with _stdout_to_stderr():
+                result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder, stop=stop,
+                             ready=stop.ready)  # fmt: skip
     except ScenarioError as err:  # found while building the scene (e.g. the airframe inside an obstacle)
         recorder.close()
-        if created is not None:
-            shutil.rmtree(created, ignore_errors=True)
+        folder.discard()
         print(f"vtol-mj: {args.scenario}: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        recorder.close()
+        raise
     summary = result.summary.as_dict()
-    _write_json(out / "summary.json", summary)
+    try:
+        _write_json(staging / "summary.json", summary)
+    except OSError as err:
+        print(f"vtol-mj: {out / 'summary.json'} not written: {err.strerror or err}", file=sys.stderr)
+    folder.commit()
     if recorder.error:
-        print(f"vtol-mj: warning: {out / 'run.rrd'} not written: {recorder.error}", file=sys.stderr)
+        print(f"vtol-mj: warning: the logs in {out} are incomplete: {recorder.error}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         _print_summary(summary, out)
-    return 0 if summary["outcome"] == "reached" else 1
+    return 0 if summary["outcome"] == "reached" and not recorder.error else 1
 
 
 def _cmd_replay(args) -> int:
@@ -171,14 +274,21 @@ def _cmd_replay(args) -> int:
     except (LogError, ValueError) as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
+    if log.salvaged:
+        print(f"vtol-mj: warning: {args.log} has no footer (its run did not finish writing it): salvaged "
+              f"{len(log.trace.t)} samples up to its last complete chunk", file=sys.stderr)  # fmt: skip
+    target = Path(args.output) if args.output else Path(args.log).with_suffix(".rrd")
+    if args.output or not args.summary:
+        if not target.parent.is_dir():
+            print(f"vtol-mj: -o: folder {target.parent} does not exist", file=sys.stderr)
+            return 2
+        if target.exists() and not args.force:
+            print(f"vtol-mj: -o: {target} exists (use --force to overwrite it)", file=sys.stderr)
+            return 2
     if args.summary:
         print(json.dumps(summary_from_log(log).as_dict(), indent=2))
         if not args.output:
             return 0
-    target = Path(args.output) if args.output else Path(args.log).with_suffix(".rrd")
-    if not target.parent.is_dir():
-        print(f"vtol-mj: -o: folder {target.parent} does not exist", file=sys.stderr)
-        return 2
     write_rrd(log.begin, log.trace, target)
     if not args.summary:
         print(f"wrote {target} ({len(log.trace.t)} samples, {len(log.trace.t_physics)} physics steps)")
@@ -287,24 +397,40 @@ def _cmd_sweep(args) -> int:
         return 2
     if (out := _out_dir(args.out, f"sweep-{base.name}")) is None:
         return 2
-    definition = {"scenario": base.source_text, "grid": grid, "seeds": [seeds.start, seeds.stop]}
-    runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
-    if args.resume:
-        if not def_path.exists():
-            print(f"vtol-mj: --resume: {def_path} not found (not a sweep folder)", file=sys.stderr)
-            return 2
-        if json.loads(def_path.read_text()) != definition:
-            print(f"vtol-mj: --resume: {out} holds a different sweep (scenario, grid or seeds differ)", file=sys.stderr)
-            return 2
-    elif journal_path.exists():
-        print(f"vtol-mj: --out: {out} already holds a sweep (use --resume to continue it)", file=sys.stderr)
-        return 2
+    from .io.outdir import OutDirError, lock
+
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
+        held = lock(out)  # held until the process ends: a concurrent sweep or resume into it fails here
+    except OutDirError as err:
+        print(f"vtol-mj: --out: {err}", file=sys.stderr)
+        return 2
     except OSError as err:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
-    _write_json(def_path, definition)
+    canonical_grid = {k: [sweep.canonical(v) for v in vals] for k, vals in grid.items()}
+    definition = {"scenario": base.source_text, "grid": canonical_grid, "seeds": [seeds.start, seeds.stop]}
+    runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
+
+    def refuse(message: str) -> int:
+        os.close(held)
+        if created:
+            shutil.rmtree(out, ignore_errors=True)
+        print(f"vtol-mj: {message}", file=sys.stderr)
+        return 2
+
+    if args.resume:
+        if not def_path.exists():
+            return refuse(f"--resume: {def_path} not found (not a sweep folder)")
+        if json.loads(def_path.read_text()) != definition:
+            return refuse(f"--resume: {out} holds a different sweep (scenario, grid or seeds differ)")
+    elif journal_path.exists():
+        return refuse(f"--out: {out} already holds a sweep (use --resume to continue it)")
+    try:
+        _write_json(def_path, definition)
+    except OSError as err:
+        return refuse(f"--out: cannot write into {out}: {err.strerror}")
     wanted = {sweep.task_id(c, s) for c in configs for s in seeds}
     rows = [r for r in sweep.Journal.read(journal_path) if r.get("task") in wanted]
     finished = {r["task"] for r in rows}
@@ -344,17 +470,27 @@ def _cmd_sweep(args) -> int:
     sweep.write_aggregate(out, table)
     for a in table:
         label = ", ".join(f"{k}={a[k]}" for k in grid) or "base"
+        if not a["runs"]:
+            print(f"{label}: could not fly ({a['invalid']} runs invalid)")
+            continue
         print(
             f"{label}: {a['runs']} runs, collided {a['collided']} (rate {a['collision_rate']:.3f}, 95% upper "
             f"{a['collision_rate_upper95']:.3f}), reached {a['success_rate']:.0%}, min clearance "
             f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})"
         )
     print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
+    os.close(held)
     if not complete:
         print(
             f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
             file=sys.stderr,
         )
+        return 1
+    invalid = [a for a in table if a["invalid"]]
+    if invalid:
+        labels = "; ".join(", ".join(f"{k}={a[k]}" for k in grid) or "base" for a in invalid)
+        print(f"vtol-mj: sweep: {len(invalid)} configurations could not fly (invalid, not counted): {labels}",
+              file=sys.stderr)  # fmt: skip
         return 1
     return 0
 
@@ -365,14 +501,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
     r.add_argument("scenario", help="scenario TOML file")
-    r.add_argument("--safety", help="cbf or ed")
-    r.add_argument("--solver", help="osqp (fast path, checked), ipopt (exact QCQP), or a baseline: cbf-qp, nmpc")
+    r.add_argument("--safety", choices=("cbf", "ed"), help="the safety constraint: CBF decay or Euclidean distance")
+    r.add_argument("--solver", metavar="{osqp,ipopt,cbf-qp,nmpc,MODULE:CLASS}",
+                   help="osqp (the fast path), ipopt (exact QCQP), a baseline (cbf-qp, nmpc), or yours")  # fmt: skip
     r.add_argument("--horizon", type=int, help="prediction horizon N")
     r.add_argument("--gamma", type=float, help="CBF decay, 0 < gamma <= 1")
     r.add_argument("--noise-var", type=float, dest="noise_var", help="feedback noise variance")
     r.add_argument("--seed", type=int, help="noise seed")
     r.add_argument("--duration", type=float, help="simulated seconds")
-    r.add_argument("--out", help="output folder (default: a new folder under logs/)")
+    r.add_argument("--out", help="output folder (default: a new folder under logs/); refused if not empty")
+    r.add_argument("--force", action="store_true", help="replace a non-empty --out (its files are deleted first)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     r.add_argument("--no-rrd", action="store_true", dest="no_rrd", help="write run.mcap only, no Rerun recording")
     r.set_defaults(func=_cmd_run)
@@ -380,6 +518,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("log", help="a run.mcap written by vtol-mj run")
     p.add_argument("-o", "--output", help="the .rrd to write (default: beside the log)")
     p.add_argument("--summary", action="store_true", help="print the summary re-derived from the log as JSON")
+    p.add_argument("--force", action="store_true", help="overwrite an existing .rrd")
     p.set_defaults(func=_cmd_replay)
     default = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
     q = sub.add_parser("report", help="reproduce the paper's Fig. 1 in MuJoCo: figures, report.json, REPORT.md")
@@ -431,7 +570,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    if not (sys.argv[1:] if argv is None else argv):  # plain `vtol-mj`: what it can do, not one error line
+        parser.print_help(sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     try:
         return args.func(args)
     except BrokenPipeError:  # the reader of stdout went away (e.g. `| head`): not an error of ours

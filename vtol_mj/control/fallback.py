@@ -17,13 +17,16 @@ active CBF rows are violated by the measurement's own deviation from the old pre
    brake and hold. It is flown unchecked, as the last resort; its margins are logged.
 
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
-failure) and names its kind in ``fallback``. :class:`~vtol_mj.control.checked.CheckedMpc` marks its own
-fallback (the exact solve replacing an OSQP plan) ``exact``; all kinds are counted in the summary.
+failure) and names its kind in ``fallback``. A backend that raises (a solver library's error) is
+a failed solve like any other: its status names the error, and the chain flies.
+:class:`~vtol_mj.control.checked.CheckedMpc` marks its own fallback (the exact solve replacing an
+OSQP plan) ``exact``; all kinds are counted in the summary.
 """
 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -75,7 +78,15 @@ class FallbackChain:
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """The solver's plan, or the first acceptable link of the chain."""
-        plan = self.mpc.solve(z0, z_ref, goal)
+        t0 = time.perf_counter()
+        try:
+            plan = self.mpc.solve(z0, z_ref, goal)
+        except Exception as err:
+            status = f"solver error ({type(err).__name__}: {err})"
+            nan = np.full((self.N, self.problem.B.shape[1]), np.nan)
+            o = self.problem.spheres.count
+            plan = Plan(nan, np.zeros((self.N, o)), np.zeros((self.N, o)), math.inf, status, 0, 0,
+                        time.perf_counter() - t0, False)  # fmt: skip
         self._age += 1
         if not self.rejects(plan):
             self._accepted, self._age = plan, 0

@@ -510,6 +510,8 @@ class OsqpMpc:
                 break
             coef, lower = self._linearize(p_free, p_bar, tie)
             left = min(self.max_qp_iter, self.qp_budget - qp_iters)
+            if left < 1:  # the sample's QP budget is spent
+                break
             v_warm = v_bar.ravel() if v is None else v.ravel()
             res = self.hard.solve(*fixed, coef, lower, v_warm, left)
             qp_iters += res.info.iter

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from struct import error as struct_error
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -27,47 +28,67 @@ class RunLog:
     trace: Trace
     metadata: dict[str, dict[str, str]]
     counts: dict[str, int]
+    #: Read front to back from a file without its footer (up to the last complete record).
+    salvaged: bool = False
 
 
 class LogError(ValueError):
     """The file is not a readable vtol-mj run log."""
 
 
+def _collect(reader, into: dict) -> None:
+    """Metadata and messages of one reader into ``into`` (what a truncated file yields before it ends)."""
+    for record in reader.iter_metadata():
+        into["meta"][record.name] = dict(record.metadata)
+
+
+def _messages(reader, acc: dict) -> None:
+    for _schema, channel, message in reader.iter_messages(log_time_order=False):
+        acc["counts"][channel.topic] = acc["counts"].get(channel.topic, 0) + 1
+        if channel.topic == POSE:
+            acc["t_phys"].append(message.log_time / 1e9)
+            acc["poses"].append(_decode_pose(message.data))
+        elif channel.topic == CONTROL:
+            acc["records"].append(json.loads(message.data))
+        elif channel.topic == PLAN:
+            acc["plans"].append(_decode_plan(message.data))
+        elif channel.topic == RUN:
+            ev = json.loads(message.data)
+            acc["begin" if ev["event"] == "begin" else "end"] = ev
+
+
 def read_log(path: str | Path) -> RunLog:
-    """Decode every channel of a run's MCAP into a :class:`RunLog`."""
+    """Decode every channel of a run's MCAP into a :class:`RunLog`. A file without its footer (a run
+    killed, or a full disk) is read in salvage mode, front to back up to its last complete record
+    (:attr:`RunLog.salvaged`)."""
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    from mcap.reader import NonSeekingReader, make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
     path = Path(path)
-    begin, end, records, t_phys, poses, plans = None, None, [], [], [], []
-    counts: dict[str, int] = {}
-    meta: dict[str, dict[str, str]] = {}
+
+    def fresh() -> dict:
+        return {"meta": {}, "counts": {}, "t_phys": [], "poses": [], "plans": [], "records": [], "begin": None,
+                "end": None}  # fmt: skip
+
+    acc, salvaged = fresh(), False
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for record in reader.iter_metadata():
-                meta[record.name] = dict(record.metadata)
-            f.seek(0)
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _schema, channel, message in reader.iter_messages(log_time_order=True):
-                counts[channel.topic] = counts.get(channel.topic, 0) + 1
-                if channel.topic == POSE:
-                    pose = _decode_pose(message.data)
-                    t_phys.append(message.log_time / 1e9)
-                    poses.append(pose)
-                elif channel.topic == CONTROL:
-                    records.append(json.loads(message.data))
-                elif channel.topic == PLAN:
-                    plans.append(_decode_plan(message.data))
-                elif channel.topic == RUN:
-                    ev = json.loads(message.data)
-                    if ev["event"] == "begin":
-                        begin = ev
-                    else:
-                        end = ev
-    except (OSError, McapError, ValueError, KeyError) as err:
+            try:
+                _collect(make_reader(f, decoder_factories=[DecoderFactory()]), acc)
+                f.seek(0)
+                _messages(make_reader(f, decoder_factories=[DecoderFactory()]), acc)
+            except (McapError, ValueError, KeyError, struct_error):
+                acc, salvaged = fresh(), True
+                for step in (_collect, _messages):
+                    f.seek(0)
+                    try:
+                        step(NonSeekingReader(f, decoder_factories=[DecoderFactory()]), acc)
+                    except (McapError, ValueError, KeyError, struct_error, EOFError):
+                        pass  # the truncated end: keep what came before it
+    except OSError as err:
         raise LogError(f"{path}: not a readable run log ({type(err).__name__}: {err})") from None
+    begin, end, meta = acc["begin"], acc["end"], acc["meta"]
     if begin is None or "config" not in meta or "scenario" not in meta:
         raise LogError(f"{path}: not a vtol-mj run log (no begin record or configuration)")
     from ..sim.scenario import from_dict
@@ -78,11 +99,13 @@ def read_log(path: str | Path) -> RunLog:
         meta["scenario"].get("text", ""),
         meta["scenario"].get("dir", ""),
     )
+    order = np.argsort(acc["t_phys"], kind="stable")  # log time order (salvage reads in file order)
+    poses = np.array(acc["poses"]).reshape(-1, 7)[order]
     try:
-        trace = trace_of_records(begin, records, np.array(t_phys), np.array(poses).reshape(-1, 7), np.array(plans))
+        trace = trace_of_records(begin, acc["records"], np.array(acc["t_phys"])[order], poses, np.array(acc["plans"]))
     except (KeyError, TypeError, ValueError) as err:
         raise LogError(f"{path}: a control record lacks a field this version reads ({err})") from None
-    return RunLog(sc, begin, end, trace, meta, counts)
+    return RunLog(sc, begin, end, trace, meta, acc["counts"], salvaged)
 
 
 def _decode_pose(data: bytes) -> np.ndarray:
@@ -157,13 +180,13 @@ def summary_from_log(log: RunLog) -> Summary:
     from ..sim.metrics import summarize
     from ..sim.plant import Plant
 
-    end = log.end or {"reason": "the log ends without an end record", "setup_time_s": 0.0, "wall_time_s": 0.0}
+    end = log.end or {}  # a killed run's writer ends the log with a reason only
     return summarize(
         log.scenario,
         Plant(scene_for(log.scenario)),
         log.trace,
-        reason=end["reason"],
+        reason=end.get("reason") or (None if end else "the log ends without an end record"),
         inflation=log.begin["inflation"],
-        setup_time=end["setup_time_s"],
-        wall_time=end["wall_time_s"],
+        setup_time=float(end.get("setup_time_s", 0.0)),
+        wall_time=float(end.get("wall_time_s", 0.0)),
     )

@@ -64,21 +64,55 @@ def rotation_matrix(q) -> np.ndarray:
     return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
 
 
-def blueprint():
-    """3D view beside time series of clearance, controls, safety margin and solver time."""
+#: Colours of the timing view's series: solve (blue), the whole step (orange), the sample period (red).
+TIMING_COLORS = {"solve_ms": [31, 119, 180], "step_ms": [255, 127, 14], "sample_period_ms": [214, 39, 40]}
+
+
+def eye(begin: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The 3D eye that frames the task: looking at the middle of the box around start, goal and every
+    obstacle, from the side of the start-goal line (so the path runs across the view), 30 degrees
+    above it, far enough back that the box fits a 60-degree view with a margin. Returns (position, target)."""
+    start, goal = np.asarray(begin["start_pose"][:3], float), np.asarray(begin["goal"], float)
+    centers = np.asarray(begin["obstacle_centers"], float).reshape(-1, 3)
+    radii = np.asarray(begin["obstacle_radii"], float)
+    lo = np.min([start, goal, *(centers - radii[:, None])], axis=0) - 0.5
+    hi = np.max([start, goal, *(centers + radii[:, None])], axis=0) + 0.5
+    target = (lo + hi) / 2
+    path = goal - start
+    across = np.array([-path[1], path[0], 0.0]) if np.hypot(path[0], path[1]) > 1e-9 else np.array([0.0, -1.0, 0.0])
+    across /= np.linalg.norm(across)
+    elevation = np.radians(30.0)
+    direction = np.cos(elevation) * across + np.sin(elevation) * np.array([0.0, 0.0, 1.0])
+    distance = 1.15 * np.linalg.norm(hi - lo) / 2 / np.tan(np.radians(30.0))
+    return target + distance * direction, target
+
+
+def blueprint(begin: dict[str, Any]):
+    """The 3D view, framed on the task, beside time series of clearance, thrust, torque, safety margin
+    and slack, and timing; legends in the top corners (the minima, the moments the plots exist for, are
+    at the bottom); the time panel on ``sim_time`` (a blueprint cannot place its cursor: the screenshot
+    script opens the viewer with ``#when=``)."""
     import rerun.blueprint as rrb
 
+    position, target = eye(begin)
+    top_right = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin="/world", name="3D"),
+            rrb.Spatial3DView(
+                origin="/world",
+                name="3D",
+                eye_controls=rrb.EyeControls3D(position=position, look_target=target, eye_up=[0.0, 0.0, 1.0]),
+            ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/clearance", name="clearance [m]"),
-                rrb.TimeSeriesView(origin="/controls", name="controls"),
-                rrb.TimeSeriesView(origin="/safety", name="safety margin and slack"),
-                rrb.TimeSeriesView(origin="/timing", name="solve and step time [ms]"),
+                rrb.TimeSeriesView(origin="/clearance", name="clearance [m]", plot_legend=top_right),
+                rrb.TimeSeriesView(origin="/controls/thrust", name="thrust [N]", plot_legend=top_right),
+                rrb.TimeSeriesView(origin="/controls/torque", name="torque [N m]", plot_legend=top_right),
+                rrb.TimeSeriesView(origin="/safety", name="safety margin [m^2] and slack [m]", plot_legend=top_right),
+                rrb.TimeSeriesView(origin="/timing", name="solve and step time [ms]", plot_legend=top_right),
             ),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="sim_time"),
         collapse_panels=True,
     )
 
@@ -96,7 +130,7 @@ class RrdFile:
         self.tmp = self.path.with_name(f".{self.path.name}.tmp")
         b = begin
         self.rec = rec = rr.RecordingStream("vtol-mj", recording_id=b["recording_id"])
-        rec.save(self.tmp, default_blueprint=blueprint())
+        rec.save(self.tmp, default_blueprint=blueprint(b))
         self.centers, self.radii, inflated = (
             np.array(b[k], dtype=float).reshape(-1, *s)
             for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ()))
@@ -151,29 +185,33 @@ class RrdFile:
                 ).partition([1] * n),
             )
 
-            def scalars(entity, values, index=samples):
+            def scalars(entity, values, index=samples, name=None, color=None):
+                if name is not None:
+                    rec.log(entity, rr.SeriesLines(names=name, colors=color), static=True)
                 rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
 
             phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
             com = com_positions(tr.pose, b.get("com", (0.0, 0.0, 0.0)))
             for j in range(len(self.radii)):
-                scalars(
-                    f"clearance/center/obstacle_{j}",
-                    np.linalg.norm(com - self.centers[j], axis=1) - self.radii[j],
-                    phys_steps,
-                )
-                scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j])
-                scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j])
-                scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j])
-            scalars("timing/solve_ms", 1e3 * tr.solve_time)
-            scalars("timing/step_ms", 1e3 * tr.step_time)
+                distance = np.linalg.norm(com - self.centers[j], axis=1) - self.radii[j]
+                scalars(f"clearance/center/obstacle_{j}", distance, phys_steps, f"centre, obstacle {j}")
+                scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j], samples,
+                        f"geometric, obstacle {j}")  # fmt: skip
+                scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j], samples, f"margin, obstacle {j}")
+                scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j], samples, f"slack, obstacle {j}")
+            scalars("timing/solve_ms", 1e3 * tr.solve_time, samples, "MPC solve", TIMING_COLORS["solve_ms"])
+            scalars("timing/step_ms", 1e3 * tr.step_time, samples, "controller step", TIMING_COLORS["step_ms"])
+            period = 1e3 * float(b["timestep"]) * int(b["substeps"])
+            ends = [rr.TimeColumn("sim_time", duration=[0.0, float(tr.t_physics[-1]) if len(tr.t_physics) else 0.0])]
+            scalars("timing/sample_period_ms", [period, period], ends, "sample period (deadline)",
+                    TIMING_COLORS["sample_period_ms"])  # fmt: skip
             lo, hi = np.array(b["ctrl_range"], dtype=float).T
             wrench = np.clip(tr.ctrl, lo, hi) @ np.array(b["allocation"], dtype=float).T  # as MuJoCo applies it
-            scalars("controls/thrust_N", wrench[:, 0], phys_steps)
+            scalars("controls/thrust/total", wrench[:, 0], phys_steps, "thrust")
             for a, axis in enumerate("xyz"):
-                scalars(f"controls/torque_{axis}_Nm", wrench[:, 1 + a], phys_steps)
+                scalars(f"controls/torque/{axis}", wrench[:, 1 + a], phys_steps, f"tau_{axis}")
             for i, name in enumerate(b.get("actuators", [])):
-                scalars(f"actuators/{name}", tr.ctrl[:, i], phys_steps)
+                scalars(f"actuators/{name}", tr.ctrl[:, i], phys_steps, name)
         rec.flush()
         rec.disconnect()
         os.replace(self.tmp, self.path)

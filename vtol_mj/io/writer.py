@@ -49,6 +49,10 @@ if TYPE_CHECKING:
     from ..sim.metrics import Summary
 
 
+#: Uncompressed bytes per MCAP chunk.
+CHUNK_BYTES = 256 * 1024
+
+
 class _McapFile:
     """The MCAP writer proper (runs in the writer process)."""
 
@@ -59,7 +63,9 @@ class _McapFile:
         from mcap_protobuf.schema import register_schema
 
         self._file = open(path, "wb")
-        self.w = Writer(self._file, compression=CompressionType.ZSTD)
+        # 256 KiB chunks (not the library's 1 MiB): a log cut short (a full disk, a killed writer) loses at
+        # most its last chunk, about a second of simulation, in salvage mode (vtol_mj.io.reader).
+        self.w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
         self.w.start(profile="", library="vtol-mj")
         self._pose_msg = PoseInFrame(frame_id=FRAME)
         self._SceneUpdate = SceneUpdate
@@ -181,12 +187,16 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
                 break
     except Exception as err:
         error = f"log writer: {type(err).__name__}: {err}"
+        stream.close()  # the run's next write fails at once (a broken pipe): it stops instead of flying on
     finally:
         if f is not None:
-            f.end(
-                float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
-                end or {"reason": "the run's process ended without an end record"},
-            )
+            try:
+                f.end(
+                    float(t_phys[-1][-1]) if t_phys and len(t_phys[-1]) else 0.0,
+                    end or {"reason": "the run's process ended without an end record"},
+                )
+            except Exception as err:  # a full disk: the MCAP stays without its footer (salvage reads it)
+                error = error or f"log writer: {type(err).__name__}: {err}"
     if rrd is not None:
         try:
             if error is not None:
@@ -328,7 +338,7 @@ class McapRecorder(Recorder):
             error = f"the log writer did not finish ({type(err).__name__})"
         except OSError as err:  # the pipe is already closed (close() called twice) or broken
             error = f"the log writer stopped ({err})"
-        self.error = self.error or error
+        self.error = error or self.error  # the writer's own report says more than a broken pipe
 
 
 if __name__ == "__main__":  # the log writer process of McapRecorder

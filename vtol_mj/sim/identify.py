@@ -82,7 +82,9 @@ def mass_properties(m: mujoco.MjModel, d: mujoco.MjData, bodies: list[int]) -> t
 
 
 def moments(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
-    """Dense ``actuator_moment`` (nu, nv) from MuJoCo's sparse rows."""
+    """Dense ``actuator_moment`` (nu, nv) from MuJoCo's sparse rows (dense already before MuJoCo 3.2.5)."""
+    if not hasattr(d, "moment_rownnz"):
+        return np.asarray(d.actuator_moment, dtype=float).reshape(m.nu, m.nv).copy()
     out = np.zeros((m.nu, m.nv))
     for i in range(m.nu):
         adr, nnz = d.moment_rowadr[i], d.moment_rownnz[i]

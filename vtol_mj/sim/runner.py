@@ -9,6 +9,7 @@ safety metrics of :func:`~vtol_mj.sim.metrics.summarize` are measured at the phy
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -46,6 +47,47 @@ class _Abort(Exception):
     pass
 
 
+#: The abort reason while the log writer's own report is not known yet (:func:`log_failure`).
+LOG_STOPPED = "the log writer stopped"
+#: What a full disk (or a file size limit, or a quota) says.
+DISK_FULL = ("No space left on device", "File too large", "Disk quota exceeded")
+
+
+def log_failure(recorder) -> str:
+    """The reason a run stopped for its log: the writer's report (it is waited for), ``disk full`` first
+    where the disk was."""
+    if hasattr(recorder, "close"):
+        recorder.close()
+    error = str(getattr(recorder, "error", "") or "")
+    return f"disk full ({error})" if any(s in error for s in DISK_FULL) else f"{LOG_STOPPED} ({error})"
+
+
+#: Bytes of trace per physics step (time, pose, four controls, contacts, velocity) and per sample
+#: (control-rate fields besides the plan), for :func:`check_memory`.
+STEP_BYTES, SAMPLE_BYTES = 8 * (1 + 7 + 4 + 1 + 6), 8 * 80
+
+
+def trace_bytes(sc: Scenario) -> int:
+    """What a run's trace takes in memory [bytes], from its duration, sample and physics rates."""
+    n = int(round(sc.duration / sc.controller.dt))
+    per_sample = SAMPLE_BYTES + 8 * (sc.controller.horizon + 1) * 3 + 8 * 5 * sc.spheres.count
+    return n * (per_sample + sc.substeps * STEP_BYTES)
+
+
+def check_memory(sc: Scenario) -> None:
+    """Refuse a run whose trace would not fit in half the machine's memory (one line, before allocating)."""
+    need = trace_bytes(sc)
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > total // 2:
+        raise ScenarioError(
+            f"duration: {sc.duration:g} s needs {need / 1e9:.3g} GB for its trace, more than half of this "
+            f"machine's {total / 1e9:.3g} GB; shorten it or raise controller.dt / physics.timestep"
+        )
+
+
 def _state_at(j: int, tr: Trace, velocity: np.ndarray, com) -> np.ndarray:
     """The plant state ``x`` (12) after ``j`` physics steps (before the first: the start, at rest)."""
     pose, qvel = (tr.pose[j - 1], velocity[j - 1]) if j > 0 else (tr.start_pose, np.zeros(6))
@@ -59,6 +101,7 @@ def run(
     recorder: Recorder | None = None,
     stop: Callable[[], str | None] | None = None,
     compiled: bool = True,
+    ready: Callable[[], None] | None = None,
     **overrides,
 ) -> RunResult:
     """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.sim.scenario.OVERRIDES`.
@@ -69,10 +112,13 @@ def run(
     a signal handler should use, since an exception raised from a handler can land in a
     finalizer and be lost) and unexpected errors — gives a result with ``outcome``
     ``aborted`` and a ``reason``, and the recorder is always ended. ``compiled=False`` runs the
-    physics-rate loop in Python (:mod:`vtol_mj.sim.inner`; the same trajectory, slower). Every
+    physics-rate loop in Python (:mod:`vtol_mj.sim.inner`; the same trajectory, slower). ``ready()`` is
+    called when the setup is done, before the recorder begins (the CLI's Ctrl-C cuts a setup short
+    until then). Every
     thread pool is held at one thread for the whole run (:mod:`vtol_mj.sim.threads`).
     """
     sc = with_overrides(scenario, **overrides) if overrides else scenario
+    check_memory(sc)
     with single_threaded():
         setup_start = time.perf_counter()
         setup = build(sc)
@@ -83,6 +129,8 @@ def run(
                 raise ScenarioError(
                     f"start.position: the vehicle's collision geometry intersects obstacles.{j} (clearance {g:.3f} m)"
                 )
+        if ready is not None:
+            ready()
         recorder = recorder or Recorder()
         n = int(round(sc.duration / sc.controller.dt))
         recorder.begin(
@@ -103,6 +151,8 @@ def run(
         # Libraries loaded during the setup (the solvers' plug-ins) are held at one thread too.
         with single_threaded():
             trace, reason, wall = _fly(setup, n, start_pose, recorder, progress, stop, compiled)
+        if reason == LOG_STOPPED:
+            reason = log_failure(recorder)
         summary = summarize(
             sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time, wall_time=wall
         )
@@ -131,6 +181,8 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
         for k in range(n):
             if stop is not None and (why := stop()):
                 raise _Abort(why)
+            if getattr(recorder, "error", None):
+                raise _Abort(LOG_STOPPED)
             x = plant.state()
             if not np.all(np.isfinite(x)):
                 raise _Abort("non-finite state read from MuJoCo")

@@ -152,7 +152,7 @@ class Noise(_Section):
     attitude: NonNegative | None = None
     velocity: NonNegative | None = None
     rates: NonNegative | None = None
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
 
     def variances(self) -> np.ndarray:
         """Per-state variances (12,) in the plant's state order ``[p, eta, v, omega]``."""
@@ -199,8 +199,12 @@ class Physics(_Section):
     viscosity: NonNegative | None = None
 
 
+#: Largest scenario file read [bytes]: a scenario is a few kB; anything larger is not one.
+MAX_FILE_BYTES = 4 << 20
+
+
 class Scenario(_Section):
-    name: Annotated[str, Field(min_length=1)]
+    name: Annotated[str, Field(min_length=1, max_length=100)]
     duration: Positive
     vehicle: Vehicle = Vehicle()
     start: Pose
@@ -231,7 +235,11 @@ class Scenario(_Section):
                 f"controller.dt ({self.controller.dt}) must be an integer multiple of "
                 f"physics.timestep ({self.physics.timestep})"
             )
+        c = self.controller
         for label, pose in (("start", self.start), ("goal", self.goal)):
+            lo, hi = c.position_min, c.position_max
+            if any(not a <= p <= b for p, a, b in zip(pose.position, lo, hi)):
+                raise ValueError(f"{label}.position lies outside controller.position_min/position_max ({lo}, {hi})")
             for i, ob in enumerate(self.obstacles):
                 if math.dist(pose.position, ob.center) <= ob.radius:
                     raise ValueError(f"{label}.position lies inside obstacles.{i}")
@@ -315,6 +323,13 @@ def from_dict(
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario TOML file."""
     path = Path(path)
+    if not path.is_file():
+        why = "no such file" if not path.exists() else "not a regular file"
+        raise ScenarioError(f"{path}: cannot read: {why}")
+    if path.stat().st_size > MAX_FILE_BYTES:
+        raise ScenarioError(
+            f"{path}: {path.stat().st_size} bytes: larger than a scenario ({MAX_FILE_BYTES >> 20} MB at most)"
+        )
     try:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:

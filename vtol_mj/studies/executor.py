@@ -1,6 +1,7 @@
 """One executor for every study: tasks on a local process pool, or on a Dask cluster.
 
-Results come back in completion order through ``on_result(index, result)``. Workers leave SIGINT
+Results come back in completion order through ``on_result(index, result)``. Workers print to
+stderr only (their stdout is joined to it), leave SIGINT
 to the parent (which stops the study cleanly), take SIGTERM's default action, and on Linux are
 sent SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so no worker outlives its study.
 """
@@ -8,6 +9,7 @@ sent SIGTERM when the parent dies (``PR_SET_PDEATHSIG``), so no worker outlives 
 from __future__ import annotations
 
 import ctypes
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -18,6 +20,7 @@ _PR_SET_PDEATHSIG = 1
 
 
 def _worker_init() -> None:
+    os.dup2(2, 1)  # what solver libraries print from C goes to stderr: the parent's stdout is its report
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     if sys.platform.startswith("linux"):

@@ -37,6 +37,8 @@ TIMING_FIELDS = (
     "deadline_misses",
     "time_budget_cuts",
 )
+#: The field ``--seeds`` sets in every run (a grid may not set it too).
+SEED_FIELD = "noise.seed"
 #: Columns of runs.csv before the summary's.
 ID_FIELDS = ("task", "config")
 
@@ -53,6 +55,8 @@ def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
         if not sep or not key or not values.strip():
             raise ScenarioError(f"--grid: {spec!r}: expected KEY=V1,V2,...")
         field = OVERRIDES.get(key, key)
+        if field == SEED_FIELD:
+            raise ScenarioError(f"--grid: {key}: the seed is set per run by --seeds")
         if field in grid:
             raise ScenarioError(f"--grid: {key}: given twice")
         grid[field] = [_value(v.strip()) for v in values.split(",")]
@@ -75,8 +79,8 @@ def parse_seeds(spec: str) -> range:
         seeds = range(int(a), int(b)) if sep else range(int(a), int(a) + 1)
     except ValueError:
         raise ScenarioError(f"--seeds: {spec!r}: expected A:B with integers A < B") from None
-    if len(seeds) == 0 or seeds.start < 0:
-        raise ScenarioError(f"--seeds: {spec!r}: expected 0 <= A < B")
+    if len(seeds) == 0 or seeds.start < 0 or seeds.stop > 2**63:
+        raise ScenarioError(f"--seeds: {spec!r}: expected 0 <= A < B <= 2^63")
     return seeds
 
 
@@ -104,9 +108,21 @@ def scenario_for(base: Scenario, config: dict[str, Any], seed: int) -> Scenario:
     return from_dict(data, origin=f"{base.name} [{label}]", source_text=base.source_text, source_dir=base.source_dir)
 
 
+def canonical(value: Any) -> Any:
+    """A grid value as it is hashed: numbers as floats (``3`` and ``3.0`` alike), lists element-wise."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, (list, tuple)):
+        return [canonical(v) for v in value]
+    return value
+
+
 def config_id(config: dict[str, Any]) -> str:
-    """A short stable name of a configuration."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:10]
+    """A short stable name of a configuration (its values :func:`canonical`: ``3`` and ``3.0`` alike)."""
+    text = json.dumps({k: canonical(v) for k, v in config.items()}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
 def task_id(config: dict[str, Any], seed: int) -> str:
@@ -171,15 +187,18 @@ class Journal:
 
     @staticmethod
     def read(path: Path) -> list[dict[str, Any]]:
+        """The journal's rows, one per task (the first row of a task id; a later one is a duplicate)."""
         if not path.exists():
             return []
-        rows = []
+        rows: dict[str, dict[str, Any]] = {}
         for line in path.read_text().splitlines():
             try:
-                rows.append(json.loads(line))
+                row = json.loads(line)
             except json.JSONDecodeError:  # a line cut by a kill: that task runs again
                 continue
-        return rows
+            if isinstance(row, dict) and "task" in row:
+                rows.setdefault(row["task"], row)
+        return list(rows.values())
 
     def append(self, row: dict[str, Any]) -> None:
         self._file.write(json.dumps(row) + "\n")
@@ -210,7 +229,8 @@ def _float(v: Any) -> float:
 
 
 def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per configuration (in ``configs`` order, those with at least one run).
+    """One row per configuration (in ``configs`` order, those with at least one row; one whose every
+    run was ``invalid`` has ``runs`` 0 and only its ``invalid`` count).
 
     ``collided``: outcome ``collided`` or any contact; ``failed``: collided or aborted (an abort is a
     crash: the vehicle flown into the singularity). Rates count the runs that ran (``invalid`` rows,
@@ -225,7 +245,10 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
         cid = config_id(config)
         every = [r for r in rows if r["config"] == cid]
         mine = [r for r in every if r["outcome"] != "invalid"]
+        if not every:
+            continue
         if not mine:
+            out.append({"config": cid, **config, "runs": 0, "invalid": len(every)})
             continue
         n = len(mine)
         collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)

@@ -1,0 +1,254 @@
+"""Fault injection: every way a hostile user or a failing machine can end a run or a sweep, and the
+promise each keeps — the exit code, one line on stderr, nothing lost, nothing doubled, nothing left over."""
+
+import json
+import os
+import resource
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from vtol_mj.cli import main
+from vtol_mj.io.reader import read_log
+from vtol_mj.studies import sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+
+def _cli(*args, preexec_fn=None, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "vtol_mj.cli", *args], capture_output=True, text=True, timeout=600,
+                          preexec_fn=preexec_fn, **kw)  # fmt: skip
+
+
+def _start(*args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "vtol_mj.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def _one_line(stderr: str) -> str:
+    lines = [line for line in stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def _wait_for(predicate, timeout: float = 120.0) -> None:
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, "timed out"
+        time.sleep(0.05)
+
+
+# -- output folders ------------------------------------------------------------------------------
+
+
+def test_a_non_empty_out_is_refused_and_force_replaces_it(tmp_path):
+    out = tmp_path / "D"
+    assert _cli("run", str(PAPER), "--duration", "0.5", "--out", str(out)).returncode == 1  # not reached in 0.5 s
+    assert {p.name for p in out.iterdir()} == {"run.mcap", "run.rrd", "summary.json"}
+    before = (out / "summary.json").read_text()
+    r = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--out", str(out))
+    assert r.returncode == 2 and "not empty" in _one_line(r.stderr) and "--force" in r.stderr
+    assert (out / "summary.json").read_text() == before
+    r = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--gamma", "0.3", "--out", str(out), "--force")
+    assert r.returncode == 1
+    assert {p.name for p in out.iterdir()} == {"run.mcap", "summary.json"}  # no run.rrd of the first run
+    assert json.loads((out / "summary.json").read_text())["gamma"] == 0.3
+    assert oct((out / "summary.json").stat().st_mode & 0o777) == oct(0o644)
+    assert [p.name for p in tmp_path.iterdir()] == ["D"]  # no staging folder left
+
+
+def test_concurrent_runs_into_one_folder_fail_fast(tmp_path):
+    out = tmp_path / "D"
+    first = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out))
+    _wait_for(lambda: any(p.name.startswith("D.partial-") for p in tmp_path.iterdir()))
+    second = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--out", str(out))
+    assert second.returncode == 2 and "in use by another vtol-mj process" in _one_line(second.stderr)
+    first.send_signal(signal.SIGTERM)  # stops cleanly: aborted, its log whole and moved into place
+    assert first.wait(timeout=600) == 1
+    log = read_log(out / "run.mcap")
+    assert log.end is not None and not log.salvaged and log.end["reason"].startswith("interrupted")
+
+
+def test_an_unwritable_out_is_refused_before_the_run(tmp_path):
+    r = _cli("run", str(PAPER), "--out", "/proc/1/vtol-mj-out")  # unwritable even for root
+    assert r.returncode == 2 and "cannot create" in _one_line(r.stderr)
+
+
+# -- a full disk, killed processes ---------------------------------------------------------------
+
+
+def _file_size_limit(limit: int):
+    def apply():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return apply
+
+
+def test_a_full_disk_aborts_cleanly_and_replay_salvages_the_log(tmp_path):
+    """A file-size limit stands in for a full disk (the write fails the same way, EFBIG for ENOSPC): the
+    run stops at once, outcome aborted, reason disk full; the MCAP has no footer and replay reads it up
+    to its last complete chunk with a one-line warning; no temporary file is left."""
+    out = tmp_path / "D"
+    r = _cli("run", str(PAPER), "--duration", "60", "--out", str(out), "--json", "--no-rrd",
+             preexec_fn=_file_size_limit(150_000))  # fmt: skip
+    assert r.returncode == 1, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["outcome"] == "aborted" and summary["reason"].startswith("disk full"), summary["reason"]
+    assert 0 < summary["samples"] < 1200
+    assert {p.name for p in out.iterdir()} == {"run.mcap", "summary.json"}  # no temporary left
+    log = read_log(out / "run.mcap")
+    assert log.salvaged and 0 < len(log.trace.t) <= summary["samples"]
+    rep = _cli("replay", str(out / "run.mcap"), "--summary")
+    assert rep.returncode == 0 and "salvaged" in _one_line(rep.stderr)
+    assert json.loads(rep.stdout)["outcome"] == "aborted"
+
+
+def test_sigkill_of_the_run_leaves_a_readable_log(tmp_path):
+    """The writer outlives a killed run and closes the MCAP: replay --summary reads it (aborted)."""
+    out = tmp_path / "D"
+    p = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out))
+    staging = tmp_path / f"D.partial-{p.pid}"
+    _wait_for(lambda: (staging / "run.mcap").exists() and (staging / "run.mcap").stat().st_size > 50_000)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    _wait_for(lambda: read_log(staging / "run.mcap").end is not None, timeout=60)
+    rep = _cli("replay", str(staging / "run.mcap"), "--summary")
+    assert rep.returncode == 0 and rep.stderr == ""
+    s = json.loads(rep.stdout)
+    assert s["outcome"] == "aborted" and s["samples"] > 0
+
+
+def _children(pid: int) -> list[tuple[int, str]]:
+    """(pid, command line) of the processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                out.append(
+                    (int(stat.parent.name), (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ").decode())
+                )
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def test_sigkill_of_the_writer_aborts_the_run(tmp_path):
+    out = tmp_path / "D"
+    p = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out), "--json")
+    staging = tmp_path / f"D.partial-{p.pid}"
+    _wait_for(lambda: (staging / "run.mcap").exists() and (staging / "run.mcap").stat().st_size > 50_000)
+    writers = [pid for pid, cmd in _children(p.pid) if "vtol_mj.io.writer" in cmd]
+    assert len(writers) == 1
+    os.kill(writers[0], signal.SIGKILL)
+    stdout, stderr = p.communicate(timeout=600)
+    assert p.returncode == 1
+    s = json.loads(stdout)
+    assert s["outcome"] == "aborted" and s["reason"].startswith("the log writer stopped")
+    assert "Traceback" not in stderr
+
+
+def test_ctrl_c_during_the_setup_writes_nothing(tmp_path):
+    out = tmp_path / "D"
+    p = _start("run", str(PAPER), "--solver", "ipopt", "--horizon", "200", "--out", str(out))
+    _wait_for(lambda: any(q.name.startswith("D.partial-") for q in tmp_path.iterdir()))
+    time.sleep(0.5)  # the setup (IPOPT's N = 200 problem) takes seconds
+    p.send_signal(signal.SIGINT)
+    _, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130 and "during the setup" in _one_line(stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- valid scenarios never end in a traceback ----------------------------------------------------
+
+
+def test_a_solver_error_is_a_failed_solve_and_stdout_stays_json(tmp_path):
+    """N = 200 on OSQP spends its QP budget (an iteration limit of 0 was an OSQPException): failed solves
+    are flown by the fallback chain, and nothing a solver prints reaches stdout."""
+    sc = tmp_path / "osqp.toml"
+    sc.write_text(PAPER.read_text().replace("dt = 0.05", 'dt = 0.05\nqp_solver = "osqp"'))
+    r = _cli(
+        "run", str(sc), "--horizon", "200", "--duration", "0.5", "--json", "--no-rrd", "--out", str(tmp_path / "D")
+    )
+    s = json.loads(r.stdout)
+    assert s["outcome"] != "aborted" and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--duration", "1e300"], "GB for its trace"),
+        (["--duration", "1e9"], "GB for its trace"),
+        (["--seed", str(2**64)], "noise.seed"),
+    ],
+)
+def test_resource_limits_are_checked_up_front(tmp_path, capsys, args, message):
+    out = tmp_path / "D"
+    assert main(["run", str(PAPER), *args, "--out", str(out)]) == 2
+    assert message in _one_line(capsys.readouterr().err)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        (None, "not a regular file"),  # /dev/zero
+        ("x" * (5 << 20), "larger than a scenario"),
+        (PAPER.read_text().replace('name = "paper"', f'name = "{"n" * 300}"'), "name"),
+        (PAPER.read_text().replace("position = [7.0, 7.0, 0.0]", "position = [70.0, 7.0, 0.0]"), "position_max"),
+    ],
+)
+def test_bad_scenario_files_are_one_line(tmp_path, capsys, text, message):
+    path = Path("/dev/zero") if text is None else tmp_path / "s.toml"
+    if text is not None:
+        path.write_text(text)
+    assert main(["run", str(path), "--out", str(tmp_path / "D")]) == 2
+    assert message in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "D").exists()
+
+
+# -- sweeps --------------------------------------------------------------------------------------
+
+
+def test_concurrent_resumes_neither_double_nor_lose_rows(tmp_path):
+    """A second sweep or `--resume` into a folder in use fails fast (the folder is locked); a journal with
+    a row written twice (the old race) counts each task once."""
+    out = tmp_path / "S"
+    args = ("sweep", str(PAPER), "--grid", "duration=1.5", "--seeds", "0:3", "--workers", "1", "--out", str(out))
+    first = _start(*args)
+    _wait_for(lambda: (out / "sweep.json").exists())
+    second = _cli(*args, "--resume")
+    assert second.returncode == 2 and "in use by another vtol-mj process" in _one_line(second.stderr)
+    first.communicate(timeout=600)
+    assert first.returncode == 0
+    journal = out / "runs.jsonl"
+    lines = journal.read_text().splitlines()
+    journal.write_text("\n".join([*lines, lines[0]]) + "\n")
+    again = _cli(*args, "--resume")
+    assert again.returncode == 0 and "(3 of 3 runs)" in again.stdout and "3 runs" in again.stdout
+    assert len(sweep.Journal.read(journal)) == 3
+    table = json.loads((out / "aggregate.json").read_text())
+    assert table[0]["runs"] == 3
+
+
+def test_grid_values_hash_canonically_and_seed_keys_are_refused():
+    assert sweep.config_id({"duration": 3}) == sweep.config_id({"duration": 3.0})
+    assert sweep.config_id({"duration": 3}) != sweep.config_id({"duration": 3.5})
+    with pytest.raises(sweep.ScenarioError, match="--seeds"):
+        sweep.parse_grid(["noise.seed=3"])
+    with pytest.raises(sweep.ScenarioError, match="--seeds"):
+        sweep.parse_grid(["seed=3,4"])
+
+
+def test_a_sweep_with_configurations_that_cannot_fly_exits_1(tmp_path):
+    r = _cli("sweep", str(PAPER), "--grid", "obstacles.0.radius=1.0,4.9", "--grid", "duration=0.3", "--seeds", "0:2",
+             "--workers", "1", "--out", str(tmp_path / "S"))  # fmt: skip
+    assert r.returncode == 1 and "could not fly" in r.stderr
+    table = json.loads((tmp_path / "S" / "aggregate.json").read_text())
+    bad = [a for a in table if a["invalid"]]
+    assert len(bad) == 1 and bad[0]["invalid"] == 2 and bad[0]["runs"] == 0
