@@ -71,7 +71,8 @@ TIMING_COLORS = {"solve_ms": [31, 119, 180], "step_ms": [255, 127, 14], "sample_
 def eye(begin: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """The 3D eye that frames the task: looking at the middle of the box around start, goal and every
     obstacle, from the side of the start-goal line (so the path runs across the view), 30 degrees
-    above it, far enough back that the box fits a 60-degree view with a margin. Returns (position, target)."""
+    above it, far enough back that the box fits a 60-degree view with a margin (at 0.85 of this distance
+    the start and goal leave the frame of the 3D panel, measured in the web viewer). Returns (position, target)."""
     start, goal = np.asarray(begin["start_pose"][:3], float), np.asarray(begin["goal"], float)
     centers = np.asarray(begin["obstacle_centers"], float).reshape(-1, 3)
     radii = np.asarray(begin["obstacle_radii"], float)
