@@ -97,6 +97,14 @@ def blueprint(begin: dict[str, Any]):
 
     position, target = eye(begin)
     top_right = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
+    # The run's whole time span with a margin of 8 % on the right: the last tick label fits in the plot.
+    end = float(begin["samples"]) * int(begin["substeps"]) * float(begin["timestep"])
+    span = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=-0.02 * end),
+                                                 end=rrb.TimeRangeBoundary.absolute(seconds=1.08 * end)))  # fmt: skip
+
+    def series(origin: str, name: str):
+        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=top_right, axis_x=span)
+
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(
@@ -105,11 +113,11 @@ def blueprint(begin: dict[str, Any]):
                 eye_controls=rrb.EyeControls3D(position=position, look_target=target, eye_up=[0.0, 0.0, 1.0]),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/clearance", name="clearance [m]", plot_legend=top_right),
-                rrb.TimeSeriesView(origin="/controls/thrust", name="thrust [N]", plot_legend=top_right),
-                rrb.TimeSeriesView(origin="/controls/torque", name="torque [N m]", plot_legend=top_right),
-                rrb.TimeSeriesView(origin="/safety", name="safety margin [m^2] and slack [m]", plot_legend=top_right),
-                rrb.TimeSeriesView(origin="/timing", name="solve and step time [ms]", plot_legend=top_right),
+                series("/clearance", "clearance [m]"),
+                series("/controls/thrust", "thrust [N]"),
+                series("/controls/torque", "torque [N m]"),
+                series("/safety", "safety margin [m^2] and slack [m]"),
+                series("/timing", "solve and step time [ms]"),
             ),
             column_shares=[3, 2],
         ),
