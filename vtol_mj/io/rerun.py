@@ -89,8 +89,9 @@ def eye(begin: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def blueprint(begin: dict[str, Any]):
-    """The 3D view, framed on the task, beside time series of clearance, thrust, torque, safety margin
-    and slack, and timing; legends in the top corners (the minima, the moments the plots exist for, are
+    """The 3D view, framed on the task, beside time series of clearance, thrust and torque (side by side:
+    each row is taller with four rows, and the torque axis then shows its ticks), safety margin and slack,
+    and timing; legends in the top corners (the minima, the moments the plots exist for, are
     at the bottom); the time panel on ``sim_time`` (a blueprint cannot place its cursor: the screenshot
     script opens the viewer with ``#when=``)."""
     import rerun.blueprint as rrb
@@ -114,8 +115,7 @@ def blueprint(begin: dict[str, Any]):
             ),
             rrb.Vertical(
                 series("/clearance", "clearance [m]"),
-                series("/controls/thrust", "thrust [N]"),
-                series("/controls/torque", "torque [N m]"),
+                rrb.Horizontal(series("/controls/thrust", "thrust [N]"), series("/controls/torque", "torque [N m]")),
                 series("/safety", "safety margin [m^2] and slack [m]"),
                 series("/timing", "solve and step time [ms]"),
             ),
