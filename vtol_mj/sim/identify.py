@@ -136,16 +136,16 @@ def check_rank(names: list[str], B: np.ndarray) -> None:
         )
 
 
-def identify(m: mujoco.MjModel, root: int, name: str, source: str) -> Vehicle:
-    """The :class:`~vtol_mj.model.vehicle.Vehicle` of the free body ``root`` and its subtree in ``m`` (actuator
-    names without the prefix of ``root``'s name, which an attached model's elements carry)."""
+def identify(m: mujoco.MjModel, d: mujoco.MjData, root: int, name: str, source: str) -> Vehicle:
+    """The :class:`~vtol_mj.model.vehicle.Vehicle` of the free body ``root`` and its subtree in ``m``, from ``d``
+    at the reference pose (:func:`reference_data`); actuator names without the prefix of ``root``'s name,
+    which an attached model's elements carry."""
     bodies = subtree(m, root)
     inner = [m.joint(j).name or str(j) for j in range(m.njnt) if m.jnt_bodyid[j] in bodies[1:]]
     if inner or m.body_jntnum[root] != 1:
         raise VehicleError(
             f"joints inside the airframe ({', '.join(inner) or 'on its root'}): vtol-mj flies rigid vehicles"
         )
-    d = reference_data(m, root)
     mass, com, J = mass_properties(m, d, bodies)
     if not mass > 0:
         raise VehicleError("the vehicle has no mass")

@@ -56,10 +56,10 @@ class Plant:
         """Rest with the centre of mass at ``position``, heading ``yaw``, zero velocity, actuators at
         ``control``."""
         mujoco.mj_resetData(self.m, self.d)
-        c, s = math.cos(yaw), math.sin(yaw)
-        offset = np.array([c * self._com[0] - s * self._com[1], s * self._com[0] + c * self._com[1], self._com[2]])
+        attitude = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+        offset = self.com_positions(np.array([[0.0, 0.0, 0.0, *attitude]]))[0]  # R c
         self._qpos[:3] = np.asarray(position, dtype=float) - offset
-        self._qpos[3:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+        self._qpos[3:] = attitude
         self._ctrl[:] = control
         if self.m.na:  # lagged actuators start at their control
             self.d.act[:] = control

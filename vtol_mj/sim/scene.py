@@ -25,7 +25,7 @@ from dm_control import mjcf
 from ..model.safety import Spheres
 from ..model.vehicle import GRAVITY, Vehicle
 from .identify import VehicleError, identify, reference_data, subtree
-from .vehicles import VehicleFile, load
+from .vehicles import VehicleFile, load, reason_of
 
 PREFIX = "quadrotor"
 #: The vehicle file's ``<option>`` attributes the harness replaces (the summary names those a file set).
@@ -133,14 +133,12 @@ def compose(
     try:
         physics = mjcf.Physics.from_mjcf_model(arena)
     except Exception as err:  # MuJoCo's compiler: a missing mesh or texture, a bad attribute
-        text = str(err).strip().splitlines()
-        raise VehicleError(
-            f"{label}: MuJoCo cannot compile it ({(text[0] if text else type(err).__name__)[:200]})"
-        ) from None
+        raise VehicleError(f"{label}: MuJoCo cannot compile it ({reason_of(err)})") from None
     m = physics.model.ptr
     root = m.body(f"{PREFIX}/").id
     try:
-        vehicle = identify(m, root, source.name, source.source)
+        d = reference_data(m, root)
+        vehicle = identify(m, d, root, source.name, source.source)
     except VehicleError as err:
         raise VehicleError(f"{label}: {err}") from None
     bodies = subtree(m, root)
@@ -151,7 +149,6 @@ def compose(
     if len(vehicle_geoms) == 0:
         raise VehicleError(f"{label}: the vehicle has no collision geom (contype or conaffinity): clearance needs one")
     obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(spheres.count)], dtype=int)
-    d = reference_data(m, root)
     com = np.asarray(vehicle.com)
     reach = {int(g): float(np.linalg.norm(d.geom_xpos[g] - com) + m.geom_rbound[g]) for g in vehicle_geoms}
     core = int(min(vehicle_geoms, key=lambda g: np.linalg.norm(d.geom_xpos[g] - com)))
