@@ -49,6 +49,11 @@ def test_the_summary_fits_80_columns_and_names_every_file(summary, tmp_path):
         lines = _summary_lines(s, files)
         # Only a path longer than the terminal may overrun it, alone on its line (never broken).
         assert all(len(line) <= WIDTH or len(line.split()) <= 2 for line in lines), lines
+        # A row goes on to its next line after a comma, so that no clause ("yaw 2%") is split, unless
+        # the clause is longer than the line.
+        for prev, line in zip(lines, lines[1:]):
+            if line.startswith(" " * 18):
+                assert prev.endswith(",") or len(prev) + 1 + len(line.strip().split(", ")[0]) > WIDTH, (prev, line)
         text = " ".join(" ".join(lines).split())
         assert f"{files[0].parent}/: summary.json, run.mcap, run.rrd" in text
 

@@ -59,8 +59,6 @@ def _plural(n: int, word: str) -> str:
 
 def _summary_lines(s: dict, written: list[Path]) -> list[str]:
     """The readable summary, wrapped to :data:`WIDTH` columns under 18-column labels."""
-    import textwrap
-
     gamma = f", gamma = {s['gamma']}" if s["safety"] == "cbf" else ""
     kinds = [f"{n} {FALLBACK_WORDS.get(k, k)}" for k, n in s["fallback_kinds"].items() if n]
     fallbacks = f"{_plural(s['fallbacks'], 'plan')} replaced ({', '.join(kinds)})" if s["fallbacks"] else "none"
@@ -83,11 +81,28 @@ def _summary_lines(s: dict, written: list[Path]) -> list[str]:
         ("written", _files(written)),
     ]  # fmt: skip
     head = f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else "")
-    lines = textwrap.wrap(head, WIDTH, subsequent_indent="  ", break_long_words=False, break_on_hyphens=False)
+    lines = _wrap(head, "", "  ")
     for label, text in rows:
-        lines += textwrap.wrap(text, WIDTH, initial_indent=f"  {label:<16}", subsequent_indent=" " * 18,
-                               break_long_words=False, break_on_hyphens=False)  # fmt: skip
+        lines += _wrap(text, f"  {label:<16}", " " * 18)
     return lines
+
+
+def _wrap(text: str, first: str, indent: str) -> list[str]:
+    """``text`` in lines of at most :data:`WIDTH` columns, broken after the commas of its clauses, so that
+    no clause ("yaw 2%", "max slack 1.2e-08") is split; only a clause longer than a line is broken at
+    its spaces."""
+    import textwrap
+
+    lines = [first]
+    for k, clause in enumerate(text.split(", ")):
+        if k == 0 or len(lines[-1]) + 2 + len(clause) <= WIDTH:
+            lines[-1] += (", " if k else "") + clause
+        else:
+            lines[-1] += ","
+            lines.append(indent + clause)
+    return [piece for line in lines
+            for piece in textwrap.wrap(line, WIDTH, subsequent_indent=indent, break_long_words=False,
+                                       break_on_hyphens=False)]  # fmt: skip
 
 
 def _files(paths: list[Path]) -> str:
