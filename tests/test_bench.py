@@ -72,7 +72,8 @@ def test_one_real_row_and_the_table():
     short = with_overrides(PAPER, duration=1.0)
     row = bench.measure(short, bench.Row("osqp", 10, 4))
     assert KEYS - {"ratios"} <= set(row) and row["obstacles"] == 4 and row["horizon"] == 10
-    assert row["qp_solver"] == "daqp" and row["deadline_misses"] == 0
+    # A count, not a goal: deadline misses depend on the machine and its load (speed lives in the bench).
+    assert row["qp_solver"] == "daqp" and 0 <= row["deadline_misses"] <= 20
     assert set(row["step_ms"]) == {"median", "p95", "p99", "max"}
     assert 0 < row["step_ms"]["median"] <= row["step_ms"]["p95"] <= row["step_ms"]["p99"] <= row["step_ms"]["max"]
     assert row["solve_ms"]["median"] <= row["step_ms"]["median"]  # the step includes the DFL law
