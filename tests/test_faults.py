@@ -60,6 +60,15 @@ def test_a_non_empty_out_is_refused_and_force_replaces_it(tmp_path):
     assert json.loads((out / "summary.json").read_text())["gamma"] == 0.3
     assert oct((out / "summary.json").stat().st_mode & 0o777) == oct(0o644)
     assert [p.name for p in tmp_path.iterdir()] == ["D"]  # no staging folder left
+    # --force replaces the files only when the new ones are ready: a scenario refused while the scene
+    # is built leaves them as they were.
+    refused = tmp_path / "kalman.toml"
+    refused.write_text(PAPER.read_text() + '\n[estimator]\nkind = "kalman"\n')
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    r = _cli("run", str(refused), "--solver", "nmpc", "--out", str(out), "--force")
+    assert r.returncode == 2 and "estimator.kind" in _one_line(r.stderr)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["D", "kalman.toml"]
 
 
 def test_concurrent_runs_into_one_folder_fail_fast(tmp_path):
@@ -121,6 +130,12 @@ def test_sigkill_of_the_run_leaves_a_readable_log(tmp_path):
     assert rep.returncode == 0 and rep.stderr == ""
     s = json.loads(rep.stdout)
     assert s["outcome"] == "aborted" and s["samples"] > 0
+    # The killed run's files are not thrown away unasked: the next run into D is refused, --force replaces them.
+    r = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--out", str(out))
+    assert r.returncode == 2 and staging.name in _one_line(r.stderr) and "--force" in r.stderr
+    assert staging.exists() and list(out.iterdir()) == []  # the killed run had claimed D
+    r = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--out", str(out), "--force")
+    assert r.returncode == 1 and [p.name for p in tmp_path.iterdir()] == ["D"]
 
 
 def _children(pid: int) -> list[tuple[int, str]]:

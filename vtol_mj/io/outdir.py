@@ -37,9 +37,9 @@ def lock(path: Path) -> int:
 
 
 def claim(path: Path, *, force: bool) -> tuple[int, Path | None]:
-    """Create (if needed) and lock the folder ``path``; refuse it when it holds files unless ``force``,
-    which clears it. Returns the lock's descriptor and the top-most folder created (None: it existed),
-    for :func:`release`."""
+    """Create (if needed) and lock the folder ``path``; refuse it when it holds files unless ``force``
+    (the caller replaces them when its own files are ready: :meth:`RunFolder.commit`). Returns the lock's
+    descriptor and the top-most folder created (None: it existed), for :func:`release`."""
     if path.exists() and not path.is_dir():
         raise OutDirError(f"{path} exists and is not a directory")
     top = path
@@ -55,13 +55,14 @@ def claim(path: Path, *, force: bool) -> tuple[int, Path | None]:
     if entries and not force:
         os.close(fd)
         raise OutDirError(f"{path} is not empty ({entries[0].name}, ...): use --force to replace it")
-    try:
-        for entry in entries:
-            shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
-    except OSError as err:
+    if entries and not os.access(path, os.W_OK | os.X_OK):
         os.close(fd)
-        raise OutDirError(f"--force: cannot clear {path}: {_reason(err)}") from None
+        raise OutDirError(f"--force: cannot clear {path}: {os.strerror(errno.EACCES)}")
     return fd, created
+
+
+def _remove(entry: Path) -> None:
+    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
 
 
 def release(fd: int, created: Path | None, *, remove: bool) -> None:
@@ -74,7 +75,9 @@ def release(fd: int, created: Path | None, *, remove: bool) -> None:
 class RunFolder:
     """A run's ``--out``: :meth:`open` claims and locks it and makes the temporary sibling the run writes
     into (:attr:`staging`); :meth:`commit` renames that into place; :meth:`discard` removes it all.
-    Refusals (in use, not empty, unwritable) are :class:`OutDirError` before anything runs."""
+    Refusals (in use, not empty, a killed run's files left beside it, unwritable) are :class:`OutDirError`
+    before anything runs. With ``force``, what the folder held and what killed runs left are replaced at
+    :meth:`commit`: a run that fails or is refused before then leaves them as they were."""
 
     def __init__(self, path: Path, *, force: bool = False):
         self.path, self.force = path, force
@@ -82,8 +85,18 @@ class RunFolder:
         self._fd: int | None = None
         self._created: Path | None = None
 
+    def leftovers(self) -> list[Path]:
+        """Staging folders of earlier runs into this folder that were killed before their commit (the lock
+        is held: no live run writes to them)."""
+        return sorted(p for p in self.path.parent.glob(f"{self.path.name}.partial-*") if p != self.staging)
+
     def open(self) -> Path:
         self._fd, self._created = claim(self.path, force=self.force)
+        left = self.leftovers()
+        if left and not self.force:
+            self.discard()
+            raise OutDirError(f"{left[0]} holds the files of a run that was killed (vtol-mj replay reads its "
+                              f"run.mcap): use --force to replace them")  # fmt: skip
         try:
             self.staging.mkdir()
             probe = self.staging / ".probe"
@@ -95,7 +108,11 @@ class RunFolder:
         return self.staging
 
     def commit(self) -> None:
-        """Move the run's files into place (the claimed folder is empty: a rename replaces it)."""
+        """Move the run's files into place: what the folder held (``force``) and killed runs' leftovers
+        go first, so that a rename replaces the empty folder."""
+        if self.force:
+            for entry in [*self.path.iterdir(), *self.leftovers()]:
+                _remove(entry)
         try:
             os.rename(self.staging, self.path)
         except OSError as err:
