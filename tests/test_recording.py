@@ -157,7 +157,7 @@ def test_rrd_reads_back_and_verifies(run_dir, summary, tmp_path, which):
     ):
         assert rows[static] == 1
     assert rows["/controls/thrust/total"] == rows["/controls/torque/x"] == rows["/actuators/thrust"] == m + 1
-    assert rows["/timing/sample_period_ms"] == 2 + 1
+    assert rows["/timing/sample_period_ms"] == n + 1  # drawn at every sample
     v = subprocess.run([str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert v.returncode == 0, v.stderr
 

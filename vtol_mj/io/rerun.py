@@ -11,14 +11,16 @@ import numpy as np
 
 from ..model.readout import com_positions
 from ..sim.trace import Trace
+from .blueprint import Curve, Plot, blueprint
 
 #: Colour of the vehicle's collision geometry.
 VEHICLE_RGBA = [64, 77, 89, 230]
 
 
-def log_shapes(rec, entity: str, shapes: list[dict[str, Any]]) -> None:
+def log_shapes(rec, entity: str, shapes: list[dict[str, Any]]) -> list[str]:
     """The vehicle's collision geoms (body frame) as static Rerun primitives: boxes (and meshes, by
-    their bounding box), spheres and ellipsoids, cylinders as flat ellipsoids, capsules."""
+    their bounding box), spheres and ellipsoids, cylinders as flat ellipsoids, capsules. Returns the
+    entity paths logged."""
     import rerun as rr
 
     def xyzw(q):
@@ -43,18 +45,23 @@ def log_shapes(rec, entity: str, shapes: list[dict[str, Any]]) -> None:
         elif kind == "capsule":
             start = np.asarray(pos) - rotation_matrix(quat) @ [0.0, 0.0, size[1]]
             capsules.append((start.tolist(), size[0], 2.0 * size[1], quat))
+    logged = []
     if boxes:
+        logged.append(f"/{entity}/boxes")
         rec.log(f"{entity}/boxes", rr.Boxes3D(centers=[b[0] for b in boxes], half_sizes=[b[1] for b in boxes],
                 quaternions=[xyzw(b[2]) for b in boxes], colors=VEHICLE_RGBA, fill_mode="solid"),
                 static=True)  # fmt: skip
     if ellipsoids:
+        logged.append(f"/{entity}/ellipsoids")
         rec.log(f"{entity}/ellipsoids", rr.Ellipsoids3D(centers=[e[0] for e in ellipsoids],
                 half_sizes=[e[1] for e in ellipsoids], quaternions=[xyzw(e[2]) for e in ellipsoids],
                 colors=[150, 150, 165, 200], fill_mode="solid"), static=True)  # fmt: skip
     if capsules:
+        logged.append(f"/{entity}/capsules")
         rec.log(f"{entity}/capsules", rr.Capsules3D(translations=[c[0] for c in capsules],
                 radii=[c[1] for c in capsules], lengths=[c[2] for c in capsules],
                 quaternions=[xyzw(c[3]) for c in capsules], colors=[40, 40, 40]), static=True)  # fmt: skip
+    return logged
 
 
 def rotation_matrix(q) -> np.ndarray:
@@ -68,69 +75,52 @@ def rotation_matrix(q) -> np.ndarray:
 TIMING_COLORS = {"solve_ms": [31, 119, 180], "step_ms": [255, 127, 14], "sample_period_ms": [214, 39, 40]}
 
 
-def eye(begin: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """The 3D eye that frames the task: looking at the middle of the box around start, goal and every
-    obstacle, from the side of the start-goal line (so the path runs across the view), 30 degrees
-    above it, far enough back that the box fits a 60-degree view with a margin (at 0.85 of this distance
-    the start and goal leave the frame of the 3D panel, measured in the web viewer). Returns (position, target)."""
-    start, goal = np.asarray(begin["start_pose"][:3], float), np.asarray(begin["goal"], float)
-    centers = np.asarray(begin["obstacle_centers"], float).reshape(-1, 3)
-    radii = np.asarray(begin["obstacle_radii"], float)
-    lo = np.min([start, goal, *(centers - radii[:, None])], axis=0) - 0.5
-    hi = np.max([start, goal, *(centers + radii[:, None])], axis=0) + 0.5
-    target = (lo + hi) / 2
-    path = goal - start
-    across = np.array([-path[1], path[0], 0.0]) if np.hypot(path[0], path[1]) > 1e-9 else np.array([0.0, -1.0, 0.0])
-    across /= np.linalg.norm(across)
-    elevation = np.radians(30.0)
-    direction = np.cos(elevation) * across + np.sin(elevation) * np.array([0.0, 0.0, 1.0])
-    distance = 1.15 * np.linalg.norm(hi - lo) / 2 / np.tan(np.radians(30.0))
-    return target + distance * direction, target
-
-
-def blueprint(begin: dict[str, Any]):
-    """The 3D view, framed on the task, beside time series of clearance, thrust and torque (side by side:
-    each row is taller with four rows, and the torque axis then shows its ticks), safety margin and slack,
-    and timing; legends in the top corners (the minima, the moments the plots exist for, are
-    at the bottom); the time panel on ``sim_time`` (a blueprint cannot place its cursor: the screenshot
-    script opens the viewer with ``#when=``)."""
-    import rerun.blueprint as rrb
-
-    position, target = eye(begin)
-    top_right = rrb.PlotLegend(corner=rrb.Corner2D.RightTop)
-    # The run's whole time span with a margin of 8 % on the right: the last tick label fits in the plot.
-    end = float(begin["samples"]) * int(begin["substeps"]) * float(begin["timestep"])
-    span = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=-0.02 * end),
-                                                 end=rrb.TimeRangeBoundary.absolute(seconds=1.08 * end)))  # fmt: skip
-
-    def series(origin: str, name: str):
-        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=top_right, axis_x=span)
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(
-                origin="/world",
-                name="3D",
-                eye_controls=rrb.EyeControls3D(position=position, look_target=target, eye_up=[0.0, 0.0, 1.0]),
-            ),
-            rrb.Vertical(
-                series("/clearance", "clearance [m]"),
-                rrb.Horizontal(series("/controls/thrust", "thrust [N]"), series("/controls/torque", "torque [N m]")),
-                series("/safety", "safety margin [m^2] and slack [m]"),
-                series("/timing", "solve and step time [ms]"),
-            ),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline="sim_time"),
-        collapse_panels=True,
-    )
+def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.ndarray) -> list[list[Plot]]:
+    """The time series of a run, in the blueprint's rows: clearance per obstacle (centre at every
+    physics step, geometric at the samples); the wrench MuJoCo applies (thrust, torque); safety margin
+    and slack per obstacle; solve and step time with the sample period."""
+    b, tr = begin, trace
+    phys, samples = tr.t_physics, tr.t
+    com = com_positions(tr.pose, b.get("com", (0.0, 0.0, 0.0)))
+    clearance, safety = [], []
+    for j in range(len(radii)):
+        clearance += [
+            Curve(f"clearance/center/obstacle_{j}", f"centre, obstacle {j}", phys,
+                  np.linalg.norm(com - centers[j], axis=1) - radii[j]),
+            Curve(f"clearance/geometric/obstacle_{j}", f"geometric, obstacle {j}", samples,
+                  tr.geometric_clearance[:, j]),
+        ]  # fmt: skip
+        safety += [
+            Curve(f"safety/margin/obstacle_{j}", f"margin, obstacle {j}", samples, tr.margin[:, j]),
+            Curve(f"safety/slack/obstacle_{j}", f"slack, obstacle {j}", samples, tr.slack[:, j]),
+        ]
+    lo, hi = np.array(b["ctrl_range"], dtype=float).T
+    wrench = np.clip(tr.ctrl, lo, hi) @ np.array(b["allocation"], dtype=float).T  # as MuJoCo applies it
+    period = 1e3 * float(b["timestep"]) * int(b["substeps"])
+    timing = [
+        Curve("timing/solve_ms", "MPC solve", samples, 1e3 * tr.solve_time, TIMING_COLORS["solve_ms"]),
+        Curve("timing/step_ms", "controller step", samples, 1e3 * tr.step_time, TIMING_COLORS["step_ms"]),
+        Curve("timing/sample_period_ms", "sample period (deadline)", samples, np.full(len(samples), period),
+              TIMING_COLORS["sample_period_ms"]),
+    ]  # fmt: skip
+    return [
+        [Plot("/clearance", "clearance [m]", clearance)],
+        [
+            Plot("/controls/thrust", "thrust [N]", [Curve("controls/thrust/total", "thrust", phys, wrench[:, 0])]),
+            Plot("/controls/torque", "torque [N m]",
+                 [Curve(f"controls/torque/{a}", f"tau_{a}", phys, wrench[:, 1 + i]) for i, a in enumerate("xyz")]),
+        ],
+        [Plot("/safety", "safety margin [m^2] and slack [m]", safety)],
+        [Plot("/timing", "solve and step time [ms]", timing)],
+    ]  # fmt: skip
 
 
 class RrdFile:
     """A run's Rerun recording (timeline ``sim_time``), headless, in two halves: the constructor
-    logs the blueprint and the static scene from the begin record, :meth:`finish` the trace, then
-    renames the file into place (an unfinished recording leaves no ``.rrd``). The writer process
-    opens it when the run begins, so only :meth:`finish` is left when the run ends."""
+    logs the static scene from the begin record (held in memory), :meth:`finish` the trace, with the
+    blueprint fitted to it, into a temporary file that it renames into place (an unfinished recording
+    leaves no ``.rrd``). The writer process opens it when the run begins, so only :meth:`finish` is left
+    when the run ends."""
 
     def __init__(self, begin: dict[str, Any], path: str | Path):
         import rerun as rr
@@ -139,7 +129,6 @@ class RrdFile:
         self.tmp = self.path.with_name(f".{self.path.name}.tmp")
         b = begin
         self.rec = rec = rr.RecordingStream("vtol-mj", recording_id=b["recording_id"])
-        rec.save(self.tmp, default_blueprint=blueprint(b))
         self.centers, self.radii, inflated = (
             np.array(b[k], dtype=float).reshape(-1, *s)
             for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ()))
@@ -161,13 +150,17 @@ class RrdFile:
             rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230], labels=["start"]),
             static=True,
         )
-        log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))
+        self.shapes = log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))
 
     def finish(self, trace: Trace) -> None:
-        """Log the trace as columns, close the recording and move it into place."""
+        """Log the trace as columns under the blueprint fitted to it, close the recording and move it
+        into place."""
         import rerun as rr
 
-        rec, tr, b = self.rec, trace, self.begin
+        rec, tr = self.rec, trace
+        rows = plots(self.begin, tr, self.centers, self.radii)
+        tracked = self.shapes[0] if self.shapes else "/world/vehicle"
+        rec.save(self.tmp, default_blueprint=blueprint(self.begin, rows, tr.xbar[:, :3], tracked))
         poses = np.vstack([tr.start_pose, tr.pose])
         t_phys = np.concatenate([[0.0], tr.t_physics])
         rec.send_columns(
@@ -193,34 +186,14 @@ class RrdFile:
                     strips=[trail[: k + 1] for k in range(n)], colors=[[230, 180, 40]] * n
                 ).partition([1] * n),
             )
-
-            def scalars(entity, values, index=samples, name=None, color=None):
-                if name is not None:
-                    rec.log(entity, rr.SeriesLines(names=name, colors=color), static=True)
-                rec.send_columns(entity, indexes=index, columns=rr.Scalars.columns(scalars=np.asarray(values, float)))
-
-            phys_steps = [rr.TimeColumn("sim_time", duration=tr.t_physics)]
-            com = com_positions(tr.pose, b.get("com", (0.0, 0.0, 0.0)))
-            for j in range(len(self.radii)):
-                distance = np.linalg.norm(com - self.centers[j], axis=1) - self.radii[j]
-                scalars(f"clearance/center/obstacle_{j}", distance, phys_steps, f"centre, obstacle {j}")
-                scalars(f"clearance/geometric/obstacle_{j}", tr.geometric_clearance[:, j], samples,
-                        f"geometric, obstacle {j}")  # fmt: skip
-                scalars(f"safety/margin/obstacle_{j}", tr.margin[:, j], samples, f"margin, obstacle {j}")
-                scalars(f"safety/slack/obstacle_{j}", tr.slack[:, j], samples, f"slack, obstacle {j}")
-            scalars("timing/solve_ms", 1e3 * tr.solve_time, samples, "MPC solve", TIMING_COLORS["solve_ms"])
-            scalars("timing/step_ms", 1e3 * tr.step_time, samples, "controller step", TIMING_COLORS["step_ms"])
-            period = 1e3 * float(b["timestep"]) * int(b["substeps"])
-            ends = [rr.TimeColumn("sim_time", duration=[0.0, float(tr.t_physics[-1]) if len(tr.t_physics) else 0.0])]
-            scalars("timing/sample_period_ms", [period, period], ends, "sample period (deadline)",
-                    TIMING_COLORS["sample_period_ms"])  # fmt: skip
-            lo, hi = np.array(b["ctrl_range"], dtype=float).T
-            wrench = np.clip(tr.ctrl, lo, hi) @ np.array(b["allocation"], dtype=float).T  # as MuJoCo applies it
-            scalars("controls/thrust/total", wrench[:, 0], phys_steps, "thrust")
-            for a, axis in enumerate("xyz"):
-                scalars(f"controls/torque/{axis}", wrench[:, 1 + a], phys_steps, f"tau_{axis}")
-            for i, name in enumerate(b.get("actuators", [])):
-                scalars(f"actuators/{name}", tr.ctrl[:, i], phys_steps, name)
+            for curve in (c for row in rows for plot in row for c in plot.curves):
+                rec.log(curve.entity, rr.SeriesLines(names=curve.name, colors=curve.color), static=True)
+                rec.send_columns(curve.entity, indexes=[rr.TimeColumn("sim_time", duration=curve.t)],
+                                 columns=rr.Scalars.columns(scalars=np.asarray(curve.y, float)))  # fmt: skip
+            for i, name in enumerate(self.begin.get("actuators", [])):
+                rec.log(f"actuators/{name}", rr.SeriesLines(names=name), static=True)
+                rec.send_columns(f"actuators/{name}", indexes=[rr.TimeColumn("sim_time", duration=tr.t_physics)],
+                                 columns=rr.Scalars.columns(scalars=tr.ctrl[:, i]))  # fmt: skip
         rec.flush()
         rec.disconnect()
         os.replace(self.tmp, self.path)
