@@ -124,7 +124,8 @@ def test_sigkill_of_the_run_leaves_a_readable_log(tmp_path):
     staging = tmp_path / f"D.partial-{p.pid}"
     _wait_for(lambda: (staging / "run.mcap").exists() and (staging / "run.mcap").stat().st_size > 50_000)
     p.send_signal(signal.SIGKILL)
-    p.wait()
+    _, stderr = p.communicate(timeout=60)  # to the end of the writer, which holds the pipe too
+    assert "Traceback" not in stderr, stderr  # the writer finds nobody to report to, and says nothing
     _wait_for(lambda: read_log(staging / "run.mcap").end is not None, timeout=60)
     rep = _cli("replay", str(staging / "run.mcap"), "--summary")
     assert rep.returncode == 0 and rep.stderr == ""

@@ -214,8 +214,11 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
             rrd_error = f"rerun recording: {type(err).__name__}: {err}"
             rrd.discard()
     error = error or rrd_error
-    pickle.dump(error, sys.stdout.buffer)
-    sys.stdout.buffer.flush()
+    try:
+        pickle.dump(error, sys.stdout.buffer)
+        sys.stdout.buffer.flush()
+    except BrokenPipeError:  # the run's process is gone (it died): nobody is left to read the result
+        pass
     # Both files are closed: skip the interpreter's teardown (Rerun's runtime and atexit hooks
     # cost the run's tail tens of milliseconds, measured).
     os._exit(0)
