@@ -28,6 +28,14 @@ def test_unknown_solver_is_refused():
         Nmpc(PAPER, paper_problem(), PAPER.ranges, nlp_solver="snopt")
 
 
+def test_a_solve_writes_no_file(tmp_path, monkeypatch):
+    """casadi 3.6.6-3.6.7's fatrop plugin dumped its Hessian (``nlp_hess_l.casadi``, 14 MB) into the working
+    folder at every setup (hence ``casadi>=3.7``)."""
+    monkeypatch.chdir(tmp_path)
+    assert Nmpc(PAPER, paper_problem(), PAPER.ranges, nlp_solver="fatrop").solve(hover(START), GOAL, 0.0).ok
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_matches_ipopt_along_a_closed_loop():
     """35 samples of IPOPT's closed loop from hover at (7, 7, 0), each solver warm started from its own
     previous plan: the same plan at every sample, with the CBF row active throughout.
