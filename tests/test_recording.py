@@ -162,6 +162,17 @@ def test_rrd_reads_back_and_verifies(run_dir, summary, tmp_path, which):
     assert v.returncode == 0, v.stderr
 
 
+def test_a_run_without_obstacles_has_its_recording(tmp_path):
+    """No clearance or safety views then (they would have no curve), but every other one."""
+    free = tmp_path / "free.toml"
+    free.write_text("name = 'free'\nduration = 0.3\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [2, 0, 0]\n")
+    r = _cli("run", str(free), "--out", str(tmp_path / "D"))
+    assert r.returncode == 1 and "warning" not in r.stderr, r.stderr  # not reached in 0.3 s
+    rows = _rrd_rows(tmp_path / "D" / "run.rrd")
+    assert "/controls/torque/x" in rows and "/timing/solve_ms" in rows
+    assert not any(k.startswith(("/clearance", "/safety")) for k in rows)
+
+
 def test_replay_of_a_bad_file_is_one_line(tmp_path):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not an mcap")

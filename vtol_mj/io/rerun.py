@@ -103,7 +103,7 @@ def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.nd
         Curve("timing/sample_period_ms", "sample period (deadline)", samples, np.full(len(samples), period),
               TIMING_COLORS["sample_period_ms"]),
     ]  # fmt: skip
-    return [
+    rows = [
         [Plot("/clearance", "clearance [m]", clearance)],
         [
             Plot("/controls/thrust", "thrust [N]", [Curve("controls/thrust/total", "thrust", phys, wrench[:, 0])]),
@@ -113,6 +113,7 @@ def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.nd
         [Plot("/safety", "safety margin [m^2] and slack [m]", safety)],
         [Plot("/timing", "solve and step time [ms]", timing)],
     ]  # fmt: skip
+    return [row for row in rows if all(p.curves for p in row)]  # without obstacles: no clearance, no safety
 
 
 class RrdFile:
