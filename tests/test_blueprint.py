@@ -57,6 +57,15 @@ def test_with_every_corner_taken_the_range_is_raised_above_the_samples():
     assert _under_box(plot, corner, lo, hi, WIDE_PX) == 0
 
 
+def test_a_legend_that_would_squash_the_curves_is_left_out():
+    # Two obstacles' clearances, centre and geometric: four rows, and the curves in every corner.
+    ys = [np.full_like(T, 3.0), np.full_like(T, 2.6), np.zeros_like(T), np.full_like(T, 0.4)]
+    plot = _plot(*ys, names=[f"centre, obstacle {j}" for j in range(4)])
+    lo, hi = labelled(*y_range(plot, WIDE_PX), WIDE_PX[1])
+    assert all(_under_box(plot, c, lo, hi, WIDE_PX) > 0 for c in CORNERS)
+    assert legend_fit(plot, SPAN) == (None, (lo, hi))
+
+
 @pytest.mark.parametrize("rows", [1, LEGEND_MAX_ROWS + 1])
 def test_one_curve_or_very_many_get_no_legend(rows):
     corner, (lo, hi) = legend_fit(_plot(*(np.sin(T + k) for k in range(rows))), SPAN, HALF_PX)

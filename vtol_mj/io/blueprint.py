@@ -20,6 +20,9 @@ WIDE_PX, HALF_PX = (610.0, 185.0), (285.0, 185.0)
 LEGEND_ROW_PX, LEGEND_CHAR_PX, LEGEND_PAD_PX, LEGEND_PAD_Y_PX, LEGEND_GAP_PX = 23.0, 6.2, 34.0, 12.0, 8.0
 #: More series than this get no legend (their names show on hover): a taller box would cover the plot.
 LEGEND_MAX_ROWS = 8
+#: Nor does a legend taller than this fraction of the plot that finds no free corner: raising the range
+#: above the samples would leave the curves less than half the plot (two obstacles' clearances, 4 rows).
+LEGEND_MAX_HEIGHT = 0.5
 #: The corners a legend may take, in order of preference (the minima sit at the bottom, the start's
 #: transients at the left).
 CORNERS = ("RightTop", "RightBottom", "LeftTop", "LeftBottom")
@@ -116,16 +119,19 @@ def legend_fit(
     """The legend's corner (``None``: no legend) and the y-range of a plot of ``size_px`` over the time
     ``span``, so that no sample lies under the legend box and the axis has two labelled ticks
     (:func:`labelled`): the first corner of :data:`CORNERS` whose box holds no sample; if every corner
-    holds some, the top-right one with the range raised until all samples lie below the box. One curve
-    needs no legend (the title names it); more than :data:`LEGEND_MAX_ROWS` get none either."""
+    holds some, the top-right one with the range raised until all samples lie below the box, unless the
+    box is taller than :data:`LEGEND_MAX_HEIGHT` of the plot (then no legend). One curve needs no legend
+    (the title names it); more than :data:`LEGEND_MAX_ROWS` get none either."""
     lo, hi = labelled(*y_range(plot, size_px), size_px[1])
     if not 2 <= len(plot.curves) <= LEGEND_MAX_ROWS:
         return None, (lo, hi)
     for corner in CORNERS:
         if samples_under(plot, corner, (lo, hi), span, size_px) == 0:
             return corner, (lo, hi)
-    # Raised: the ticks only grow apart, and the samples now lie below the box.
     box_h = legend_box(plot, size_px)[1]
+    if box_h > LEGEND_MAX_HEIGHT:  # raised, the curves would keep less than half the plot
+        return None, (lo, hi)
+    # Raised: the ticks only grow apart, and the samples now lie below the box.
     return CORNERS[0], (lo, float(lo + (hi - lo) / (1.0 - box_h)))
 
 
