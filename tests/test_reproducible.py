@@ -43,20 +43,20 @@ def _summary(tmp_path: Path, name: str, **env: str) -> dict:
 
 
 def test_every_loaded_blas_is_held_at_one_thread():
-    """What the run below relies on, checked fast: every OpenBLAS the process has loaded (NumPy's and
-    SciPy's builds, as /proc/self/maps lists them) is one that threadpoolctl finds and holds at one
-    thread (threadpoolctl before 3.5 did not know NumPy 2's prefixed ``libscipy_openblas64_``)."""
+    """What the run below relies on, checked fast: every OpenBLAS the process has loaded (NumPy's, SciPy's
+    and CasADi's builds, as /proc/self/maps lists them) is one that threadpoolctl finds and holds at one
+    thread. threadpoolctl before 3.5 did not know NumPy 2's prefixed ``libscipy_openblas64_``, and no version
+    knows CasADi's ``libcasadi-tp-openblas`` (two threads here) without :class:`CasadiOpenBLAS`."""
     import numpy  # noqa: F401
-    import scipy.linalg  # noqa: F401
     from threadpoolctl import threadpool_info
 
     from vtol_mj.sim.threads import single_threaded
 
-    maps = Path("/proc/self/maps").read_text().splitlines()
-    loaded = {os.path.realpath(line.split()[-1]) for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()}
     with single_threaded():
+        maps = Path("/proc/self/maps").read_text().splitlines()
         held = {os.path.realpath(i["filepath"]): i["num_threads"] for i in threadpool_info()}
-    assert loaded and all(held.get(path) == 1 for path in loaded), (loaded, held)
+    loaded = {os.path.realpath(line.split()[-1]) for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()}
+    assert any("casadi" in path for path in loaded) and all(held.get(path) == 1 for path in loaded), (loaded, held)
 
 
 @pytest.mark.slow

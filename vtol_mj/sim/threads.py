@@ -5,8 +5,9 @@ matrix product differently for different thread counts, and the edge tiles of ea
 summed in another order: the condensed MPC matrices (and SciPy's DARE) then differ in the last
 bit, which a noisy closed loop amplifies into another sample path (measured on a 2-core AMD EPYC:
 min clearance 1.143 m with two BLAS threads, 0.981 m with ``OMP_NUM_THREADS=1``). So every
-thread pool that :mod:`threadpoolctl` finds — NumPy's and SciPy's OpenBLAS, OpenMP — is held at
-one thread for the whole run; the loop's matrices are small, and more threads never helped it.
+thread pool that :mod:`threadpoolctl` finds — NumPy's, SciPy's and CasADi's OpenBLAS (the last
+registered here: :class:`CasadiOpenBLAS`), OpenMP — is held at one thread for the whole run;
+the loop's matrices are small, and more threads never helped it.
 """
 
 from __future__ import annotations
@@ -15,14 +16,27 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from threadpoolctl import threadpool_info, threadpool_limits
+from threadpoolctl import OpenBLASController, register, threadpool_info, threadpool_limits
+
+
+class CasadiOpenBLAS(OpenBLASController):
+    """CasADi's own OpenBLAS (``libcasadi-tp-openblas``, loaded with its IPOPT plugin for MUMPS): threaded,
+    under a name that threadpoolctl does not know by itself."""
+
+    filename_prefixes = ("libcasadi-tp-openblas",)
+
+
+register(CasadiOpenBLAS)
 
 
 @contextmanager
 def single_threaded() -> Iterator[None]:
-    """Hold every loaded thread pool at one thread; SciPy's own OpenBLAS is loaded first, so that
-    the limit covers the linear algebra of the setup too. Re-enter after loading more libraries."""
+    """Hold every loaded thread pool at one thread; SciPy's and CasADi's OpenBLAS are loaded first, so
+    that the limit covers the linear algebra of the setup too. Re-enter after loading more libraries."""
+    import casadi
     import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS before the limit is applied
+
+    casadi.load_nlpsol("ipopt")  # and CasADi's
 
     with threadpool_limits(limits=1):
         yield
