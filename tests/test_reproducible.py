@@ -47,12 +47,14 @@ def test_every_loaded_blas_is_held_at_one_thread():
     and CasADi's builds, as /proc/self/maps lists them) is one that threadpoolctl finds and holds at one
     thread. threadpoolctl before 3.5 did not know NumPy 2's prefixed ``libscipy_openblas64_``, and no version
     knows CasADi's ``libcasadi-tp-openblas`` (two threads here) without :class:`CasadiOpenBLAS`."""
+    import casadi
     import numpy  # noqa: F401
     from threadpoolctl import threadpool_info
 
     from vtol_mj.sim.threads import single_threaded
 
     with single_threaded():
+        casadi.nlpsol("probe", "ipopt", {"x": casadi.SX.sym("x"), "f": 0})  # the plugin links CasADi's OpenBLAS
         maps = Path("/proc/self/maps").read_text().splitlines()
         held = {os.path.realpath(i["filepath"]): i["num_threads"] for i in threadpool_info()}
     loaded = {os.path.realpath(line.split()[-1]) for line in maps if "openblas" in line.rsplit("/", 1)[-1].lower()}

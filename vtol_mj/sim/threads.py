@@ -12,8 +12,11 @@ the loop's matrices are small, and more threads never helped it.
 
 from __future__ import annotations
 
+import ctypes
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import cache
 from typing import Any
 
 from threadpoolctl import OpenBLASController, register, threadpool_info, threadpool_limits
@@ -33,13 +36,22 @@ register(CasadiOpenBLAS)
 def single_threaded() -> Iterator[None]:
     """Hold every loaded thread pool at one thread; SciPy's and CasADi's OpenBLAS are loaded first, so
     that the limit covers the linear algebra of the setup too. Re-enter after loading more libraries."""
-    import casadi
     import scipy.linalg  # noqa: F401 - loads SciPy's OpenBLAS before the limit is applied
 
-    casadi.load_nlpsol("ipopt")  # and CasADi's
-
+    _load_casadi_openblas()
     with threadpool_limits(limits=1):
         yield
+
+
+@cache
+def _load_casadi_openblas() -> None:
+    """Load CasADi's OpenBLAS now (the IPOPT plugin later links the same library, already loaded); a
+    CasADi build without it has nothing to hold."""
+    import casadi
+
+    path = os.path.join(os.path.dirname(casadi.__file__), "libcasadi-tp-openblas.so.0")  # its soname
+    if os.path.exists(path):
+        ctypes.CDLL(path)
 
 
 def thread_settings() -> list[dict[str, Any]]:
