@@ -44,24 +44,24 @@ def test_the_legend_takes_the_first_free_corner():
     rising = _plot(1 - np.exp(-T), 0.9 * (1 - np.exp(-T)))  # the clearance after the obstacle
     corner, (lo, hi) = legend_fit(rising, SPAN)
     assert corner == "RightBottom" and _under_box(rising, corner, lo, hi, WIDE_PX) == 0
-    assert (lo, hi) == labelled(*y_range(rising, WIDE_PX), WIDE_PX[1])  # a free corner needs no headroom
+    assert (lo, hi) == labelled(*y_range(rising), WIDE_PX[1])  # a free corner needs no headroom
 
 
 def test_with_every_corner_taken_the_range_is_raised_above_the_samples():
     top, bottom = np.full_like(T, 2.3), np.zeros_like(T)  # the margin and the slack of the paper's run
     plot = _plot(top, bottom, names=["margin, obstacle 0", "slack, obstacle 0"])
-    lo0, hi0 = labelled(*y_range(plot, WIDE_PX), WIDE_PX[1])
+    lo0, hi0 = labelled(*y_range(plot), WIDE_PX[1])
     assert all(_under_box(plot, c, lo0, hi0, WIDE_PX) > 0 for c in CORNERS)
     corner, (lo, hi) = legend_fit(plot, SPAN)
     assert corner == "RightTop" and lo == lo0 and hi > hi0
-    assert _under_box(plot, corner, lo, hi, WIDE_PX) == 0
+    assert _under_box(plot, corner, lo, hi, WIDE_PX) == 0 and _two_labelled_ticks(lo, hi, WIDE_PX[1])
 
 
 def test_a_legend_that_would_squash_the_curves_is_left_out():
     # Two obstacles' clearances, centre and geometric: four rows, and the curves in every corner.
     ys = [np.full_like(T, 3.0), np.full_like(T, 2.6), np.zeros_like(T), np.full_like(T, 0.4)]
     plot = _plot(*ys, names=[f"centre, obstacle {j}" for j in range(4)])
-    lo, hi = labelled(*y_range(plot, WIDE_PX), WIDE_PX[1])
+    lo, hi = labelled(*y_range(plot), WIDE_PX[1])
     assert all(_under_box(plot, c, lo, hi, WIDE_PX) > 0 for c in CORNERS)
     assert legend_fit(plot, SPAN) == (None, (lo, hi))
 
@@ -80,13 +80,17 @@ def test_the_torque_axis_is_widened_until_two_ticks_are_labelled():
 
 @settings(max_examples=300, deadline=None)
 @given(lo=st.floats(-1e4, 1e4), span=st.floats(1e-6, 1e4), height=st.floats(80.0, 600.0))
-def test_a_labelled_range_holds_the_data_and_two_labelled_ticks(lo, span, height):
+@pytest.mark.parametrize("upward", [False, True])
+def test_a_labelled_range_holds_the_data_and_two_labelled_ticks(lo, span, height, upward):
     hi = lo + span
-    a, b = labelled(lo, hi, height)
-    assert a <= lo and b >= hi
-    step = 10.0 ** np.ceil(np.log10(LABEL_PX * (b - a) / height))
-    assert step * height / (b - a) >= LABEL_PX * (1 - 1e-9)  # far enough apart to be labelled
-    assert np.floor(b / step) - np.ceil(a / step) >= 1  # two of them inside
+    a, b = labelled(lo, hi, height, upward=upward)
+    assert a <= lo and b >= hi and _two_labelled_ticks(a, b, height)
+    assert not upward or a == lo
+
+
+def _two_labelled_ticks(lo, hi, height):
+    step = 10.0 ** np.ceil(np.log10(LABEL_PX * (hi - lo) / height))  # the finest step far enough apart
+    return np.floor(hi / step) - np.ceil(lo / step) >= 1
 
 
 BEGIN = {

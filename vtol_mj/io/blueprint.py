@@ -62,7 +62,7 @@ def time_span(end: float) -> tuple[float, float]:
     return -T_MARGIN[0] * end, (1.0 + T_MARGIN[1]) * end
 
 
-def y_range(plot: Plot, size_px: tuple[float, float]) -> tuple[float, float]:
+def y_range(plot: Plot) -> tuple[float, float]:
     """The data's range with :data:`Y_MARGIN` on both sides (a flat curve gets a span of its own)."""
     y = np.concatenate([c.y for c in plot.curves]).astype(float)
     y = y[np.isfinite(y)]
@@ -71,19 +71,19 @@ def y_range(plot: Plot, size_px: tuple[float, float]) -> tuple[float, float]:
     return lo - pad, hi + pad
 
 
-def labelled(lo: float, hi: float, height_px: float) -> tuple[float, float]:
+def labelled(lo: float, hi: float, height_px: float, *, upward: bool = False) -> tuple[float, float]:
     """The range widened, where needed, until it holds two labelled ticks. The viewer (egui_plot) draws
     grid lines at powers of ten and labels a step only when its lines are more than
     :data:`LABEL_PX` apart; a range of -5.7..5.7 over 185 px labels only 0 (a step of 1 is 16 px, and
-    10 lies outside). It is widened on the side that needs less, to the next labelled tick, with
-    :data:`Y_MARGIN` beyond it."""
+    10 lies outside). It is widened on the side that needs less (``upward``: always the top), to the
+    next labelled tick, with :data:`Y_MARGIN` beyond it."""
     for _ in range(4):
         step = 10.0 ** np.ceil(np.log10(LABEL_PX * (hi - lo) / height_px))
         first, last = np.ceil(lo / step), np.floor(hi / step)
         if last - first >= 1:
             break
         below, above = (first - 1) * step, (last + 1) * step  # the next ticks outside
-        if above - hi <= lo - below:
+        if upward or above - hi <= lo - below:
             hi = float(above + Y_MARGIN * (above - lo))
         else:
             lo = float(below - Y_MARGIN * (hi - below))
@@ -122,7 +122,7 @@ def legend_fit(
     holds some, the top-right one with the range raised until all samples lie below the box, unless the
     box is taller than :data:`LEGEND_MAX_HEIGHT` of the plot (then no legend). One curve needs no legend
     (the title names it); more than :data:`LEGEND_MAX_ROWS` get none either."""
-    lo, hi = labelled(*y_range(plot, size_px), size_px[1])
+    lo, hi = labelled(*y_range(plot), size_px[1])
     if not 2 <= len(plot.curves) <= LEGEND_MAX_ROWS:
         return None, (lo, hi)
     for corner in CORNERS:
@@ -131,8 +131,8 @@ def legend_fit(
     box_h = legend_box(plot, size_px)[1]
     if box_h > LEGEND_MAX_HEIGHT:  # raised, the curves would keep less than half the plot
         return None, (lo, hi)
-    # Raised: the ticks only grow apart, and the samples now lie below the box.
-    return CORNERS[0], (lo, float(lo + (hi - lo) / (1.0 - box_h)))
+    # Raised, so that the samples lie below the box; widened upward only, they stay there.
+    return CORNERS[0], labelled(lo, float(lo + (hi - lo) / (1.0 - box_h)), size_px[1], upward=True)
 
 
 def eye(begin: dict[str, Any], path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
