@@ -510,12 +510,16 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+#: The bundled scenarios named in the help (``vtol_mj/scenarios``; load_scenario lists them all).
+BUNDLED_HELP = "paper, paper-ed, paper-robust, paper-rotors, ..."
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="vtol-mj", description="MuJoCo validation harness for MPC-CBF with DFL.")
     parser.add_argument("--version", action="version", version=f"vtol-mj {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
-    r.add_argument("scenario", help="scenario TOML file")
+    r.add_argument("scenario", help=f"scenario TOML file, or a bundled one by name ({BUNDLED_HELP})")
     r.add_argument("--safety", choices=("cbf", "ed"), help="the safety constraint: CBF decay or Euclidean distance")
     r.add_argument("--solver", metavar="{osqp,ipopt,cbf-qp,nmpc,MODULE:CLASS}",
                    help="osqp (the fast path), ipopt (exact QCQP), a baseline (cbf-qp, nmpc), or yours")  # fmt: skip
@@ -535,10 +539,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--summary", action="store_true", help="print the summary re-derived from the log as JSON")
     p.add_argument("--force", action="store_true", help="overwrite an existing .rrd")
     p.set_defaults(func=_cmd_replay)
-    default = Path(__file__).resolve().parent.parent / "scenarios" / "paper.toml"
+    default = "paper"  # the bundled scenarios/paper.toml (load_scenario resolves bundled names)
     q = sub.add_parser("report", help="reproduce the paper's Fig. 1 in MuJoCo: figures, report.json, REPORT.md")
     q.add_argument("--out", help="output folder (default: a new folder under logs/)")
-    q.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
+    q.add_argument("--scenario", default=default, help="base scenario (default: paper, bundled)")
     q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
     q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     q.add_argument("--seeds", type=int, default=1000,
@@ -562,10 +566,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME,...",
         help="also bench these controllers (module:Class or entry points; a module.py beside the scenario)",
     )
-    b.add_argument("--scenario", default=str(default), help="base scenario (default: scenarios/paper.toml)")
+    b.add_argument("--scenario", default=default, help="base scenario (default: paper, bundled)")
     b.set_defaults(func=_cmd_bench)
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
-    w.add_argument("scenario", help="base scenario TOML file")
+    w.add_argument("scenario", help=f"base scenario TOML file, or a bundled one by name ({BUNDLED_HELP})")
     w.add_argument(
         "--grid",
         action="append",

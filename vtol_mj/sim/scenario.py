@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -320,12 +321,33 @@ def from_dict(
         raise ScenarioError(_one_line(err, origin)) from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file."""
+#: The scenarios that come with the package (``vtol_mj/scenarios``, also ``scenarios/`` in a checkout).
+BUNDLED = Path(str(resources.files("vtol_mj") / "scenarios"))
+
+
+def bundled() -> list[str]:
+    """Names of the bundled scenarios (``paper``, ``paper-rotors``, ...), for ``load_scenario(name)``."""
+    return sorted(p.stem for p in BUNDLED.glob("*.toml"))
+
+
+def scenario_path(path: str | Path) -> Path:
+    """``path`` itself, or for a bare name that is no file here (``paper``, ``paper.toml``) the bundled
+    scenario of that name."""
     path = Path(path)
+    if not path.exists() and len(path.parts) == 1 and path.suffix in ("", ".toml"):
+        candidate = BUNDLED / f"{path.stem}.toml"
+        if candidate.is_file():
+            return candidate
+    return path
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file (or a bundled scenario by name: :func:`bundled`)."""
+    path = scenario_path(path)
     if not path.is_file():
         why = "no such file" if not path.exists() else "not a regular file"
-        raise ScenarioError(f"{path}: cannot read: {why}")
+        hint = f" (bundled scenarios: {', '.join(bundled())})" if len(path.parts) == 1 and not path.exists() else ""
+        raise ScenarioError(f"{path}: cannot read: {why}{hint}")
     if path.stat().st_size > MAX_FILE_BYTES:
         raise ScenarioError(
             f"{path}: {path.stat().st_size} bytes: larger than a scenario ({MAX_FILE_BYTES >> 20} MB at most)"

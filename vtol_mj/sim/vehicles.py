@@ -1,4 +1,4 @@
-"""Where a vehicle comes from: a preset of ``models/`` or a user's MJCF file (``[vehicle] mjcf``).
+"""Where a vehicle comes from: a preset (package data, ``vtol_mj/models``) or a user's MJCF file (``[vehicle] mjcf``).
 
 A :class:`VehicleFile` names the MJCF, its free body and, for the ``realistic`` preset, the numbers
 written into ``models/quadrotor.xml`` (:class:`Airframe`). :func:`load` reads it with
@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import re
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")  # vtol-mj never renders (headless machines)
@@ -21,8 +22,8 @@ from dm_control import mjcf
 
 from .identify import VehicleError
 
-#: The project's MJCF models.
-MODELS = Path(__file__).resolve().parents[2] / "models"
+#: The presets' MJCF models: package data (``vtol_mj/models``, also ``models/`` in a checkout).
+MODELS = Path(str(resources.files("vtol_mj") / "models"))
 #: Rotors of ``models/quadrotor.xml`` (front-left, rear-left, rear-right, front-right).
 ROTORS = ("fl", "rl", "rr", "fr")
 #: Its wrench-set actuators: u1 (thrust), u2, u3, u4 (torque / arm length).
