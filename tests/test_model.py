@@ -89,7 +89,7 @@ def test_bounding_radius_encloses_the_airframe():
         # place the obstacle far along d: clearance = dist - r - (extent of the airframe along d)
         c = 20.0 * d
         scene.model.geom_pos[scene.obstacle_geoms[0]] = c
-        dist = plant.geometric_clearance(np.zeros(3), np.array([np.cos(0.15), 0, 0, np.sin(0.15)]), 0)
+        dist = plant.geometric_clearance(np.array([0, 0, 0, np.cos(0.15), 0, 0, np.sin(0.15)]), 0)
         worst = max(worst, 20.0 - 1.0 - dist)
     assert worst <= scene.bounding_radius + 1e-9
     assert worst >= scene.bounding_radius - 0.01

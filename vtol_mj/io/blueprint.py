@@ -141,7 +141,7 @@ def eye(begin: dict[str, Any], path: np.ndarray) -> tuple[np.ndarray, np.ndarray
     start-goal line to which the path turns (so the detour passes in front of the obstacles), far enough
     back that the box fits the field of view with a margin (at 0.85 of this distance the start and goal
     leave the 3D panel's frame, measured in the web viewer). Returns (position, target)."""
-    start, goal = np.asarray(begin["start_pose"][:3], float), np.asarray(begin["goal"], float)
+    start, goal = np.asarray(begin.get("start", begin["start_pose"][:3]), float), np.asarray(begin["goal"], float)
     centers = np.asarray(begin["obstacle_centers"], float).reshape(-1, 3)
     radii = np.asarray(begin["obstacle_radii"], float)
     path = np.asarray(path, float).reshape(-1, 3)
@@ -162,7 +162,7 @@ def chase_eye(begin: dict[str, Any], position: np.ndarray, target: np.ndarray) -
     """The chase view's eye at the start: from the task eye's direction (``position - target``), at
     :data:`CHASE_RADII` bounding radii from the vehicle. Returns (position, target); the view then
     follows the vehicle."""
-    start = np.asarray(begin["start_pose"][:3], float)
+    start = np.asarray(begin.get("start", begin["start_pose"][:3]), float)
     direction = (position - target) / np.linalg.norm(position - target)
     return start + CHASE_RADII * float(begin["bounding_radius"]) * direction, start
 

@@ -5,7 +5,8 @@ Channels of ``DIR/run.mcap`` (log time = simulated time):
 =====================  =========================  ==========================================
 topic                  schema                     rate and content
 =====================  =========================  ==========================================
-``/vehicle/pose``      ``foxglove.PoseInFrame``   every physics step: CoM position, attitude
+``/vehicle/pose``      ``foxglove.PoseInFrame``   every physics step: the vehicle body's frame
+                                                  (origin and attitude; :data:`POSE_METADATA`)
 ``/scene/obstacles``   ``foxglove.SceneUpdate``   once at t = 0: spheres (real and
                                                   constrained radius), start and goal
 ``/mpc/plan``          ``foxglove.SceneUpdate``   every MPC sample: the predicted path
@@ -42,6 +43,10 @@ from ..sim.trace import FALLBACK_KINDS
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
 FRAME = "world"
+#: What ``/vehicle/pose`` holds, in its channel's metadata: the pose of the vehicle body's own frame (the
+#: MJCF body that carries the free joint; a model of the vehicle file alone has it as its free joint's
+#: ``qpos``), not its centre of mass, which lies at ``com`` (begin record) in that frame.
+POSE_METADATA = {"pose_of": "vehicle body frame (the free joint's qpos)", "center_of_mass": "begin record: com"}
 PACKAGES = (
     "mujoco",
     "dm-control",

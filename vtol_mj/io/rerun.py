@@ -148,7 +148,7 @@ class RrdFile:
         rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
         rec.log(
             "world/start",
-            rr.Points3D([b["start_pose"][:3]], radii=0.06, colors=[77, 128, 230], labels=["start"]),
+            rr.Points3D([b.get("start", b["start_pose"][:3])], radii=0.06, colors=[77, 128, 230], labels=["start"]),
             static=True,
         )
         self.shapes = log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))

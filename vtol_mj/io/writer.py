@@ -33,6 +33,7 @@ from .channels import (
     OBSTACLES,
     PLAN,
     POSE,
+    POSE_METADATA,
     RUN,
     RUN_SCHEMA,
     git_commit,
@@ -77,7 +78,7 @@ class _McapFile:
             return self.w.register_channel(topic, "json", sid)
 
         self.ch = {
-            POSE: self.w.register_channel(POSE, "protobuf", pose_schema),
+            POSE: self.w.register_channel(POSE, "protobuf", pose_schema, metadata=POSE_METADATA),
             OBSTACLES: self.w.register_channel(OBSTACLES, "protobuf", scene_schema),
             PLAN: self.w.register_channel(PLAN, "protobuf", scene_schema),
             CONTROL: json_channel(CONTROL, CONTROL_SCHEMA),
@@ -109,7 +110,7 @@ class _McapFile:
                 s.pose.orientation.w = 1.0
                 s.size.x = s.size.y = s.size.z = 2.0 * radius
                 s.color.r, s.color.g, s.color.b, s.color.a = 0.85, 0.3, 0.2, alpha
-        for p, (r, g, b) in ((ev["goal"], (0.2, 0.8, 0.3)), (ev["start_pose"][:3], (0.3, 0.5, 0.9))):
+        for p, (r, g, b) in ((ev["goal"], (0.2, 0.8, 0.3)), (ev["start"], (0.3, 0.5, 0.9))):
             s = ent.spheres.add()
             s.pose.position.x, s.pose.position.y, s.pose.position.z = p
             s.pose.orientation.w = 1.0
@@ -287,6 +288,7 @@ class McapRecorder(Recorder):
             "inflation": info["inflation"],
             "bounding_radius": info["scene"].bounding_radius,
             "goal": list(sc.goal.position),
+            "start": list(sc.start.position),
             "start_pose": info["start_pose"],
             "ctrl_range": info["ctrl_range"],
             "actuators": list(vehicle.actuators),

@@ -125,7 +125,7 @@ def summarize(
     c, o = sc.controller, sc.spheres.count
     vehicle = plant.vehicle
     poses = np.vstack([trace.start_pose, trace.pose])
-    positions, quaternions = plant.com_positions(poses), poses[:, 3:]
+    positions = plant.com_positions(poses)
     times = np.concatenate([[0.0], trace.t_physics])
     goal = np.array(sc.goal.position)
     final_error = float(np.linalg.norm(positions[-1] - goal))
@@ -134,7 +134,7 @@ def summarize(
     if reason is None and len(trace.t_physics) and final_error <= sc.goal.tolerance:
         time_to_goal = float(times[outside[-1] + 1]) if len(outside) else 0.0
     min_center = float(plant.center_clearance(positions).min()) if o else None
-    min_geom = float(plant.min_geometric_clearance(positions, quaternions).min()) if o else None
+    min_geom = float(plant.min_geometric_clearance(poses).min()) if o else None
     lo, hi = plant.ctrl_range().T
     outside = (trace.ctrl < lo) | (trace.ctrl > hi)
     saturated = int(np.count_nonzero(np.any(outside, axis=1)))

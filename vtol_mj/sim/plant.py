@@ -133,35 +133,35 @@ class Plant:
         """``||p - c|| - r`` (..., n_obstacles) [m] for positions (..., 3), real radii."""
         return np.linalg.norm(positions[..., None, :] - self._centers, axis=-1) - self._radii
 
-    def geometric_clearance(self, position: np.ndarray, quaternion: np.ndarray, obstacle: int) -> float:
+    def geometric_clearance(self, pose: np.ndarray, obstacle: int) -> float:
         """Signed distance [m] between the nearest vehicle collision geom and an obstacle with the
-        vehicle at the given pose, from MuJoCo's ``mj_geomDistance`` (negative: penetration).
+        vehicle at the free-joint pose ``pose`` (7,: the body frame's origin and attitude, as
+        :meth:`pose` and the trace hold it), from MuJoCo's ``mj_geomDistance`` (negative: penetration).
 
         Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
         any recorded physics step without touching the running simulation.
         """
         qa = self.m.jnt_qposadr[self.free_joint]
-        self._scratch.qpos[qa : qa + 3] = position
-        self._scratch.qpos[qa + 3 : qa + 7] = quaternion
+        self._scratch.qpos[qa : qa + 7] = pose
         mujoco.mj_kinematics(self.m, self._scratch)
         og = int(self.scene.obstacle_geoms[obstacle])
         return min(
             mujoco.mj_geomDistance(self.m, self._scratch, int(g), og, 1e3, None) for g in self.scene.vehicle_geoms
         )
 
-    def min_geometric_clearance(self, positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
-        """Exact minimum over all given poses of the geometric clearance, per obstacle (n_obs,).
+    def min_geometric_clearance(self, poses: np.ndarray) -> np.ndarray:
+        """Exact minimum over the free-joint poses (m, 7) of the geometric clearance, per obstacle (n_obs,).
 
         No vehicle point is farther than the bounding radius ``R_b`` from the centre of mass,
         so ``centre clearance - R_b`` bounds the geometric clearance from below. Poses are
         visited in increasing order of that bound and the search stops once the bound exceeds
         the best exact value found: the result equals the minimum over every pose.
         """
-        lower = self.center_clearance(positions) - self.scene.bounding_radius
+        lower = self.center_clearance(self.com_positions(poses)) - self.scene.bounding_radius
         out = np.full(self.scene.spheres.count, np.inf)
         for j in range(len(out)):
             for i in np.argsort(lower[:, j], kind="stable"):
                 if lower[i, j] >= out[j]:
                     break
-                out[j] = min(out[j], self.geometric_clearance(positions[i], quaternions[i], j))
+                out[j] = min(out[j], self.geometric_clearance(poses[i], j))
         return out

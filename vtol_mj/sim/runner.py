@@ -125,7 +125,7 @@ def run(
         plant = setup.plant
         start_pose = plant.pose().copy()
         for j in range(sc.spheres.count):
-            if (g := plant.geometric_clearance(start_pose[:3], start_pose[3:], j)) < 0:
+            if (g := plant.geometric_clearance(start_pose, j)) < 0:
                 raise ScenarioError(
                     f"start.position: the vehicle's collision geometry intersects obstacles.{j} (clearance {g:.3f} m)"
                 )
@@ -198,7 +198,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             pose = plant.pose()
             tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, z, controller.v
             tr.center_clearance[k] = plant.center_clearance(xb_true[:3])
-            tr.geometric_clearance[k] = [plant.geometric_clearance(pose[:3], pose[3:], j) for j in range(o)]
+            tr.geometric_clearance[k] = [plant.geometric_clearance(pose, j) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
             tr.used_slack[k], tr.fallback[k] = plan.used_slack, plan.fallback

@@ -2,11 +2,13 @@
 
 The arena holds one sphere geom per obstacle (and a floor plane only when the scenario asks for
 one). The vehicle's free joint is moved from its free body onto the attachment frame, since MuJoCo
-allows free joints only on top-level bodies; what else the vehicle file's worldbody holds besides
-that body (other bodies, geoms, sites) and its keyframes are left out. The harness sets the
-timestep and the RK4 integrator; the air's density and viscosity are the vehicle file's
-``<option>`` unless the scenario gives them. The vehicle (:class:`~vtol_mj.model.vehicle.Vehicle`)
-is identified from the compiled scene (:mod:`vtol_mj.sim.identify`).
+allows free joints only on top-level bodies, and the body is put at the frame's origin and axes, so
+that the free joint's pose is the body's own (as in a model of the vehicle file alone). What else
+the vehicle file's worldbody holds besides that body (other bodies, geoms, sites) and its keyframes
+are left out. The harness sets the timestep and the RK4 integrator; the air's density and viscosity
+are the vehicle file's ``<option>`` unless the scenario gives them. The vehicle
+(:class:`~vtol_mj.model.vehicle.Vehicle`) is identified from the compiled scene
+(:mod:`vtol_mj.sim.identify`).
 """
 
 from __future__ import annotations
@@ -60,15 +62,26 @@ class Scene:
         return self.physics.data.ptr
 
 
+#: A body's pose attributes in MJCF (its position and the five ways to give its orientation).
+POSE_ATTRIBUTES = ("pos", "quat", "axisangle", "xyaxes", "zaxis", "euler")
+
+
 def _detach(quad: mjcf.RootElement, body_name: str) -> dict[str, Any]:
-    """Leave the vehicle's free body only (joint removed: the frame gets it), drop keyframes, and take
-    the file's ``<option>`` out (returned: the arena sets the options)."""
+    """Leave the vehicle's free body only (joint removed: the frame gets it), at the frame's origin and
+    axes, drop keyframes, and take the file's ``<option>`` out (returned: the arena sets the options).
+
+    The body's pose in the file's world (Menagerie's vehicles sit at ``pos="0 0 0.1"``) is where a
+    viewer first shows it, nothing more: clearing it puts the free joint on the body's own frame, so
+    the free joint's pose is the body's, as in a model of the file alone (its ``qpos``), and the body
+    axes are the vehicle's (level: body z up)."""
     for element in [*quad.worldbody.body, *quad.worldbody.geom, *quad.worldbody.site]:
         if element.tag != "body" or element.name != body_name:
             element.remove()
     body = quad.find("body", body_name)
     for joint in [*body.joint, *([body.freejoint] if body.freejoint is not None else [])]:
         joint.remove()
+    for attribute in POSE_ATTRIBUTES:
+        setattr(body, attribute, None)
     for key in quad.keyframe.all_children():
         key.remove()
     given = {a: getattr(quad.option, a) for a in (*HARNESS_OPTIONS, *FLUID_OPTIONS)}
