@@ -171,6 +171,7 @@ def trace_of_records(
         ctrl=np.array(ctrl, dtype=float).reshape(m, len(begin["ctrl_range"])),
         contacts=np.array(contacts, dtype=int),
         start_pose=np.array(begin["start_pose"], dtype=float),
+        com=np.array(begin.get("com", (0.0, 0.0, 0.0)), dtype=float),
     )
 
 

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 
-from ..model.readout import com_positions
 from ..sim.trace import Trace
 from .blueprint import Curve, Plot, blueprint
 
@@ -81,7 +80,7 @@ def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.nd
     and slack per obstacle; solve and step time with the sample period."""
     b, tr = begin, trace
     phys, samples = tr.t_physics, tr.t
-    com = com_positions(tr.pose, b.get("com", (0.0, 0.0, 0.0)))
+    com = tr.com_position
     clearance, safety = [], []
     for j in range(len(radii)):
         clearance += [

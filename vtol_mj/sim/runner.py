@@ -166,7 +166,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     sc, plant, controller = setup.scenario, setup.plant, setup.controller
     dist = sc.disturbance
     h, sub, o = plant.timestep, sc.substeps, sc.spheres.count
-    tr = Trace.empty(n, n * sub, o, controller.N, start_pose, plant.m.nu)
+    tr = Trace.empty(n, n * sub, o, controller.N, start_pose, setup.vehicle.com, plant.m.nu)
     velocity = np.full((n * sub, 6), np.nan)  # qvel after each physics step, for a delayed read
     substeps = substeps_for(plant, controller, tr, velocity, compiled=compiled)
     delay = dist.sensing_delay_steps

@@ -30,10 +30,11 @@ class Trace:
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
     ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
     MPC's predicted path.
-    Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the free
-    joint's position and quaternion w x y z), ``ctrl`` (m, n_actuators: the controls written, before
+    Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the vehicle
+    body frame's origin and quaternion w x y z, the free joint's ``qpos``; :attr:`com_position` is the
+    centre of mass's), ``ctrl`` (m, n_actuators: the controls written, before
     MuJoCo clamps them), ``contacts`` (m: vehicle-obstacle contacts).
-    ``start_pose`` (7,) is the pose before the first step.
+    ``start_pose`` (7,) is the pose before the first step; ``com`` (3,) the centre of mass in the body frame.
     """
 
     t: np.ndarray
@@ -62,9 +63,12 @@ class Trace:
     ctrl: np.ndarray
     contacts: np.ndarray
     start_pose: np.ndarray
+    com: np.ndarray
 
     @classmethod
-    def empty(cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray, n_ctrl: int = 4) -> Trace:
+    def empty(
+        cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray, com: Any, n_ctrl: int = 4
+    ) -> Trace:
         def f(*shape):
             return np.full(shape, np.nan)
 
@@ -95,13 +99,14 @@ class Trace:
             ctrl=f(m, n_ctrl),
             contacts=np.zeros(m, int),
             start_pose=np.asarray(start_pose),
+            com=np.asarray(com, dtype=float),
         )
 
     def truncated(self, n: int, m: int) -> Trace:
         """The first ``n`` samples and ``m`` physics steps."""
         out = {}
         for name, val in vars(self).items():
-            if name == "start_pose":
+            if name in ("start_pose", "com"):
                 out[name] = val
             else:
                 out[name] = val[:m] if name in ("t_physics", "pose", "ctrl", "contacts") else val[:n]
@@ -114,6 +119,13 @@ class Trace:
     @property
     def quaternion(self) -> np.ndarray:
         return self.pose[:, 3:]
+
+    @property
+    def com_position(self) -> np.ndarray:
+        """The centre of mass's position at every physics step (m, 3): ``p + R(q) com``."""
+        from ..model.readout import com_positions  # CasADi's module: not loaded for readers that never ask
+
+        return com_positions(self.pose, self.com)
 
 
 #: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
