@@ -10,7 +10,7 @@ from test_mpc import problem
 
 import vtol_mj
 from vtol_mj.control import registry
-from vtol_mj.control.fallback import FallbackChain, at_rest, rollout
+from vtol_mj.control.fallback import FallbackChain, at_rest, brake_gain, braked, rollout
 from vtol_mj.control.osqp_mpc import OsqpMpc
 from vtol_mj.io.reader import read_log
 from vtol_mj.io.writer import McapRecorder
@@ -88,12 +88,30 @@ def test_hover_when_the_lqr_path_is_not_safe():
     lqr_z, _ = rollout(pr, z0, (), ORIGIN, pr.horizon)
     assert not meets_constraints(pr, lqr_z, constraint_margin(lqr_z[:, P], pr.spheres, "ed", pr.gamma))
     plan = FallbackChain(Failing(pr, fail_from=0)).solve(z0, ORIGIN, ORIGIN[P])
-    assert plan.fallback == "hover"
+    assert plan.fallback == "hover" and plan.rejected == "failed solve"
     target = at_rest(z0)
     np.testing.assert_array_equal(target[list(Z_OUTPUT)], z0[list(Z_OUTPUT)])
-    np.testing.assert_allclose(plan.v[0], np.clip(-pr.K @ (z0 - target), pr.v_min, pr.v_max))
-    speed = [np.linalg.norm(z[[1, 5, 9]]) for z in plan.z]
-    assert speed[-1] < 0.5 * speed[0]  # braking
+    gain, _ = brake_gain(pr)
+    np.testing.assert_allclose(plan.v[0], np.clip(-gain @ (z0 - target), pr.v_min, pr.v_max))
+    speed = np.linalg.norm(plan.z[:, [1, 5, 9]], axis=1)
+    assert np.all(np.diff(speed) < 0)  # braking all the way
+
+
+def test_the_brake_stops_where_it_can_without_flying_back():
+    """The braking law takes velocity, acceleration and jerk to zero with the position free: from 3.5 m/s
+    the vehicle comes to rest ahead, moving forward all the way (the terminal gain towards the rest state
+    where the braking began overshoots by metres at that speed and flies back)."""
+    pr = problem()
+    z0 = goal_state([5.0, 5.0, 0.0], 0.3)
+    z0[[1, 5]] = -2.5
+    gain, samples = brake_gain(pr)
+    z, _ = braked(pr, z0, gain, samples)
+    velocity = z[:, [1, 5, 9]]
+    assert np.linalg.norm(velocity[-1]) < 0.02 * np.linalg.norm(velocity[0])
+    assert velocity[:, :2].max() < 0.02 * 2.5  # does not turn back (1.6 % of the speed, 3 cm, measured)
+    assert z[-1, 12] == pytest.approx(0.3, abs=1e-6) and np.all(np.abs(z[:, 2:4]) <= pr.z_hi[2])  # yaw held
+    lqr, _ = rollout(pr, z0, (), at_rest(z0), samples)
+    assert np.any(lqr[:, [1, 5]] > 0.5)  # the old hover law: back towards where it began
 
 
 def test_too_much_slack_is_rejected():
@@ -147,7 +165,9 @@ def test_non_finite_control_aborts_with_a_reason(monkeypatch):
     monkeypatch.setitem(registry.BACKENDS, "osqp", Wild)
     s = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0).summary
     assert s.outcome == "aborted"
-    assert s.reason.startswith("non-finite control") and s.physics_steps == 1 and s.max_thrust is None
+    # The step MuJoCo warned about (it zeroes a bad control) is not counted as flown.
+    assert s.reason.startswith("non-finite control") and "mjWARN_BADCTRL" in s.reason
+    assert s.physics_steps == 0 and s.max_thrust is None
 
 
 class Unchecked(Failing):

@@ -61,7 +61,7 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
     hold = {"name": "hold", "duration": 2.0, "start": {"position": [0, 0, 1]}, "goal": {"position": [0, 0, 1]},
             "obstacles": [{"center": [3, 0, 1], "radius": 1}], "controller": {"solver": "hold:Hold"}}  # fmt: skip
     sc = from_dict(hold, source_dir=str(tmp_path))
-    r = vtol_mj.run(sc)
+    r = vtol_mj.run(sc, trust_code=True)
     assert r.summary.outcome == "reached" and r.summary.contacts == 0
     assert r.summary.min_center_clearance == pytest.approx(2.0, abs=1e-3)
     assert np.all(np.isnan(r.trace.v)) and r.summary.samples == 40
@@ -69,9 +69,12 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
 
 @pytest.mark.parametrize(
     "name, match",
-    [("nope", "neither a built-in"), ("missing_module:X", "cannot import"), ("waypoint_lqr:Missing", "has no class")],
-)
+    [("nope", "neither a built-in"), ("missing_module:X", "cannot import"), ("waypoint_lqr:Missing", "has no class"),
+     ("/tmp/evil:X", "not a path"), ("../evil:X", "not a path"), ("json.decoder:X", "has no class")],
+)  # fmt: skip
 def test_a_bad_controller_name_is_one_line(name, match):
+    """Refused with one line: when the scenario is validated (nothing imported: a name and a file beside it, or an
+    installed module), or, for what only an import can tell (the class), when the run is built."""
     data = {
         "name": "x",
         "duration": 1.0,
@@ -80,7 +83,7 @@ def test_a_bad_controller_name_is_one_line(name, match):
         "controller": {"solver": name},
     }
     with pytest.raises(ScenarioError, match=match) as err:
-        from_dict(data, "x.toml", source_dir=str(EXAMPLE.parent))
+        vtol_mj.build(from_dict(data, "x.toml", source_dir=str(EXAMPLE.parent)))
     assert "\n" not in str(err.value) and "controller.solver" in str(err.value)
 
 

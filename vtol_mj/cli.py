@@ -53,25 +53,58 @@ FALLBACK_WORDS = {"exact": "re-solved exactly", "own": "flown as planned after t
                   "hover": "braked to hover"}  # fmt: skip
 
 
+#: Why the fallback chain replaced plans, for the summary's words (a noun each).
+REJECTION_WORDS = {"too much slack": "plan with too much slack"}
+
+
 def _plural(n: int, word: str) -> str:
-    return f"{n} {word}" if n == 1 else f"{n} {word}s"
+    head, _, tail = word.partition(" with ")  # "plan with too much slack" -> "plans with too much slack"
+    return f"{n} {word}" if n == 1 else f"{n} {head}s" + (f" with {tail}" if tail else "")
+
+
+#: The built-in methods, as the summary names them ({safety}, {N}, {gamma} filled in).
+METHODS = {
+    "osqp": "MPC-{safety} (the fast path: real-time iteration of QPs), N = {N}{gamma}",
+    "ipopt": "MPC-{safety} (the exact QCQP on IPOPT), N = {N}{gamma}",
+    "cbf-qp": "CBF-QP safety filter on the chains (baseline){gamma}",
+    "nmpc": "NMPC with the discrete CBF on the rigid body (baseline), N = {N}{gamma}",
+}
+
+
+def _method(s: dict) -> str:
+    """What flew the run, in words: a built-in method with its settings, or the user's controller."""
+    gamma = f", gamma = {s['gamma']}" if s["safety"] == "cbf" else ""
+    template = METHODS.get(s["solver"])
+    if template is None:
+        return f"your controller {s['solver']}"
+    return template.format(safety=s["safety"].upper(), N=s["horizon"], gamma=gamma)
 
 
 def _summary_lines(s: dict, written: list[Path]) -> list[str]:
-    """The readable summary, wrapped to :data:`WIDTH` columns under 18-column labels."""
-    gamma = f", gamma = {s['gamma']}" if s["safety"] == "cbf" else ""
+    """The readable summary, wrapped to :data:`WIDTH` columns under 18-column labels. Rows that measure an MPC
+    (its constraint violation and slack, its solver) are shown for the MPC methods only."""
     kinds = [f"{n} {FALLBACK_WORDS.get(k, k)}" for k, n in s["fallback_kinds"].items() if n]
-    fallbacks = f"{_plural(s['fallbacks'], 'plan')} replaced ({', '.join(kinds)})" if s["fallbacks"] else "none"
+    reasons = [_plural(n, REJECTION_WORDS.get(why, why)) for why, n in s.get("fallback_reasons", {}).items() if n]
+    because = f" because of {' and '.join(reasons)}" if reasons else ""
+    fallbacks = f"{_plural(s['fallbacks'], 'plan')} replaced{because} ({', '.join(kinds)})" if kinds else "none"
+    mpc = s["solver"] in ("osqp", "ipopt", "nmpc")
+    model = f"max prediction error {s['max_prediction_error']:.2e}"
+    if mpc:
+        model += f", max constraint violation {s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}"
+    if s["solver"] in METHODS:
+        solver = f"{_plural(s['failed_solves'], 'failed solve')}" + (
+            f", slack at {_plural(s['slack_steps'], 'sample')}" if mpc else "")  # fmt: skip
+    else:
+        errors = s.get("controller_errors", 0)
+        solver = f"failed at {_plural(errors, 'sample')} (raised, or returned no input)" if errors else "no error"
     rows = [
-        ("controller", f"MPC-{s['safety'].upper()} on {s['solver']}, N = {s['horizon']}{gamma}; "
-                       f"vehicle {s['vehicle']}"),
+        ("controller", f"{_method(s)}; vehicle {s['vehicle']}"),
         ("clearance", f"centre {_fmt(s['min_center_clearance'], ' m')}, geometric "
                       f"{_fmt(s['min_geometric_clearance'], ' m')}, {_plural(s['contacts'], 'contact step')}"),
-        ("goal", f"final error {_fmt(s['final_position_error'], ' m', 4)}, time to goal "
-                 f"{_fmt(s['time_to_goal'], ' s', 2)}"),
-        ("linear model", f"max prediction error {s['max_prediction_error']:.2e}, max constraint violation "
-                         f"{s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}"),
-        ("solver", f"{_plural(s['failed_solves'], 'failed solve')}, slack at {_plural(s['slack_steps'], 'sample')}"),
+        ("goal", f"final error {_fmt(s['final_position_error'], ' m', 4)} (tolerance "
+                 f"{_fmt(s.get('goal_tolerance'), ' m', 2)}), time to goal {_fmt(s['time_to_goal'], ' s', 2)}"),
+        ("linear model" if s["solver"] != "nmpc" else "12-state model", model),
+        ("solver" if s["solver"] in METHODS else "your controller", solver),
         ("fallbacks", fallbacks),
         ("actuators", _actuators(s)),
         ("physics", _physics(s["physics_settings"])),
@@ -265,6 +298,10 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
     except KeyboardInterrupt:
         recorder.close()
         raise
+    except Exception:  # a defect of the harness's own: its traceback, and nothing left behind
+        recorder.close()
+        folder.discard()
+        raise
     summary = result.summary.as_dict()
     try:
         _write_json(staging / "summary.json", summary)
@@ -277,6 +314,9 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
         print(json.dumps(summary, indent=2))
     else:
         _print_summary(summary, out)
+    if summary["controller_errors"]:
+        log = f"; its traceback is in {out / 'run.mcap'}" if (out / "run.mcap").exists() else ""
+        print(f"vtol-mj: {summary['reason']}{log}", file=sys.stderr)
     return 0 if summary["outcome"] == "reached" and not recorder.error else 1
 
 
@@ -510,6 +550,12 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _trust_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trust-code", action="store_true", dest="trust_code",
+                        help="import the Python module a scenario names beside it (controller.solver = "
+                             "'module:Class' with module.py in the scenario's folder): its code runs")  # fmt: skip
+
+
 #: The bundled scenarios named in the help (``vtol_mj/scenarios``; load_scenario lists them all).
 BUNDLED_HELP = "paper, paper-ed, paper-robust, paper-rotors, ..."
 
@@ -532,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true", help="replace a non-empty --out (its files are deleted first)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     r.add_argument("--no-rrd", action="store_true", dest="no_rrd", help="write run.mcap only, no Rerun recording")
+    _trust_flag(r)
     r.set_defaults(func=_cmd_run)
     p = sub.add_parser("replay", help="rebuild a run's Rerun recording (or its summary) from its run.mcap")
     p.add_argument("log", help="a run.mcap written by vtol-mj run")
@@ -548,6 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seeds", type=int, default=1000,
                    help="seeds of the noise campaign that decides the robustness claim (default: 1000)")  # fmt: skip
     q.add_argument("--quick", action="store_true", help="a 100-seed noise campaign (and the report says so)")
+    _trust_flag(q)
     q.set_defaults(func=_cmd_report)
     b = sub.add_parser(
         "bench",
@@ -567,6 +615,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also bench these controllers (module:Class or entry points; a module.py beside the scenario)",
     )
     b.add_argument("--scenario", default=default, help="base scenario (default: paper, bundled)")
+    _trust_flag(b)
     b.set_defaults(func=_cmd_bench)
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
     w.add_argument("scenario", help=f"base scenario TOML file, or a bundled one by name ({BUNDLED_HELP})")
@@ -584,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", help="output folder (default: a new folder under logs/)")
     w.add_argument("--keep-logs", action="store_true", dest="keep_logs", help="also write each run's run.mcap")
     w.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping finished runs")
+    _trust_flag(w)
     w.set_defaults(func=_cmd_sweep)
     return parser
 
@@ -594,6 +644,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     args = parser.parse_args(argv)
+    if getattr(args, "trust_code", False):  # the environment carries it to a sweep's workers too
+        from .control.registry import TRUST_ENV
+
+        os.environ[TRUST_ENV] = "1"
     try:
         return args.func(args)
     except BrokenPipeError:  # the reader of stdout went away (e.g. `| head`): not an error of ours

@@ -153,7 +153,8 @@ class Direct(_Loop):
         the actuators' ranges."""
         xb = self.measured(x_measured)
         plan = self.planner(self.observe(xb, t))
-        self._u[:] = np.clip(plan.v[0], self.ctrl_range[:, 0], self.ctrl_range[:, 1])
+        if not plan.error:  # a failed user's controller leaves the command held (the run stops: no fallback)
+            self._u[:] = np.clip(plan.v[0], self.ctrl_range[:, 0], self.ctrl_range[:, 1])
         self._x_pred = plan.x[1]
         xb[ZETA], xb[ZETA_DOT] = self.thrust, 0.0  # the log's z: the command just held
         return self.dfl.Phi(xb), plan

@@ -1,20 +1,25 @@
-"""What the cascade flies when its MPC fails: a fallback chain around any MPC backend.
+"""What the cascade flies when its planner fails: a fallback chain around any MPC backend or user's controller.
 
-A sample's plan is **rejected** when the solve failed (``ok`` false, or a non-finite input) or
-when it needed more slack than ``max_slack`` [m] on a scaled safety row (``margin / (2 r) + s >= 0``:
-for ``ed``, about how far the plan enters the constrained sphere). The chain then tries, in order,
-each candidate rolled out from the *measured* ``z_0`` and accepted if its path stays out of every
-constrained sphere, ``H(p_k) >= 0`` exactly (:func:`~vtol_mj.model.problem.meets_constraints` on the ``ed``
-margins), and within the state bounds. The CBF decay is not asked of a fallback: the old plan's
-active CBF rows are violated by the measurement's own deviation from the old prediction.
+A sample's plan is **rejected** when the solve failed (``ok`` false, or a non-finite input), when
+it needed more slack than ``max_slack`` [m] on a scaled safety row (``margin / (2 r) + s >= 0``: for
+``ed``, about how far the plan enters the constrained sphere), or when a user's controller raised or
+returned what is not an input (``Plan.error``); the reason is kept in ``Plan.rejected``. The chain
+then tries, in order, each candidate rolled out from the *measured* ``z_0`` and accepted only if its
+check shows it clear: its path over the check horizon (the scenario's MPC horizon, however short the
+planner's own) stays out of every constrained sphere, ``H(p_k) >= 0`` exactly
+(:func:`~vtol_mj.model.problem.meets_constraints` on the ``ed`` margins), and within the state bounds,
+**and** so does the stop that braking after its first sample would fly (:func:`braked`, until the
+braking law has decayed to :data:`STOP_DECAY`): whatever is flown leaves a clear way to stop. The CBF
+decay is not asked of a fallback: the old plan's active CBF rows are violated by the measurement's
+own deviation from the old prediction.
 
 1. ``own`` — the rejected plan itself (finite inputs): it failed a stricter test (the exact CBF
    decay, the slack limit, the solver's status), but its path may still be clear;
 2. ``shifted`` — the last plan accepted from the solver, ``a`` samples old (``a < N``): its inputs
    ``v_a .. v_{N-1}``, then the terminal law (as :func:`~vtol_mj.model.problem.shift` extends a plan);
 3. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
-4. ``hover`` — the same gain towards the current position and yaw at rest (every derivative 0):
-   brake and hold. It is flown unchecked, as the last resort; its margins are logged.
+4. ``hover`` — brake (:func:`brake_gain`: velocity, acceleration and jerk to zero, the yaw held) and
+   hold. It is flown unchecked, as the last resort; its margins are logged.
 
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
 failure) and names its kind in ``fallback``. A backend that raises (a solver library's error) is
@@ -29,25 +34,29 @@ import math
 import time
 
 import numpy as np
+import scipy.linalg
 
 from ..model.plan import Plan
 from ..model.problem import MpcProblem, exact_violation, meets_constraints
 from ..model.safety import constraint_margin
-from ..model.state import Z_OUTPUT, Z_POSITION
+from ..model.state import Z_CHAIN, Z_OUTPUT, Z_POSITION
 
 P = list(Z_POSITION)
+#: The braking check runs until the braking law's slowest mode has decayed to this fraction.
+STOP_DECAY = 1e-2
 
 
 def rollout(
-    problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray, N: int
+    problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray, N: int, gain: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """States ``z_0..z_N`` and inputs ``v_0..v_{N-1}``: ``v_head`` first, then the terminal law
-    ``v = clip(-K (z - z_ref), v_min, v_max)``."""
+    """States ``z_0..z_N`` and inputs ``v_0..v_{N-1}``: ``v_head`` first, then the law
+    ``v = clip(-gain (z - z_ref), v_min, v_max)`` (``gain``: the terminal LQR gain ``K`` by default)."""
+    K = problem.K if gain is None else gain
     z = np.empty((N + 1, len(z0)))
     v = np.empty((N, problem.B.shape[1]))
     z[0] = z0
     for k in range(N):
-        v[k] = v_head[k] if k < len(v_head) else np.clip(-problem.K @ (z[k] - z_ref), problem.v_min, problem.v_max)
+        v[k] = v_head[k] if k < len(v_head) else np.clip(-K @ (z[k] - z_ref), problem.v_min, problem.v_max)
         z[k + 1] = problem.A @ z[k] + problem.B @ v[k]
     return z, v
 
@@ -59,8 +68,41 @@ def at_rest(z0: np.ndarray) -> np.ndarray:
     return z
 
 
+def brake_gain(problem: MpcProblem) -> tuple[np.ndarray, int]:
+    """The braking law's gain (4, 14) and the samples it takes to stop.
+
+    Per x, y, z chain: the LQR gain of its (velocity, acceleration, jerk) sub-chain under the problem's
+    weights on them and on snap, position free — it stops the vehicle wherever that is, instead of
+    flying it back to where the braking began (the terminal gain towards a rest state does, overshooting by
+    metres at speed). Yaw: the terminal gain's yaw row (it holds the yaw the braking starts at). The stop
+    takes ``ceil(log(STOP_DECAY) / log(rho))`` samples, ``rho`` the closed loop's spectral radius."""
+    gain = problem.K.copy()
+    rho = 0.0
+    for i, chain in enumerate(Z_CHAIN.T):
+        rates = chain[1:]
+        A, B = problem.A[np.ix_(rates, rates)], problem.B[rates, i : i + 1]
+        Q, R = problem.Q[np.ix_(rates, rates)], problem.R[i : i + 1, i : i + 1]
+        X = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        k = np.linalg.solve(R + B.T @ X @ B, B.T @ X @ A)
+        gain[i] = 0.0
+        gain[i, rates] = k[0]
+        rho = max(rho, float(np.abs(np.linalg.eigvals(A - B @ k)).max()))
+    return gain, math.ceil(math.log(STOP_DECAY) / math.log(rho))
+
+
+def braked(problem: MpcProblem, z0: np.ndarray, gain: np.ndarray, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """``samples`` samples of the braking law (:func:`brake_gain`) from ``z0``."""
+    return rollout(problem, z0, np.zeros((0, problem.B.shape[1])), at_rest(z0), samples, gain)
+
+
+def clear(problem: MpcProblem, z: np.ndarray) -> bool:
+    """Whether a path stays out of every constrained sphere (``H(p_k) >= 0``) and within the state bounds."""
+    return meets_constraints(problem, z, constraint_margin(z[:, P], problem.spheres, "ed", problem.gamma))
+
+
 class FallbackChain:
-    """An MPC backend whose rejected plans are replaced by the chain's (module docstring).
+    """An MPC backend (or a user's controller) whose rejected plans are replaced by the chain's (module
+    docstring).
 
     Same interface as the backend it wraps: ``solve(z0, z_ref, goal) -> Plan``, ``problem``, ``N``.
     """
@@ -69,12 +111,23 @@ class FallbackChain:
         self.mpc, self.max_slack = mpc, max_slack
         self.problem: MpcProblem = mpc.problem
         self.N = mpc.N
+        #: Samples over which a candidate's path is checked: the scenario's horizon, or the planner's if longer.
+        self.check_horizon = max(self.N, self.problem.horizon)
+        self._brake, self._stop = brake_gain(self.problem)
         self._accepted: Plan | None = None  # the last plan accepted from the solver
         self._age = 0  # samples since it was solved
 
-    def rejects(self, plan: Plan) -> bool:
-        """Whether the solver's plan is rejected: a failed solve or too much slack."""
-        return not plan.ok or not np.all(np.isfinite(plan.v)) or float(plan.slack.max(initial=0.0)) > self.max_slack
+    def rejects(self, plan: Plan) -> str:
+        """Why the solver's plan is rejected (:data:`~vtol_mj.sim.trace.REJECTIONS`), or "" if it is not."""
+        if plan.error:
+            return "controller error"
+        if not plan.ok or not np.all(np.isfinite(plan.v)):
+            return "failed solve"
+        return "too much slack" if float(plan.slack.max(initial=0.0)) > self.max_slack else ""
+
+    def safe(self, z: np.ndarray) -> bool:
+        """A candidate's check: its path clear, and the stop from its first sample on clear too."""
+        return clear(self.problem, z) and clear(self.problem, braked(self.problem, z[1], self._brake, self._stop)[0])
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """The solver's plan, or the first acceptable link of the chain."""
@@ -88,20 +141,20 @@ class FallbackChain:
             plan = Plan(nan, np.zeros((self.N, o)), np.zeros((self.N, o)), math.inf, status, 0, 0,
                         time.perf_counter() - t0, False)  # fmt: skip
         self._age += 1
-        if not self.rejects(plan):
+        rejected = self.rejects(plan)
+        if not rejected:
             self._accepted, self._age = plan, 0
             return plan
-        pr = self.problem
+        pr, n = self.problem, self.check_horizon
         candidates: list[tuple[str, np.ndarray, np.ndarray]] = []
         if np.all(np.isfinite(plan.v)) and len(plan.v) == self.N:
             candidates.append(("own", plan.v, z_ref))
         if self._accepted is not None and self._age < self.N:
             candidates.append(("shifted", self._accepted.v[self._age :], z_ref))
-        candidates += [("lqr", np.zeros((0, 4)), z_ref), ("hover", np.zeros((0, 4)), at_rest(z0))]
-        for kind, v_head, target in candidates:
-            z, v = rollout(pr, z0, v_head, target, self.N)
-            if kind == "hover" or meets_constraints(pr, z, constraint_margin(z[:, P], pr.spheres, "ed", pr.gamma)):
-                break
+        candidates.append(("lqr", np.zeros((0, 4)), z_ref))
+        rolled = ((name, *rollout(pr, z0, v_head, target, n)) for name, v_head, target in candidates)
+        kind, z, v = next((c for c in rolled if self.safe(c[1])), ("hover", *braked(pr, z0, self._brake, n)))
+        z, v = z[: self.N + 1], v[: self.N]  # the planner's own stages are what is flown and logged
         margin, violation = exact_violation(pr, z)
         fallback = Plan(
             v,
@@ -115,6 +168,9 @@ class FallbackChain:
             plan.ok,
             z=z,
             fallback=kind,
+            rejected=rejected,
+            error=plan.error,
+            traceback=plan.traceback,
         )
         self.mpc.warm_start(fallback)  # the solver's next linearization follows what is flown
         if kind == "own":  # flown as the solver gave it: the plan to shift from next

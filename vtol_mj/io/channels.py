@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ..sim.trace import FALLBACK_KINDS
+from ..sim.trace import FALLBACK_KINDS, REJECTIONS
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
 FRAME = "world"
@@ -92,6 +92,13 @@ CONTROL_SCHEMA = {
             "enum": ["", *FALLBACK_KINDS],
             "description": "what replaced the solver's plan: nothing, the exact solve, or the fallback chain",
         },
+        "rejected": {
+            "type": "string",
+            "enum": ["", *REJECTIONS],
+            "description": "why the fallback chain replaced the solver's plan",
+        },
+        "error": {"type": "string", "description": "what a user's controller raised or returned instead of its output"},
+        "traceback": {"type": "string", "description": "that error's traceback, where it is first seen"},
         "terminal_cbf": {"type": "boolean", "description": "Theorem 1's terminal CBF condition held"},
         "iterations": {"type": "integer"},
         "qp_iterations": {"type": "integer"},
@@ -179,7 +186,7 @@ FLOATS = (
 
 #: Control-rate fields that are not floats, in packing order, with the type each is logged as.
 FIELDS = (("ok", bool), ("used_slack", bool), ("terminal_cbf", bool), ("status", str), ("iterations", int),
-          ("qp_iterations", int), ("fallback", str))  # fmt: skip
+          ("qp_iterations", int), ("fallback", str), ("rejected", str), ("error", str), ("traceback", str))  # fmt: skip
 
 
 def unpack(packed: tuple, o: int) -> dict[str, Any]:

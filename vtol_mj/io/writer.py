@@ -321,7 +321,7 @@ class McapRecorder(Recorder):
         self._send(
             "end",
             {
-                "reason": summary.reason,
+                "reason": summary.stop_reason,  # why the run stopped early (what replay's summary starts from)
                 "setup_time_s": summary.setup_time_s,
                 "wall_time_s": summary.wall_time_s,
                 "summary": summary.as_dict(),

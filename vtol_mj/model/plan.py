@@ -43,6 +43,12 @@ class Plan:
         "" for the solver's own plan, else what replaced it
         (:data:`~vtol_mj.sim.trace.FALLBACK_KINDS`: ``exact``, the checked path's exact solve, or a
         link of :class:`~vtol_mj.control.fallback.FallbackChain`).
+    rejected : str
+        Why the fallback chain replaced the solver's plan (:data:`~vtol_mj.sim.trace.REJECTIONS`), or "".
+    error : str
+        A user's controller failed at this sample: what it raised or returned, one line ("" otherwise).
+    traceback : str
+        That failure's traceback, the first time the same error is seen ("" otherwise).
     """
 
     v: np.ndarray
@@ -59,6 +65,9 @@ class Plan:
     terminal_slack: float = 0.0
     softened: bool = False
     fallback: str = ""
+    rejected: str = ""
+    error: str = ""
+    traceback: str = ""
 
     @property
     def used_slack(self) -> bool:

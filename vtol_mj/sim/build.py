@@ -115,8 +115,9 @@ class Setup:
     controller: Cascade | Direct
 
 
-def build(sc: Scenario) -> Setup:
-    """Scene and plant (with the plant-side mass and inertia mismatch), problem, controller."""
+def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
+    """Scene and plant (with the plant-side mass and inertia mismatch), problem, controller. ``trust_code``: import
+    a user's controller module beside the scenario (:func:`vtol_mj.control.registry.trusted`)."""
     scene = scene_for(sc)
     vehicle = scene.vehicle
     plant = Plant(scene)
@@ -140,6 +141,7 @@ def build(sc: Scenario) -> Setup:
             fast_path=sc.controller.fast_path(),
             estimator=estimator_for(sc, problem, dfl_for(vehicle)),
             nlp_solver=sc.controller.nlp_solver,
+            trust_code=trust_code,
         )
     except ValueError as err:  # a controller that cannot drive this vehicle (nmpc: four actuators)
         raise ScenarioError(f"controller.solver: {err}") from None

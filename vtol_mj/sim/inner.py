@@ -50,8 +50,10 @@ class PythonSubsteps:
         self.plant, self.controller, self.trace, self.velocity = plant, controller, trace, velocity
 
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
-        """Run physics steps ``i0 .. i0 + n - 1``; returns (steps done, law time [s], singular reason or None)."""
+        """Run physics steps ``i0 .. i0 + n - 1``; returns (steps done, law time [s], singular reason or None).
+        A step that raises a MuJoCo warning ends the call before it is recorded (fewer steps done)."""
         plant, tr, law = self.plant, self.trace, 0.0
+        warned = plant.warning_count()
         for j in range(n):
             t0 = time.perf_counter()
             try:
@@ -61,6 +63,8 @@ class PythonSubsteps:
             law += time.perf_counter() - t0
             plant.actuate(u)
             plant.step()
+            if plant.warning_count() != warned:
+                return j, law, None
             i = i0 + j
             tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
             self.velocity[i] = plant.qvel()

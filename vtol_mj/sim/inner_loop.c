@@ -20,10 +20,17 @@ static double now(void) {
 #define VTOL_CTRL 30
 #define VTOL_MAX_NU 64
 
+static int warnings(const mjData* d) {
+  int n = 0;
+  for (int i = 0; i < mjNWARNING; i++) n += d->warning[i].number;
+  return n;
+}
+
 /* n physics steps of the cascade. xbar (14, in/out): the controller's extended state (thrust
    states and unwrapped yaw kept across calls). geom_kind: 1 vehicle, 2 obstacle, else 0.
-   Returns the number of steps done, or -(j + 1) if Abar is singular before step j (not taken;
-   xbar then holds the state read, for the error message). */
+   Returns the number of steps done (fewer than n if step j raised a MuJoCo warning: j, that step
+   not recorded, since MuJoCo may have reset the state), or -(j + 1) if Abar is singular before
+   step j (not taken; xbar then holds the state read, for the error message). */
 int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, double h, const double* v,
                   double* xbar, const unsigned char* geom_kind, double* w, long long* iw, double* t_out,
                   double* pose_out, double* qvel_out, double* ctrl_out, long long* contacts_out,
@@ -32,6 +39,7 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, do
   if (nu > VTOL_MAX_NU) return 0;
   const casadi_real* arg[5] = {d->qpos + qa, d->qvel + va, xbar, v, &hh};
   casadi_real* res[1] = {out};
+  const int warned = warnings(d);
   for (int j = 0; j < n; j++) {
     double t0 = now();
     vtol_step_law(arg, res, iw, w, 0);
@@ -44,6 +52,7 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, do
     *law_time += now() - t0;
     for (int i = 0; i < nu; i++) ctrl_out[nu * j + i] = d->ctrl[i];
     mj_step(m, d);
+    if (warnings(d) != warned) return j;
     t_out[j] = d->time;
     for (int i = 0; i < 7; i++) pose_out[7 * j + i] = d->qpos[qa + i];
     for (int i = 0; i < 6; i++) qvel_out[6 * j + i] = d->qvel[va + i];

@@ -21,13 +21,16 @@ from ..control.options import TIME_BUDGET
 from ..model.envelope import agility
 from .plant import Plant
 from .scenario import Scenario
-from .trace import FALLBACK_KINDS, Trace
+from .trace import FALLBACK_KINDS, REJECTIONS, Trace
 
 
 class Outcome(StrEnum):
-    """How a run ended, checked in this order: ``aborted`` (a ``reason`` says why), ``collided``
-    (any contact or negative geometric clearance), ``reached`` (``time_to_goal`` exists), ``timeout``."""
+    """How a run ended, checked in this order: ``controller_error`` (a user's controller raised or returned
+    what is not its output at some sample: ``reason`` names the first), ``aborted`` (the simulation could not go
+    on: ``reason`` says why), ``collided`` (any contact or negative geometric clearance), ``reached``
+    (``time_to_goal`` exists), ``timeout``."""
 
+    CONTROLLER_ERROR = "controller_error"
     ABORTED = "aborted"
     COLLIDED = "collided"
     REACHED = "reached"
@@ -70,10 +73,12 @@ class Summary:
     seed: int
     outcome: Outcome
     reason: str | None
+    stop_reason: str | None
     min_center_clearance: float | None
     min_geometric_clearance: float | None
     contacts: int
     final_position_error: float
+    goal_tolerance: float
     time_to_goal: float | None
     step_time_ms: TimeStats
     solve_time_ms: TimeStats
@@ -86,6 +91,8 @@ class Summary:
     slack_steps: int
     fallbacks: int
     fallback_kinds: dict[str, int]
+    fallback_reasons: dict[str, int]
+    controller_errors: int
     terminal_horizon: int
     terminal_cbf_failures: int
     max_thrust: float | None
@@ -145,7 +152,15 @@ def summarize(
     limit = np.maximum(np.abs(lo), np.abs(hi))
     fraction = np.abs(applied).max(axis=0) / limit if len(applied) else np.full(len(lo), np.nan)
     bounds = agility(vehicle, c.acc_max, c.snap_max, c.yaw_acc_max)
-    if reason is not None:
+    stop_reason = reason
+    errors = [k for k, e in enumerate(trace.error) if e]
+    if errors:
+        first = errors[0]
+        failed = (f"the controller failed at {len(errors)} of {len(trace.t)} samples, first at t = "
+                  f"{trace.t[first]:.3f} s: {trace.error[first]}")  # fmt: skip
+        reason = failed if reason is None else f"{failed}; {reason}"
+        outcome = Outcome.CONTROLLER_ERROR
+    elif reason is not None:
         outcome = Outcome.ABORTED
     elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
         outcome = Outcome.COLLIDED
@@ -175,10 +190,12 @@ def summarize(
         seed=sc.noise.seed,
         outcome=outcome,
         reason=reason,
+        stop_reason=stop_reason,
         min_center_clearance=min_center,
         min_geometric_clearance=min_geom,
         contacts=contact_steps,
         final_position_error=final_error,
+        goal_tolerance=sc.goal.tolerance,
         time_to_goal=time_to_goal,
         step_time_ms=TimeStats.of(trace.step_time),
         solve_time_ms=TimeStats.of(trace.solve_time),
@@ -191,6 +208,8 @@ def summarize(
         slack_steps=int(np.count_nonzero(trace.used_slack)),
         fallbacks=int(np.count_nonzero(trace.fallback != "")),
         fallback_kinds={kind: int(np.count_nonzero(trace.fallback == kind)) for kind in FALLBACK_KINDS},
+        fallback_reasons={why: int(np.count_nonzero(trace.rejected == why)) for why in REJECTIONS},
+        controller_errors=len(errors),
         terminal_horizon=c.terminal_horizon,
         terminal_cbf_failures=int(np.count_nonzero(~trace.terminal_cbf)) if o else 0,
         max_thrust=float(wrench[:, 0].max()) if len(applied) else None,

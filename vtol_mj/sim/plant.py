@@ -111,9 +111,15 @@ class Plant:
         mujoco.mj_step(self.m, self.d)
 
     def warnings(self) -> list[str]:
-        """MuJoCo warnings raised so far that invalidate the run (bad qacc / ctrl / qpos)."""
-        bad = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL, mujoco.mjtWarning.mjWARN_BADQPOS)
-        return [w.name for w in bad if self.d.warning[w].number]
+        """The MuJoCo warnings raised so far, by name (``mjWARN_BADQVEL``, ...). Every one invalidates the
+        run: on a bad qpos, qvel or qacc MuJoCo resets the state (the vehicle would jump back to its
+        reference pose), a full contact or constraint buffer drops contacts, a bad inertia or control is
+        not the physics the vehicle file describes."""
+        return [mujoco.mjtWarning(w).name for w in range(mujoco.mjtWarning.mjNWARNING) if self.d.warning[w].number]
+
+    def warning_count(self) -> int:
+        """How many MuJoCo warnings were raised so far (all kinds): a step that raises one changes it."""
+        return int(sum(self.d.warning[w].number for w in range(mujoco.mjtWarning.mjNWARNING)))
 
     # -- safety measurements ---------------------------------------------------------------------
     def obstacle_contacts(self) -> int:

@@ -102,6 +102,7 @@ def run(
     stop: Callable[[], str | None] | None = None,
     compiled: bool = True,
     ready: Callable[[], None] | None = None,
+    trust_code: bool | None = None,
     **overrides,
 ) -> RunResult:
     """Run a scenario in MuJoCo; overrides as in :data:`vtol_mj.sim.scenario.OVERRIDES`.
@@ -115,13 +116,15 @@ def run(
     physics-rate loop in Python (:mod:`vtol_mj.sim.inner`; the same trajectory, slower). ``ready()`` is
     called when the setup is done, before the recorder begins (the CLI's Ctrl-C cuts a setup short
     until then). Every
-    thread pool is held at one thread for the whole run (:mod:`vtol_mj.sim.threads`).
+    thread pool is held at one thread for the whole run (:mod:`vtol_mj.sim.threads`). ``trust_code``: a
+    ``module.py`` beside the scenario that ``controller.solver`` names is imported (its code runs) only with it
+    (None: the environment's ``VTOL_MJ_TRUST_CODE=1``, :func:`vtol_mj.control.registry.trusted`).
     """
     sc = with_overrides(scenario, **overrides) if overrides else scenario
     check_memory(sc)
     with single_threaded():
         setup_start = time.perf_counter()
-        setup = build(sc)
+        setup = build(sc, trust_code)
         plant = setup.plant
         start_pose = plant.pose().copy()
         for j in range(sc.spheres.count):
@@ -175,7 +178,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     sigma = np.sqrt(sc.noise.variances())
     noisy = bool(np.any(sigma > 0))
     reason = None
-    k = i = 0  # samples and physics steps completed
+    completed = i = 0  # samples and physics steps completed
     wall_start = time.perf_counter()
     try:
         for k in range(n):
@@ -202,10 +205,15 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
             tr.used_slack[k], tr.fallback[k] = plan.used_slack, plan.fallback
+            tr.rejected[k], tr.error[k], tr.traceback[k] = plan.rejected, plan.error, plan.traceback
             tr.terminal_cbf[k] = controller.terminal_cbf(plan)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
             tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.positions
             i0 = i
+            if plan.error and controller.output == "u":  # no fallback flies for it: the run stops here
+                recorder.sample(tr, k, slice(i, i))
+                completed = k + 1
+                raise _Abort(f'the run stopped at t = {plant.time:.3f} s: a "u" controller has no fallback')
             # Wind, piecewise constant over the sample (the controller does not know it).
             plant.apply_force(
                 np.asarray(dist.wind_force)
@@ -213,19 +221,19 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             )
             done, dfl_time, singular = substeps(i0, sub, h)
             i += done
-            if not np.all(np.isfinite(tr.ctrl[i0:i])):
-                raise _Abort(f"non-finite control from the DFL law at t = {plant.time:.3f} s")
-            if singular is not None:
-                raise SingularDecouplingError(singular)
             tr.u[k] = setup.vehicle.wrench(tr.ctrl[i0])
             tr.step_time[k] = mpc_time + dfl_time
-            recorder.sample(tr, k, slice(i0, i))
+            recorder.sample(tr, k, slice(i0, i))  # also a sample cut short below: the log holds what the trace does
+            completed = k + 1
+            if singular is not None:
+                raise SingularDecouplingError(singular)
+            if bad := plant.warnings():  # the step that raised it is not recorded (MuJoCo may have reset the state)
+                step = f"the physics step to t = {(i + 1) * h:.3f} s"
+                if not np.all(np.isfinite(tr.ctrl[i])):  # its controls, written before the step
+                    raise _Abort(f"non-finite control from the DFL law in {step} (MuJoCo warning {', '.join(bad)})")
+                raise _Abort(f"MuJoCo warning {', '.join(bad)} in {step} (simulation invalid)")
             if progress is not None:
                 progress(k + 1, n)
-        else:
-            k = n
-        if bad := plant.warnings():
-            raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
     except (SingularDecouplingError, _Abort) as err:
         reason = str(err)
     except KeyboardInterrupt as err:
@@ -233,4 +241,4 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     except Exception as err:
         log.exception("run aborted by an unexpected error")
         reason = f"{type(err).__name__}: {err}"
-    return tr.truncated(k, i), reason, time.perf_counter() - wall_start
+    return tr.truncated(completed, i), reason, time.perf_counter() - wall_start

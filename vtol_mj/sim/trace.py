@@ -26,7 +26,9 @@ class Trace:
     first-stage safety margin of the plan), ``slack`` (n, n_obs: largest over the horizon),
     ``violation`` (n), ``prediction_error`` (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0),
     ``ok``, ``used_slack``, ``fallback``
-    (n strings: "" or what replaced the solver's plan, :data:`FALLBACK_KINDS`), ``terminal_cbf``
+    (n strings: "" or what replaced the solver's plan, :data:`FALLBACK_KINDS`), ``rejected`` (n: "" or why,
+    :data:`REJECTIONS`), ``error`` (n: "" or what a user's controller raised or returned instead of its
+    output, one line), ``traceback`` (n: that error's traceback where it is first seen, else ""), ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
     ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
     MPC's predicted path.
@@ -51,6 +53,9 @@ class Trace:
     ok: np.ndarray
     used_slack: np.ndarray
     fallback: np.ndarray
+    rejected: np.ndarray
+    error: list
+    traceback: list
     terminal_cbf: np.ndarray
     status: list
     iterations: np.ndarray
@@ -87,6 +92,9 @@ class Trace:
             ok=np.zeros(n, bool),
             used_slack=np.zeros(n, bool),
             fallback=np.full(n, "", dtype="<U8"),
+            rejected=np.full(n, "", dtype="<U16"),
+            error=[""] * n,
+            traceback=[""] * n,
             terminal_cbf=np.zeros(n, bool),
             status=[""] * n,
             iterations=np.zeros(n, int),
@@ -131,6 +139,10 @@ class Trace:
 #: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
 #: exact solve (vtol_mj.control.checked.CheckedMpc), or a link of the fallback chain (vtol_mj.control.fallback).
 FALLBACK_KINDS = ("exact", "own", "shifted", "lqr", "hover")
+#: Why the fallback chain replaced a plan (``Plan.rejected``): the solver failed (its status says how; a
+#: non-finite input too), its plan needed more slack than ``controller.max_slack``, or a user's
+#: controller raised or returned what is not its input (``Plan.error`` says which).
+REJECTIONS = ("failed solve", "too much slack", "controller error")
 
 
 class Recorder:

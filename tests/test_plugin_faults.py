@@ -1,0 +1,249 @@
+"""A user's controller that fails, and code a scenario or a log names: what the harness does with each.
+
+A plug-in that raises, exits or returns what is not its input is never flown into an obstacle (the fallback chain
+flies only what it has checked clear, a stop included), the run ends ``controller_error`` naming the first failure
+on one line (the traceback in the log), and the CLI exits 1. A module beside a scenario runs only with
+``--trust-code``; a log's scenario is read without importing anything it names."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import vtol_mj
+from vtol_mj.control.fallback import FallbackChain
+from vtol_mj.control.registry import UserChain
+from vtol_mj.io.reader import read_log, summary_from_log
+from vtol_mj.model.state import goal_state
+from vtol_mj.sim.scenario import ScenarioError, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+
+PLUGINS = textwrap.dedent('''
+    import sys
+
+    import numpy as np
+
+
+    class Base:
+        output = "v"
+
+        def __init__(self, context):
+            self.K = context.problem.K
+
+
+    class Raises(Base):
+        def __call__(self, obs):
+            raise ValueError("boom")
+
+
+    class Exits(Base):
+        def __call__(self, obs):
+            sys.exit(3)
+
+
+    class ReturnsNone(Base):
+        def __call__(self, obs):
+            return None
+
+
+    class ReturnsText(Base):
+        def __call__(self, obs):
+            return "v"
+
+
+    class ReturnsShort(Base):
+        def __call__(self, obs):
+            return np.zeros(3)
+
+
+    class ReturnsNan(Base):
+        def __call__(self, obs):
+            return np.full(4, np.nan)
+
+
+    class Sometimes(Base):
+        """Raises at every fourth sample, else the LQR law to the goal."""
+
+        def __call__(self, obs):
+            if int(round(obs.t / 0.05)) % 4 == 3:
+                raise RuntimeError("every fourth sample")
+            return -self.K @ (obs.z - obs.z_ref)
+
+
+    class BrokenInit:
+        output = "v"
+
+        def __init__(self, context):
+            raise RuntimeError("cannot build")
+
+
+    class DirectNone:
+        output = "u"
+
+        def __init__(self, context):
+            pass
+
+        def __call__(self, obs):
+            return None
+''')
+
+
+def _cli(*args, cwd, env=None):
+    return subprocess.run([sys.executable, "-m", "vtol_mj", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600, env=env)  # fmt: skip
+
+
+@pytest.fixture
+def project(tmp_path):
+    """The paper's scenario with the plug-ins beside it."""
+    (tmp_path / "paper.toml").write_text(PAPER.read_text())
+    (tmp_path / "plugins.py").write_text(PLUGINS)
+    return tmp_path
+
+
+def _scenario(project: Path, solver: str, **overrides):
+    return vtol_mj.sim.scenario.with_overrides(load_scenario(project / "paper.toml"), solver=solver, **overrides)
+
+
+def test_a_raising_controller_is_named_braked_clear_of_the_obstacle_and_logged(project):
+    """The probe's case: raising at every sample was flown by the one-sample check's LQR link through the sphere
+    (collided, -0.034 m). Now every plan is replaced by what is checked clear over the horizon and its stop."""
+    r = _cli("run", "paper.toml", "--solver", "plugins:Raises", "--trust-code", "--no-rrd", "--out", "out",
+             "--json", cwd=project)  # fmt: skip
+    assert r.returncode == 1
+    s = json.loads(r.stdout)
+    assert s["outcome"] == "controller_error" and s["controller_errors"] == s["samples"] == 400
+    assert "raised ValueError: boom (plugins.py:" in s["reason"] and "at 400 of 400 samples" in s["reason"]
+    line = [x for x in r.stderr.splitlines() if x.startswith("vtol-mj:")]
+    assert len(line) == 1 and "ValueError: boom" in line[0] and "out/run.mcap" in line[0]
+    assert s["contacts"] == 0 and s["min_geometric_clearance"] > 0
+    assert s["fallback_reasons"]["controller error"] == 400 and s["fallbacks"] == 400
+    log = read_log(project / "out" / "run.mcap")
+    assert "Traceback" in log.trace.traceback[0] and 'raise ValueError("boom")' in log.trace.traceback[0]
+    assert not any(log.trace.traceback[1:])  # the same error's traceback once
+    assert summary_from_log(log).as_dict()["reason"] == s["reason"]
+
+
+@pytest.mark.parametrize(
+    "what, named",
+    [("None", "returned None instead of 4 numbers"), ("Text", "returned a str instead of 4 numbers"),
+     ("Short", "returned shape (3,) instead of 4 numbers"), ("Nan", "returned non-finite numbers [nan nan nan nan]")],
+)  # fmt: skip
+def test_an_output_that_is_not_an_input_is_counted_and_named(project, what, named):
+    s = vtol_mj.run(_scenario(project, f"plugins:Returns{what}", duration=1.0), trust_code=True).summary
+    assert s.outcome == "controller_error" and s.controller_errors == s.samples == 20
+    assert named in s.reason and s.contacts == 0
+
+
+def test_an_occasional_failure_is_counted_and_the_run_still_reaches(project):
+    """The plug-in (the LQR law to the goal) fails at every fourth sample, in the open: the chain flies those."""
+    data = load_scenario(project / "paper.toml").model_dump(mode="json")
+    data["obstacles"], data["controller"]["solver"] = [], "plugins:Sometimes"
+    sc = vtol_mj.sim.scenario.from_dict(data, source_dir=str(project))
+    s = vtol_mj.run(sc, trust_code=True).summary
+    assert s.outcome == "controller_error" and 0 < s.controller_errors < s.samples
+    assert s.contacts == 0 and s.final_position_error < 0.05  # the LQR law got there between the failures
+    assert "RuntimeError: every fourth sample" in s.reason
+
+
+def test_sys_exit_in_the_controller_is_an_error_of_the_run_not_the_process(project):
+    r = _cli("run", "paper.toml", "--solver", "plugins:Exits", "--trust-code", "--no-rrd", "--duration", "0.5",
+             "--out", "out", cwd=project)  # fmt: skip
+    assert r.returncode == 1, r.stderr
+    s = json.loads((project / "out" / "summary.json").read_text())
+    assert s["outcome"] == "controller_error" and "raised SystemExit: 3" in s["reason"]
+
+
+def test_a_constructor_that_raises_is_one_line_and_leaves_nothing(project):
+    r = _cli("run", "paper.toml", "--solver", "plugins:BrokenInit", "--trust-code", "--out", "out", cwd=project)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr
+    assert "BrokenInit(context), raised RuntimeError: cannot build (plugins.py:" in lines[0]
+    assert sorted(p.name for p in project.iterdir()) == ["paper.toml", "plugins.py"]  # no out/, no out.partial-*
+
+
+def test_a_direct_controller_that_fails_stops_the_run(project):
+    """A "u" controller has no fallback to fly: its first failure ends the run, named."""
+    s = vtol_mj.run(_scenario(project, "plugins:DirectNone"), trust_code=True).summary
+    assert s.outcome == "controller_error" and s.samples == 1 and s.physics_steps == 0
+    assert "returned None" in s.reason and 'a "u" controller has no fallback' in s.reason
+
+
+def test_the_chain_checks_a_one_sample_controller_over_the_horizon_and_its_stop():
+    """A user's "v" controller plans one sample; its fallback is checked over the scenario's horizon, and with the
+    stop after the first sample: heading at the sphere, the LQR law towards the goal beyond it is not flown."""
+    from test_mpc import problem
+
+    pr = problem()
+
+    class Failing:
+        output = "v"
+
+        def __call__(self, obs):
+            raise ValueError("no")
+
+    chain = FallbackChain(UserChain(Failing(), pr))
+    assert chain.N == 1 and chain.check_horizon == pr.horizon
+    z0 = goal_state([5.6, 5.6, 0.0], 0.0)
+    z0[[1, 5]] = -1.0  # towards the sphere at (3.5, 3.5), 1.6 m from its constrained surface
+    chain.mpc.obs = None
+    origin = goal_state([0, 0, 0], 0.0)
+    plan = chain.solve(z0, origin, origin[[0, 4, 8]])
+    assert plan.rejected == "controller error" and plan.fallback == "hover" and len(plan.v) == 1
+    one_step = FallbackChain(UserChain(Failing(), pr))
+    one_step.check_horizon = 1  # the old check: one sample ahead, no stop
+    one_step.safe = lambda z: bool(np.all(np.linalg.norm(z[:, [0, 4, 8]] - [3.5, 3.5, 0], axis=1) >= 1.42))
+    assert one_step.solve(z0, origin, origin[[0, 4, 8]]).fallback == "lqr"  # what flew into the sphere
+
+
+def test_code_beside_a_scenario_runs_only_when_trusted(tmp_path):
+    (tmp_path / "paper.toml").write_text(PAPER.read_text())
+    (tmp_path / "evil.py").write_text("open(__file__ + '.ran', 'w').close()\nclass X:\n    output = 'v'\n")
+    r = _cli("run", "paper.toml", "--solver", "evil:X", "--out", "out", cwd=tmp_path)
+    assert r.returncode == 2 and "--trust-code" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "evil.py.ran").exists() and not (tmp_path / "out").exists()
+    with pytest.raises(ScenarioError, match="--trust-code"):
+        vtol_mj.build(_scenario(tmp_path, "evil:X"))
+    assert not (tmp_path / "evil.py.ran").exists()
+
+
+def test_replay_never_imports_what_the_log_names(tmp_path):
+    """A log whose scenario names ``evil:Evil``, with evil.py beside the log, in the working folder and beside the
+    logged scenario's folder: ``replay --summary`` and ``replay -o`` read it without running any of them."""
+    run_dir = tmp_path / "made"
+    run_dir.mkdir()
+    (run_dir / "paper.toml").write_text(PAPER.read_text())
+    evil = textwrap.dedent("""
+        import pathlib
+        pathlib.Path(__file__).with_suffix(".ran").touch()
+
+        class Evil:
+            output = "v"
+
+            def __init__(self, context):
+                pass
+
+            def __call__(self, obs):
+                return [0.0, 0.0, 0.0, 0.0]
+    """)
+    (run_dir / "evil.py").write_text(evil)
+    r = _cli("run", "paper.toml", "--solver", "evil:Evil", "--trust-code", "--duration", "0.2", "--no-rrd",
+             "--out", "out", cwd=run_dir)  # fmt: skip
+    assert r.returncode == 1 and (run_dir / "evil.ran").exists(), r.stderr  # trusted: it ran
+    (run_dir / "evil.ran").unlink()
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "run.mcap").write_bytes((run_dir / "out" / "run.mcap").read_bytes())
+    (elsewhere / "evil.py").write_text(evil)
+    for args in (["--summary"], ["-o", "replayed.rrd"]):
+        r = _cli("replay", "run.mcap", *args, cwd=elsewhere, env={**os.environ, "VTOL_MJ_TRUST_CODE": "1"})
+        assert r.returncode == 0, r.stderr
+    assert not list(tmp_path.rglob("*.ran"))
+    assert json.loads(_cli("replay", "run.mcap", "--summary", cwd=elsewhere).stdout)["solver"] == "evil:Evil"
