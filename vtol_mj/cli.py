@@ -391,10 +391,30 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+class _GridOption(argparse.Action):
+    """``sweep --grid KEY=V1,V2`` (repeatable). Its help names :func:`vtol_mj.studies.sweep.grid_keys`,
+    looked up only when the help is printed (the scenario module takes a second to import)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, [*(getattr(namespace, self.dest) or []), values])
+
+    @property
+    def help(self) -> str:
+        from .studies.sweep import grid_keys
+
+        return (f"{', '.join(grid_keys())}, or a dotted scenario field (controller.gamma, obstacles.0.center); "
+                'values split at the commas outside brackets and double quotes ([7,6,0],[1,2,3] or "a,b",c); '
+                "repeat for more keys")  # fmt: skip
+
+    @help.setter
+    def help(self, value) -> None:
+        pass  # set by argparse.Action.__init__; the property above is the help
+
+
 def _cmd_sweep(args) -> int:
     from tqdm import tqdm
 
-    from .sim.scenario import ScenarioError, load_scenario
+    from .sim.scenario import ScenarioError, load_scenario, scenario_path
     from .studies import sweep
 
     try:
@@ -404,6 +424,7 @@ def _cmd_sweep(args) -> int:
         configs = sweep.configurations(base, grid)
         if args.workers is not None and args.workers < 1:
             raise ScenarioError("--workers: must be >= 1")
+        definition = sweep.identity(base, configs, grid, seeds, scenario_path(args.scenario).name)
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
@@ -424,8 +445,6 @@ def _cmd_sweep(args) -> int:
     except OSError as err:
         print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
-    canonical_grid = {k: [sweep.canonical(v) for v in vals] for k, vals in grid.items()}
-    definition = {"scenario": base.source_text, "grid": canonical_grid, "seeds": [seeds.start, seeds.stop]}
     runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
 
     def refuse(message: str) -> int:
@@ -438,8 +457,14 @@ def _cmd_sweep(args) -> int:
     if args.resume:
         if not def_path.exists():
             return refuse(f"--resume: {def_path} not found (not a sweep folder)")
-        if json.loads(def_path.read_text()) != definition:
-            return refuse(f"--resume: {out} holds a different sweep (scenario, grid or seeds differ)")
+        try:
+            old = json.loads(def_path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+            return refuse(f"--resume: {def_path}: not a sweep definition ({getattr(err, 'strerror', None) or err})")
+        if not isinstance(old, dict):
+            return refuse(f"--resume: {def_path}: not a sweep definition")
+        if why := sweep.difference(old, definition):
+            return refuse(f"--resume: {out}: {why}")
     elif journal_path.exists():
         return refuse(f"--out: {out} already holds a sweep (use --resume to continue it)")
     try:
@@ -488,13 +513,20 @@ def _cmd_sweep(args) -> int:
         if not a["runs"]:
             print(f"{label}: could not fly ({a['invalid']} runs invalid)")
             continue
+        died, of = (f", {a['lost']} lost (worker died)", f" of {a['runs'] - a['lost']}") if a["lost"] else ("", "")
         print(
-            f"{label}: {a['runs']} runs, collided {a['collided']} (rate {a['collision_rate']:.3f}, 95% upper "
-            f"{a['collision_rate_upper95']:.3f}), reached {a['success_rate']:.0%}, min clearance "
-            f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})"
+            f"{label}: {a['runs']} runs{died}, collided {a['collided']}{of} (rate {_fmt(a['collision_rate'])}, "
+            f"95% upper {_fmt(a['collision_rate_upper95'])}), failed {a['failed']}, reached "
+            f"{a['success_rate']:.0%}, min clearance {_fmt(a['min_center_clearance.min'], ' m')} "
+            f"(5% {_fmt(a['min_center_clearance.q05'], ' m')})"
         )
     print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
     os.close(held)
+    lost = [r for r in rows if r["outcome"] != "invalid" and not sweep.measured(r)]
+    if lost:
+        which = "task lost its worker process" if len(lost) == 1 else "tasks lost their worker processes"
+        print(f"vtol-mj: sweep: {len(lost)} {which}, recorded as aborted (failed, not in the collision rate): "
+              f"{'; '.join(sorted({r['reason'] for r in lost}))}", file=sys.stderr)  # fmt: skip
     if not complete:
         print(
             f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
@@ -506,8 +538,7 @@ def _cmd_sweep(args) -> int:
         labels = "; ".join(", ".join(f"{k}={a[k]}" for k in grid) or "base" for a in invalid)
         print(f"vtol-mj: sweep: {len(invalid)} configurations could not fly (invalid, not counted): {labels}",
               file=sys.stderr)  # fmt: skip
-        return 1
-    return 0
+    return 1 if invalid or lost else 0
 
 
 #: The bundled scenarios named in the help (``vtol_mj/scenarios``; load_scenario lists them all).
@@ -570,14 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=_cmd_bench)
     w = sub.add_parser("sweep", help="Monte Carlo campaign: a grid of settings x seeds; runs.csv, aggregate.csv/json")
     w.add_argument("scenario", help=f"base scenario TOML file, or a bundled one by name ({BUNDLED_HELP})")
-    w.add_argument(
-        "--grid",
-        action="append",
-        metavar="KEY=V1,V2",
-        help="gamma, horizon, safety, solver, noise_var, seed, duration, terminal_horizon, or a dotted "
-        "scenario field "
-        "(controller.gamma, obstacles.0.radius); repeat for more keys",
-    )
+    w.add_argument("--grid", action=_GridOption, metavar="KEY=V1,V2")
     w.add_argument("--seeds", default="0:1", help="half-open range A:B of noise.seed (default 0:1)")
     w.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
     w.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")

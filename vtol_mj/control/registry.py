@@ -81,7 +81,7 @@ def resolve(name: str, search_dir: str | Path | None = None) -> type:
             f"{name!r} is neither a built-in controller ({', '.join(BUILTIN)}), an entry point of "
             f"{ENTRY_POINTS}, nor 'module:Class'"
         )
-    path = Path(search_dir or ".") / (module_name.replace(".", "/") + ".py")
+    path = module_path(module_name, search_dir)
     key = f"vtol_mj_user.{path.resolve()}"
     try:
         if key in sys.modules:
@@ -102,6 +102,12 @@ def resolve(name: str, search_dir: str | Path | None = None) -> type:
     if getattr(cls, "output", None) not in ("v", "u"):
         raise ValueError(f"{name}: the class needs output = 'v' (the chains' input) or 'u' (the actuators)")
     return cls
+
+
+def module_path(module_name: str, search_dir: str | Path | None = None) -> Path:
+    """Where a user's module sits beside the scenario: ``search_dir/a/b.py`` for ``a.b`` (loaded from there
+    by :func:`resolve` when that file exists)."""
+    return Path(search_dir or ".") / (module_name.replace(".", "/") + ".py")
 
 
 def check(name: str, search_dir: str | Path | None = None) -> None:

@@ -8,7 +8,10 @@ missing tasks; ``runs.csv`` is written from the journal when the sweep ends or s
 ``aggregate.csv`` / ``aggregate.json`` hold one row per configuration: run count, collision
 rate with its exact (Clopper-Pearson) 95 % upper bound, success rate, clearance quantiles and
 step-time percentiles. A task's row depends only on its scenario and seed, never on the
-executor or on the other tasks (timing fields aside).
+executor or on the other tasks (timing fields aside); a task whose worker process died is a row
+``aborted`` with the reason, nothing measured. ``sweep.json`` holds the sweep's identity
+(:func:`identity`: the grid, the seeds and a hash of every file its scenario reads), which
+``--resume`` compares before it adds a row.
 """
 
 from __future__ import annotations
@@ -18,12 +21,16 @@ import hashlib
 import itertools
 import json
 import math
+import os
+import stat
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 
+from .. import __version__
 from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_field
 from . import executor
 
@@ -43,10 +50,17 @@ SEED_FIELD = "noise.seed"
 ID_FIELDS = ("task", "config")
 
 
-def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
-    """``["gamma=0.05,0.1", "obstacles.0.radius=1,2"]`` -> ``{"controller.gamma": [0.05, 0.1], ...}``.
+def grid_keys() -> list[str]:
+    """The short names a grid accepts: those of :data:`~vtol_mj.sim.scenario.OVERRIDES` but the seed's."""
+    return [key for key, field in OVERRIDES.items() if field != SEED_FIELD]
 
-    Values are read as JSON where they parse (numbers, true/false), else kept as strings.
+
+def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
+    """``["gamma=0.05,0.1", "obstacles.0.center=[7,6,0],[1,2,3]"]`` -> ``{"controller.gamma": [0.05, 0.1],
+    "obstacles.0.center": [[7, 6, 0], [1, 2, 3]]}``.
+
+    Values are split at the commas outside brackets and double-quoted strings (:func:`split_values`)
+    and read as JSON where they parse (numbers, true/false, lists, ``"a,b"``), else kept as strings.
     """
     grid: dict[str, list[Any]] = {}
     for spec in specs:
@@ -59,10 +73,43 @@ def parse_grid(specs: Iterable[str]) -> dict[str, list[Any]]:
             raise ScenarioError(f"--grid: {key}: the seed is set per run by --seeds")
         if field in grid:
             raise ScenarioError(f"--grid: {key}: given twice")
-        grid[field] = [_value(v.strip()) for v in values.split(",")]
-        if any(v == "" for v in grid[field]):
+        try:
+            pieces = [v.strip() for v in split_values(values)]
+        except ValueError as err:
+            raise ScenarioError(f"--grid: {key}: {err} in {values!r}") from None
+        if any(v == "" for v in pieces):
             raise ScenarioError(f"--grid: {key}: empty value in {values!r}")
+        grid[field] = [_value(v) for v in pieces]
     return grid
+
+
+def split_values(text: str) -> list[str]:
+    """``'[7,6,0],"a,b",c'`` -> ``['[7,6,0]', '"a,b"', 'c']``: ``text`` split at the commas outside
+    brackets (``[]``, ``{}``) and double-quoted strings (``\\"`` escapes a quote); ``ValueError`` if a
+    bracket or quote is not closed, or a bracket closes that was not opened."""
+    pieces, depth, start, quoted, i = [], 0, 0, False, 0
+    while i < len(text):
+        ch = text[i]
+        if quoted:
+            if ch == "\\":
+                i += 1
+            elif ch == '"':
+                quoted = False
+        elif ch == '"':
+            quoted = True
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+            if depth < 0:
+                raise ValueError(f"unbalanced {ch!r}")
+        elif ch == "," and depth == 0:
+            pieces.append(text[start:i])
+            start = i + 1
+        i += 1
+    if quoted or depth:
+        raise ValueError("unclosed " + ("quote" if quoted else "bracket"))
+    return [*pieces, text[start:]]
 
 
 def _value(text: str) -> Any:
@@ -129,6 +176,145 @@ def task_id(config: dict[str, Any], seed: int) -> str:
     return f"{config_id(config)}-s{seed}"
 
 
+def _ids(config: dict[str, Any], seed: int) -> dict[str, Any]:
+    """The columns that name a task's row: its task and config ids and its grid values."""
+    return {"task": task_id(config, seed), "config": config_id(config), **{f"grid.{k}": v for k, v in config.items()}}
+
+
+def lost_row(config: dict[str, Any], seed: int, reason: str) -> dict[str, Any]:
+    """The row of a task whose worker process died: ``aborted`` with the reason, nothing measured."""
+    return {**_ids(config, seed), "seed": seed, "outcome": "aborted", "reason": reason}
+
+
+def measured(row: dict[str, Any]) -> bool:
+    """Whether a row's contacts were measured (a run that ran: not ``invalid``, its worker alive to the end)."""
+    return row["outcome"] == "collided" or math.isfinite(_float(row.get("contacts")))
+
+
+# -- the sweep's identity ------------------------------------------------------------------------
+
+#: MJCF elements whose file attributes are read under ``<compiler meshdir=...>`` or ``texturedir`` (either
+#: defaulting to ``assetdir``), as ``dm_control.mjcf`` reads them; other elements' files sit beside the file.
+_ASSET_DIR = {"mesh": "meshdir", "hfield": "meshdir", "skin": "meshdir", "texture": "texturedir"}
+#: Attributes that name a file (a cube texture's six faces too).
+_FILE_ATTRIBUTES = ("file", "fileright", "fileleft", "fileup", "filedown", "filefront", "fileback")
+
+
+def mjcf_files(path: Path) -> list[Path]:
+    """An MJCF file and every file it reads, as ``dm_control.mjcf`` (the run's reader) resolves them: its
+    ``<include>``s beside the including file (recursively), and the files of its meshes, height fields,
+    skins and textures under that file's folder and its ``<compiler>``'s ``meshdir`` / ``texturedir`` /
+    ``assetdir``. A file that does not parse as XML is listed alone (the run then refuses it)."""
+    files: list[Path] = []
+    todo = [path]
+    while todo:
+        xml = todo.pop(0)
+        if xml in files:  # an include cycle
+            continue
+        files.append(xml)
+        try:
+            root = ElementTree.parse(xml).getroot() if xml.is_file() else None
+        except (ElementTree.ParseError, OSError):
+            root = None
+        if root is None:
+            continue
+        compiler = {k: v for c in root.iter("compiler") for k, v in c.attrib.items()}
+        for el in root.iter():
+            if el.tag == "include" and "file" in el.attrib:
+                todo.append(_joined(xml.parent, el.attrib["file"]))
+                continue
+            under = compiler.get(_ASSET_DIR[el.tag], compiler.get("assetdir", "")) if el.tag in _ASSET_DIR else ""
+            files += [_joined(xml.parent, under, el.attrib[a]) for a in _FILE_ATTRIBUTES if el.attrib.get(a)]
+    return list(dict.fromkeys(files))
+
+
+def _joined(*parts: str | Path) -> Path:
+    """The parts joined as ``os.path.join`` does (an absolute part restarts the path), normalized."""
+    return Path(os.path.normpath(os.path.join(*parts)))
+
+
+def files_read(sc: Scenario) -> dict[str, Path]:
+    """The files a run of ``sc`` reads besides its scenario file, by what they are: ``vehicle file X`` for
+    the vehicle's MJCF (a preset's packaged one too) and every file it includes or references
+    (:func:`mjcf_files`), ``controller module X`` for a user's controller module beside the scenario
+    (``controller.solver = "module:Class"`` with ``module.py`` there). Paths are named relative to the
+    scenario's folder (a preset's: to the package's)."""
+    from ..control.registry import BUILTIN, module_path
+    from ..sim.build import vehicle_file
+    from ..sim.vehicles import MODELS
+
+    here = Path(sc.source_dir or ".")
+    base = here if sc.vehicle.mjcf is not None else MODELS.parent
+    files = {f"vehicle file {_relative(p, base)}": p for p in mjcf_files(vehicle_file(sc).path)}
+    solver = sc.controller.solver
+    module, sep, _ = solver.partition(":")
+    if solver not in BUILTIN and sep and (path := module_path(module, sc.source_dir)).is_file():
+        files[f"controller module {_relative(path, here)}"] = path
+    return files
+
+
+def _relative(path: Path, base: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(path)
+
+
+def digest(path: Path) -> str:
+    """SHA-256 of a regular file's bytes (read in chunks: any size), else ``missing``, ``not a regular
+    file`` (a device or a FIFO is never read) or ``unreadable (reason)``."""
+    try:
+        if not stat.S_ISREG(path.stat().st_mode):
+            return "not a regular file"
+        with path.open("rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()
+    except FileNotFoundError:
+        return "missing"
+    except OSError as err:
+        return f"unreadable ({err.strerror or err})"
+
+
+def identity(
+    base: Scenario, configs: list[dict[str, Any]], grid: dict[str, list[Any]], seeds: range, scenario_file: str
+) -> dict[str, Any]:
+    """What a sweep is, as ``sweep.json`` records it and ``--resume`` compares it (:func:`difference`): the
+    vtol-mj version, the grid (values :func:`canonical`), the seeds, and ``inputs``: a SHA-256 of the
+    scenario's text (``scenario_file`` names it) and of every file any configuration reads
+    (:func:`files_read`: a grid may set the vehicle or the controller)."""
+    files: dict[str, Path] = {}
+    for config in configs:
+        files.update(files_read(scenario_for(base, config, seed=0)))
+    inputs = {f"scenario file {scenario_file}": hashlib.sha256(base.source_text.encode()).hexdigest()}
+    inputs.update({label: digest(path) for label, path in files.items()})
+    return {
+        "version": __version__,
+        "grid": {k: [canonical(v) for v in vals] for k, vals in grid.items()},
+        "seeds": [seeds.start, seeds.stop],
+        "inputs": inputs,
+    }
+
+
+def difference(old: dict[str, Any], new: dict[str, Any]) -> str | None:
+    """The first thing in which sweep identity ``new`` differs from ``old`` (:func:`identity`), in words
+    (``vehicle file X changed since the sweep began``); None if they are the same sweep."""
+    for key, what in (("seeds", "the seeds differ"), ("grid", "the grid differs")):
+        if old.get(key) != new[key]:
+            return f"a different sweep ({what})"
+    before, now = old.get("inputs"), new["inputs"]
+    if not isinstance(before, dict):
+        return "the sweep was begun by a vtol-mj that did not record the files its scenario reads"
+    for label in dict.fromkeys([*now, *before]):
+        if before.get(label) != now.get(label):
+            if label not in before:
+                return f"{label} is read now but was not when the sweep began"
+            if label not in now:
+                return f"{label} was read when the sweep began but is not now"
+            return f"{label} changed since the sweep began"
+    if old.get("version") != new["version"]:
+        return f"the sweep began on vtol-mj {old.get('version')}, this is vtol-mj {new['version']}"
+    return None
+
+
 def run_task(
     base_data: dict[str, Any],
     source_text: str,
@@ -146,8 +332,7 @@ def run_task(
 
     base = from_dict(base_data, origin="sweep", source_text=source_text, source_dir=source_dir)
     sc = scenario_for(base, config, seed)
-    row = {"task": task_id(config, seed), "config": config_id(config)}
-    row.update({f"grid.{k}": v for k, v in config.items()})
+    row = _ids(config, seed)
     recorder = None
     if log_dir is not None:
         path = Path(log_dir) / task_id(config, seed)
@@ -234,8 +419,10 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
 
     ``collided``: outcome ``collided`` or any contact; ``failed``: collided or aborted (an abort is a
     crash: the vehicle flown into the singularity). Rates count the runs that ran (``invalid`` rows,
-    scenarios that could not be flown, are counted apart); their 95 % upper bounds are the exact
-    Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over the runs'
+    scenarios that could not be flown, are counted apart); ``lost`` runs (their worker process died:
+    aborted, nothing measured, see :func:`measured`) are failed runs, and left out of the collision
+    rate, which is over the runs whose contacts were measured (None if none were). The 95 % upper
+    bounds are the exact Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over the runs'
     minimum clearances; step times: the median of the runs' medians and the largest p95 / p99 / max.
     """
     from scipy.stats import binomtest
@@ -251,6 +438,7 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
             out.append({"config": cid, **config, "runs": 0, "invalid": len(every)})
             continue
         n = len(mine)
+        m = sum(measured(r) for r in mine)
         collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)
         aborted = sum(r["outcome"] == "aborted" for r in mine)
         reached = sum(r["outcome"] == "reached" for r in mine)
@@ -263,9 +451,10 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
             **config,
             "runs": n,
             "invalid": len(every) - n,
+            "lost": n - m,
             "collided": collided,
-            "collision_rate": collided / n,
-            "collision_rate_upper95": upper95(collided),
+            "collision_rate": collided / m if m else None,
+            "collision_rate_upper95": upper95(collided, m) if m else None,
             "aborted": aborted,
             "failed": collided + aborted,
             "failure_rate": (collided + aborted) / n,
@@ -305,7 +494,13 @@ def execute(
     stop: Callable[[], bool] = lambda: False,
 ) -> bool:
     """Run the tasks on :func:`~vtol_mj.studies.executor.execute`; ``on_row`` gets each row as it
-    finishes (in completion order). Returns False if ``stop()`` turned true (finished rows kept)."""
+    finishes (in completion order; a task whose worker process died: its :func:`lost_row`). Returns
+    False if ``stop()`` turned true (finished rows kept)."""
     base_data, text = base.model_dump(mode="json"), base.source_text
     args = [(base_data, text, base.source_dir, config, seed, log_dir) for config, seed in tasks]
-    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row), stop=stop)
+
+    def lost(i: int, reason: str) -> None:
+        on_row(lost_row(*tasks[i], reason))
+
+    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row),
+                            on_lost=lost, stop=stop)  # fmt: skip
