@@ -95,7 +95,7 @@ def _parts(name: str) -> tuple[str, str]:
     return module_name, attr
 
 
-def _local_file(module_name: str, search_dir: str | Path | None) -> Path | None:
+def module_file(module_name: str, search_dir: str | Path | None) -> Path | None:
     """``module.py`` in the scenario's folder ``search_dir``, if there is one."""
     if not search_dir:
         return None
@@ -126,7 +126,7 @@ def check(name: str, search_dir: str | Path | None = None) -> None:
     if name in BUILTIN or _entry_point(name) is not None:
         return
     module_name, _ = _parts(name)
-    if _local_file(module_name, search_dir) is None and not _installed(module_name):
+    if module_file(module_name, search_dir) is None and not _installed(module_name):
         beside = f"no {module_name.replace('.', '/')}.py beside the scenario" if search_dir else "not found"
         raise ValueError(f"cannot import {module_name!r} ({beside}, and no installed module of that name)")
 
@@ -161,7 +161,7 @@ def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | 
     if (ep := _entry_point(name)) is not None:
         return ep.load()
     module_name, attr = _parts(name)
-    path = _local_file(module_name, search_dir)
+    path = module_file(module_name, search_dir)
     if path is not None and not trusted(trust_code) and not path.resolve().is_relative_to(PACKAGE_DIR):
         raise ValueError(
             f"{name!r} is the Python file {path} beside the scenario: flying the scenario runs it. If you trust it, "
