@@ -11,7 +11,6 @@ import argparse
 import contextlib
 import json
 import os
-import shutil
 import signal
 import sys
 import tempfile
@@ -145,15 +144,6 @@ def _default_out(name: str) -> Path:
     return out
 
 
-def _out_dir(arg: str | None, name: str) -> Path | None:
-    """``--out`` (default: a new folder under ``logs/``), or None after a one-line error."""
-    out = Path(arg) if arg else _default_out(name)
-    if out.exists() and not out.is_dir():
-        print(f"vtol-mj: --out: {out} exists and is not a directory", file=sys.stderr)
-        return None
-    return out
-
-
 @contextlib.contextmanager
 def _stdout_to_stderr():
     """Send what solver libraries print from C to stdout (OSQP's errors) to stderr while a run runs, so
@@ -213,7 +203,7 @@ def _cmd_run(args) -> int:
         return 2
     from .io.outdir import OutDirError, RunFolder
 
-    folder = RunFolder(Path(args.out) if args.out else _default_out(scenario.name), force=args.force)
+    folder = RunFolder(args.out or _default_out(scenario.name), force=args.force, scenario_dir=scenario.source_dir)
     # SIGINT and SIGTERM end the run cleanly (logs finalized, outcome aborted), also where SIGINT
     # was inherited as ignored (background jobs of non-interactive shells); during the setup they cut it
     # short, nothing written. The previous handlers come back when the command ends.
@@ -224,7 +214,11 @@ def _cmd_run(args) -> int:
         except OutDirError as err:
             print(f"vtol-mj: --out: {err}", file=sys.stderr)
             return 2
-        return _fly_run(args, scenario, folder, staging, stop)
+        try:
+            return _fly_run(args, scenario, folder, staging, stop)
+        except OutDirError as err:  # the commit failed: the files stay where the run wrote them
+            print(f"vtol-mj: --out: {err}", file=sys.stderr)
+            return 1
     except KeyboardInterrupt:  # during the setup (stop.ready not reached): nothing to keep
         folder.discard()
         print(f"vtol-mj: interrupted ({stop.signal or 'SIGINT'}) during the setup; nothing written", file=sys.stderr)
@@ -334,19 +328,29 @@ def _cmd_report(args) -> int:
     if seeds < 1:
         print("vtol-mj: --seeds: must be >= 1", file=sys.stderr)
         return 2
-    if (out := _out_dir(args.out, "report")) is None:
+    from .io.outdir import REPORT, Folder, OutDirError
+
+    folder = Folder(args.out or _default_out("report"), REPORT, replace=True, scenario_dir=scenario.source_dir)
+    try:
+        out = folder.claim()  # before the runs: a refusal costs nothing
+    except OutDirError as err:
+        print(f"vtol-mj: --out: {err}", file=sys.stderr)
         return 2
-    n = len(report.variants()) * len(solvers)
-    with tqdm(total=n, unit="run", desc="report", file=sys.stderr) as bar:
-        results = report.run_set(scenario, solvers=solvers, workers=args.workers, progress=bar.update)
-    with tqdm(total=seeds, unit="run", desc="noise campaign", file=sys.stderr) as bar:
-        noise = report.run_campaign(scenario, seeds, workers=args.workers, progress=bar.update)
-    if args.quick:
-        print(
-            f"--quick: the noise campaign ran {seeds} seeds (a claim needs {campaign.DEFAULT_SEEDS})", file=sys.stderr
-        )
-    inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
-    rep = report.write(results, scenario, inflation, out, solvers, noise_campaign=noise)
+    try:
+        n = len(report.variants()) * len(solvers)
+        with tqdm(total=n, unit="run", desc="report", file=sys.stderr) as bar:
+            results = report.run_set(scenario, solvers=solvers, workers=args.workers, progress=bar.update)
+        with tqdm(total=seeds, unit="run", desc="noise campaign", file=sys.stderr) as bar:
+            noise = report.run_campaign(scenario, seeds, workers=args.workers, progress=bar.update)
+        if args.quick:
+            print(
+                f"--quick: the noise campaign ran {seeds} seeds (a claim needs {campaign.DEFAULT_SEEDS})",
+                file=sys.stderr,
+            )
+        inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
+        rep = report.write(results, scenario, inflation, out, solvers, noise_campaign=noise)
+    finally:
+        folder.release(remove=True)  # the lock, and the folders it created while nothing was written there
     for solver, claims in rep["claims"].items():
         for c in claims:
             print(f"[{solver}] {'yes' if c['reproduced'] else 'NO '}  {c['claim']}")
@@ -410,28 +414,20 @@ def _cmd_sweep(args) -> int:
     if args.resume and not args.out:
         print("vtol-mj: --resume: needs --out DIR (the sweep to continue)", file=sys.stderr)
         return 2
-    if (out := _out_dir(args.out, f"sweep-{base.name}")) is None:
-        return 2
-    from .io.outdir import OutDirError, lock
+    from .io.outdir import SWEEP, Folder, OutDirError
 
-    created = not out.exists()
+    folder = Folder(args.out or _default_out(f"sweep-{base.name}"), SWEEP, replace=True, scenario_dir=base.source_dir)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        held = lock(out)  # held until the process ends: a concurrent sweep or resume into it fails here
+        out = folder.claim()  # locked until the sweep ends: a concurrent sweep or resume into it fails here
     except OutDirError as err:
         print(f"vtol-mj: --out: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        print(f"vtol-mj: --out: cannot create {out}: {err.strerror}", file=sys.stderr)
         return 2
     canonical_grid = {k: [sweep.canonical(v) for v in vals] for k, vals in grid.items()}
     definition = {"scenario": base.source_text, "grid": canonical_grid, "seeds": [seeds.start, seeds.stop]}
     runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
 
     def refuse(message: str) -> int:
-        os.close(held)
-        if created:
-            shutil.rmtree(out, ignore_errors=True)
+        folder.release(remove=True)
         print(f"vtol-mj: {message}", file=sys.stderr)
         return 2
 
@@ -494,7 +490,7 @@ def _cmd_sweep(args) -> int:
             f"{_fmt(a['min_center_clearance.min'], ' m')} (5% {_fmt(a['min_center_clearance.q05'], ' m')})"
         )
     print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
-    os.close(held)
+    folder.release(remove=False)
     if not complete:
         print(
             f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
