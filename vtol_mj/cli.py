@@ -369,6 +369,7 @@ def _cmd_report(args) -> int:
         print("vtol-mj: --seeds: must be >= 1", file=sys.stderr)
         return 2
     from .io.outdir import REPORT, Folder, OutDirError
+    from .studies.executor import WorkerDied
 
     folder = Folder(args.out or _default_out("report"), REPORT, replace=True, scenario_dir=scenario.source_dir)
     try:
@@ -389,6 +390,9 @@ def _cmd_report(args) -> int:
             )
         inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
         rep = report.write(results, scenario, inflation, out, solvers, noise_campaign=noise)
+    except WorkerDied as err:  # a variant's process died: the report cannot be made without it
+        print(f"vtol-mj: report: {err}", file=sys.stderr)
+        return 1
     finally:
         folder.release(remove=True)  # the lock, and the folders it created while nothing was written there
     for solver, claims in rep["claims"].items():

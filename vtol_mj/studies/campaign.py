@@ -49,7 +49,7 @@ def summarize(rows: list[dict[str, Any]], wall_time: float, config: dict[str, An
     the final errors and the runs per minute; ``robust`` against :data:`FAILURE_BOUND`."""
     config = config or {}
     (agg,) = sweep.aggregate(rows, [config])
-    ran = [r for r in rows if r["outcome"] != "invalid"]
+    ran = [r for r in rows if sweep.measured(r)]  # not invalid, and its worker lived to report it
     final = np.array([float(r["final_position_error"]) for r in ran])
     geometric = np.array([_clearance(r) for r in ran])
     worst = ran[int(np.argmin(geometric))]
@@ -57,7 +57,7 @@ def summarize(rows: list[dict[str, Any]], wall_time: float, config: dict[str, An
         {
             "seeds": [int(rows[0]["seed"]), int(rows[-1]["seed"]) + 1],
             "collided_seeds": [int(r["seed"]) for r in ran if r["outcome"] == "collided" or r["contacts"]],
-            "aborted_seeds": [int(r["seed"]) for r in ran if r["outcome"] == "aborted"],
+            "aborted_seeds": [int(r["seed"]) for r in rows if r["outcome"] == "aborted"],
             "worst_seed": int(worst["seed"]),
             "final_position_error.median": float(np.median(final)),
             "final_position_error.q95": float(np.quantile(final, 0.95)),
