@@ -83,3 +83,28 @@ def test_replay_does_not_overwrite_without_force(tmp_path):
     r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "replay", str(out / "run.mcap"), "--force"],
                        capture_output=True, text=True, timeout=600)  # fmt: skip
     assert r.returncode == 0 and (out / "run.rrd").stat().st_mtime_ns != before
+
+
+def test_a_list_that_ends_at_the_last_column_is_not_split_inside_an_entry(summary):
+    """The probe's Menagerie-style run: "thrust3 28%" ended at column 80, and its comma made 81, so the line was
+    broken inside the entry ("thrust3\\n 28%,")."""
+    names = ("thrust1", "thrust2", "thrust3", "thrust4")
+    s = dict(summary, max_actuator_fraction=dict(zip(names, (0.32, 0.30, 0.28, 0.29))),
+             actuator_saturated_steps=dict.fromkeys(names, 0))  # fmt: skip
+    lines = _summary_lines(s, [])
+    assert all(len(line) <= WIDTH for line in lines), lines
+    assert not any(line.strip().startswith("28%") for line in lines), lines
+    assert any(line.strip() == "thrust3 28%, thrust4 29%" for line in lines), lines
+
+
+@pytest.mark.parametrize(
+    "solver, says, never",
+    [("osqp", "MPC-CBF (the fast path", ()), ("ipopt", "MPC-CBF (the exact QCQP on IPOPT)", ()),
+     ("cbf-qp", "CBF-QP safety filter", ("MPC-", "max constraint violation", "max slack", "slack at")),
+     ("mine:Ctl", "your controller mine:Ctl", ("MPC-", "N = 20", "max constraint violation", "failed solve")),
+     ("nmpc", "NMPC with the discrete CBF", ("linear model",))],
+)  # fmt: skip
+def test_the_summary_names_the_method_that_flew(summary, solver, says, never):
+    text = " ".join(" ".join(_summary_lines(dict(summary, solver=solver), [])).split())
+    assert says in text
+    assert not [word for word in never if word in text]

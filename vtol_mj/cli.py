@@ -126,8 +126,10 @@ def _wrap(text: str, first: str, indent: str) -> list[str]:
     import textwrap
 
     lines = [first]
-    for k, clause in enumerate(text.split(", ")):
-        if k == 0 or len(lines[-1]) + 2 + len(clause) <= WIDTH:
+    clauses = text.split(", ")
+    for k, clause in enumerate(clauses):
+        comma = 1 if k + 1 < len(clauses) else 0  # a line that goes on ends with the clause's comma
+        if k == 0 or len(lines[-1]) + 2 + len(clause) + comma <= WIDTH:
             lines[-1] += (", " if k else "") + clause
         else:
             lines[-1] += ","
