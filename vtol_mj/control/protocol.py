@@ -9,13 +9,18 @@ it returns (a length-4 array), according to its class attribute ``output``:
 * ``output = "v"`` — the input of the linear-equivalent chains (snap of x, y, z [m/s^4], yaw
   acceleration [rad/s^2]), held over the sample and turned into thrust and torques at every
   physics step by the DFL law: the cascade of the paper with your controller in the MPC's place.
-  Its one-step plan is checked like the built-in MPCs' (exact margins, the fallback chain of
-  :mod:`vtol_mj.control.fallback` replaces a non-finite input).
-* ``output = "u"`` — the actuator command ``[thrust N, u2, u3, u4]`` (torques ``d * u_i``),
-  clipped to the actuators' ranges and held over the sample.
+  A sample at which it raises or returns what is not 4 finite numbers is flown by the fallback
+  chain of :mod:`vtol_mj.control.fallback` (only what its check shows clear), and the run ends
+  ``controller_error`` naming the first such failure (its traceback in the log).
+* ``output = "u"`` — one control per MuJoCo actuator (``context.vehicle.to_ctrl`` turns a wrench
+  ``[thrust, tau]`` about the centre of mass into them), clipped to the actuators' ranges and held
+  over the sample. It has no fallback: its first failure stops the run (``controller_error``).
 
 Either way the run gets the same clearance metrics at every physics step, the same logs, and a
-place in ``vtol-mj report``, ``bench`` and ``sweep``. See ``scenarios/clipped_lqr.py``.
+place in ``vtol-mj report``, ``bench`` and ``sweep``. See ``scenarios/waypoint_lqr.py``. A module
+beside the scenario file is Python code the run executes: it is imported only with ``--trust-code``
+(``vtol_mj.run(..., trust_code=True)``); an installed module or an entry point is imported as any
+installed package is.
 """
 
 from __future__ import annotations
@@ -37,9 +42,11 @@ class Context:
     Attributes
     ----------
     problem : MpcProblem
-        The scenario's MPC description: ``delta`` (sample time), ``horizon``, ``A`` and ``B``
-        (the exact discretization of the chains), ``Q``, ``R``, the LQR gain ``K``, input and
-        state bounds, ``safety``, ``gamma`` and the constrained (inflated) spheres.
+        The scenario's MPC description (:class:`~vtol_mj.model.problem.MpcProblem`): ``delta`` (sample
+        time [s]), ``horizon``, ``A`` and ``B`` (the exact discretization of the chains), ``Q``, ``R``, the
+        LQR gain ``K``; the input bounds ``v_min``, ``v_max`` (4,: snap of x, y, z [m/s^4], yaw acceleration
+        [rad/s^2]) and the state bounds ``z_lo``, ``z_hi`` on ``z[bounded]`` (positions, yaw, accelerations);
+        ``safety``, ``gamma`` and the constrained (inflated) ``spheres``.
     vehicle : Vehicle
         Mass, inertia tensor, centre of mass, allocation ``B`` (controls to the wrench about the
         centre of mass) and actuator ranges, identified from the MuJoCo model.
