@@ -559,7 +559,8 @@ def _cmd_sweep(args) -> int:
         print(
             f"{label}: {a['runs']} runs{died}, collided {a['collided']}{of} (rate {_fmt(a['collision_rate'])}, "
             f"95% upper {_fmt(a['collision_rate_upper95'])}), failed {a['failed']}, reached "
-            f"{a['success_rate']:.0%}, min clearance {_fmt(a['min_center_clearance.min'], ' m')} "
+            f"{a['success_rate']:.0%} (within {a.get('goal.tolerance', base.goal.tolerance):g} m), min clearance "
+            f"{_fmt(a['min_center_clearance.min'], ' m')} "
             f"(5% {_fmt(a['min_center_clearance.q05'], ' m')})"
         )
     print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
