@@ -120,6 +120,21 @@ def test_a_full_disk_aborts_cleanly_and_replay_salvages_the_log(tmp_path):
     assert json.loads(rep.stdout)["outcome"] == "aborted"
 
 
+def test_a_full_disk_found_only_at_the_end_is_still_an_abort(tmp_path):
+    """A run shorter than the writer's lag: the log's end (its one chunk, 20 kB, and its summary section, 33 kB
+    in all) fails only when it is closed, after the last sample (the probe: REACHED printed, exit 1). The outcome
+    is aborted, disk full, in the printed summary and in summary.json (a file-size limit of 31 kB: the setup's
+    generated C, 30 kB, still fits)."""
+    out = tmp_path / "D"
+    r = _cli("run", str(PAPER), "--duration", "0.2", "--out", str(out), "--json", "--no-rrd",
+             preexec_fn=_file_size_limit(31_000))  # fmt: skip
+    assert r.returncode == 1, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["outcome"] == "aborted" and summary["reason"].startswith("disk full"), summary["reason"]
+    assert summary["samples"] == 4  # the whole run flew; its log could not be kept
+    assert json.loads((out / "summary.json").read_text())["outcome"] == "aborted"
+
+
 def test_sigkill_of_the_run_leaves_a_readable_log(tmp_path):
     """The writer outlives a killed run and closes the MCAP: replay --summary reads it (aborted)."""
     out = tmp_path / "D"
@@ -290,3 +305,18 @@ def test_a_diverged_simulation_is_aborted_never_counted_safe(tmp_path):
     row = {"task": "t", "config": sweep.config_id({}), **sweep.flatten(s.as_dict())}
     (agg,) = sweep.aggregate([row], [{}])
     assert agg["failed"] == 1 and agg["success_rate"] == 0
+
+
+def test_a_compiler_that_fails_falls_back_to_casadi(monkeypatch, tmp_path):
+    """A full disk or a broken compiler at the setup (the generated C cannot be built): the function runs as
+    CasADi's, with one warning naming it, instead of a CalledProcessError traceback."""
+    import casadi as ca
+
+    from vtol_mj.model.codegen import compile_function
+
+    monkeypatch.setenv("CC", "false")  # a compiler that fails
+    monkeypatch.setenv("VTOL_MJ_CACHE", str(tmp_path))  # nothing built before
+    x = ca.SX.sym("x", 2)
+    with pytest.warns(UserWarning, match="cannot compile vtol_test_square .*CasADi Function"):
+        square = compile_function(ca.Function("vtol_test_square", [x], [x * x]))
+    np.testing.assert_allclose(square(np.array([3.0, -2.0])), [9.0, 4.0])

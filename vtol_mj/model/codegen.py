@@ -81,16 +81,21 @@ def compile_function(fn: ca.Function) -> Callable[..., np.ndarray]:
 
     The returned array is a buffer reused on every call.
     """
+
+    def call_casadi(*args):
+        return np.asarray(fn(*args)).ravel()
+
     compiler = find_compiler()
     if compiler is None:
         warnings.warn("no C compiler found: the DFL law runs as a CasADi Function (slower)", stacklevel=2)
-
-        def call_casadi(*args):
-            return np.asarray(fn(*args)).ravel()
-
         return call_casadi
-
-    lib = ctypes.CDLL(str(build_library(fn.name(), casadi_source(fn), compiler)))
+    try:
+        lib = ctypes.CDLL(str(build_library(fn.name(), casadi_source(fn), compiler)))
+    except (OSError, subprocess.CalledProcessError) as err:  # a full disk, a broken compiler
+        lines = (getattr(err, "stderr", None) or b"").decode(errors="replace").splitlines()
+        why = next((line.strip() for line in lines if "error" in line), str(err))
+        warnings.warn(f"cannot compile {fn.name()} ({why[:160]}): it runs as a CasADi Function (slower)", stacklevel=2)
+        return call_casadi
     entry = getattr(lib, fn.name())
     entry.restype = ctypes.c_int
     inputs = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]

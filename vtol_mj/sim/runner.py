@@ -156,10 +156,15 @@ def run(
             trace, reason, wall = _fly(setup, n, start_pose, recorder, progress, stop, compiled)
         if reason == LOG_STOPPED:
             reason = log_failure(recorder)
-        summary = summarize(
-            sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time, wall_time=wall
-        )
+        def summary_of(reason: str | None) -> Summary:
+            return summarize(
+                sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time, wall_time=wall
+            )
+
+        summary = summary_of(reason)
         recorder.end(summary)
+        if reason is None and getattr(recorder, "error", None):  # the writer failed after the last sample: it lagged
+            summary = summary_of(log_failure(recorder))
         return RunResult(summary, sc, trace)
 
 
