@@ -202,15 +202,19 @@ def test_ctrl_c_during_the_setup_writes_nothing(tmp_path):
 
 
 def test_a_solver_error_is_a_failed_solve_and_stdout_stays_json(tmp_path):
-    """N = 200 on OSQP spends its QP budget (an iteration limit of 0 was an OSQPException): failed solves
-    are flown by the fallback chain, and nothing a solver prints reaches stdout."""
+    """N = 200 on OSQP spends its QP budget at every sample (an iteration limit of 0 was an OSQPException): the
+    failed solves are flown by the fallback chain, nothing a solver prints reaches stdout, and since no sample of
+    the first 10 had a plan of the solver's own, the run stops saying so (the probe: 2.5 s a sample, never
+    leaving the start, to the end of the duration)."""
     sc = tmp_path / "osqp.toml"
     sc.write_text(PAPER.read_text().replace("dt = 0.05", 'dt = 0.05\nqp_solver = "osqp"'))
     r = _cli(
-        "run", str(sc), "--horizon", "200", "--duration", "0.5", "--json", "--no-rrd", "--out", str(tmp_path / "D")
+        "run", str(sc), "--horizon", "200", "--duration", "2.0", "--json", "--no-rrd", "--out", str(tmp_path / "D")
     )
     s = json.loads(r.stdout)
-    assert s["outcome"] != "aborted" and "Traceback" not in r.stderr
+    assert s["outcome"] == "aborted" and "Traceback" not in r.stderr and s["samples"] == 10
+    assert "no plan of the controller's own in its first 10 samples" in s["reason"]
+    assert "maximum iterations reached" in s["reason"] and s["failed_solves"] == 10
 
 
 @pytest.mark.parametrize(

@@ -20,6 +20,7 @@ from vtol_mj.control.fallback import FallbackChain
 from vtol_mj.control.registry import UserChain
 from vtol_mj.io.reader import read_log, summary_from_log
 from vtol_mj.model.state import goal_state
+from vtol_mj.sim.runner import STALLED_SAMPLES
 from vtol_mj.sim.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,6 +78,18 @@ PLUGINS = textwrap.dedent('''
             return -self.K @ (obs.z - obs.z_ref)
 
 
+    from waypoint_lqr import WaypointLqr  # beside this file too: a plug-in's own imports resolve there
+
+
+    class WaypointThenRaises(WaypointLqr):
+        """The example's waypoint LQR (it passes beside the sphere) for half a second, then raises at every sample."""
+
+        def __call__(self, obs):
+            if obs.t >= 0.5:
+                raise ValueError("lost")
+            return super().__call__(obs)
+
+
     class BrokenInit:
         output = "v"
 
@@ -105,6 +118,7 @@ def project(tmp_path):
     """The paper's scenario with the plug-ins beside it."""
     (tmp_path / "paper.toml").write_text(PAPER.read_text())
     (tmp_path / "plugins.py").write_text(PLUGINS)
+    (tmp_path / "waypoint_lqr.py").write_text((ROOT / "scenarios" / "waypoint_lqr.py").read_text())
     return tmp_path
 
 
@@ -112,23 +126,34 @@ def _scenario(project: Path, solver: str, **overrides):
     return vtol_mj.sim.scenario.with_overrides(load_scenario(project / "paper.toml"), solver=solver, **overrides)
 
 
-def test_a_raising_controller_is_named_braked_clear_of_the_obstacle_and_logged(project):
-    """The probe's case: raising at every sample was flown by the one-sample check's LQR link through the sphere
-    (collided, -0.034 m). Now every plan is replaced by what is checked clear over the horizon and its stop."""
+def test_a_controller_that_fails_from_the_start_is_named_stopped_and_logged(project):
+    """Raising at every sample (the probe's case: its samples were flown by the fallback chain, through the
+    sphere): no plan of its own in its first 10 samples stops the run, which names the error."""
     r = _cli("run", "paper.toml", "--solver", "plugins:Raises", "--trust-code", "--no-rrd", "--out", "out",
              "--json", cwd=project)  # fmt: skip
     assert r.returncode == 1
     s = json.loads(r.stdout)
-    assert s["outcome"] == "controller_error" and s["controller_errors"] == s["samples"] == 400
-    assert "raised ValueError: boom (plugins.py:" in s["reason"] and "at 400 of 400 samples" in s["reason"]
+    assert s["outcome"] == "controller_error" and s["controller_errors"] == s["samples"] == STALLED_SAMPLES
+    assert "raised ValueError: boom (plugins.py:" in s["reason"] and "at 10 of 10 samples" in s["reason"]
+    assert "no plan of the controller's own in its first 10 samples" in s["reason"]
     line = [x for x in r.stderr.splitlines() if x.startswith("vtol-mj:")]
     assert len(line) == 1 and "ValueError: boom" in line[0] and "out/run.mcap" in line[0]
-    assert s["contacts"] == 0 and s["min_geometric_clearance"] > 0
-    assert s["fallback_reasons"]["controller error"] == 400 and s["fallbacks"] == 400
+    assert s["contacts"] == 0 and s["fallback_reasons"]["controller error"] == 10
     log = read_log(project / "out" / "run.mcap")
     assert "Traceback" in log.trace.traceback[0] and 'raise ValueError("boom")' in log.trace.traceback[0]
     assert not any(log.trace.traceback[1:])  # the same error's traceback once
     assert summary_from_log(log).as_dict()["reason"] == s["reason"]
+
+
+def test_a_controller_that_fails_in_flight_is_braked_clear_of_the_obstacle(project):
+    """The example's waypoint controller raising from t = 0.5 s on: the old chain's one-sample check flew its
+    LQR link through the sphere (256 contact steps, -0.028 m, measured); now only what is checked clear, with a
+    way to stop, is flown: no contact."""
+    s = vtol_mj.run(_scenario(project, "plugins:WaypointThenRaises"), trust_code=True).summary
+    assert s.outcome == "controller_error" and s.controller_errors == s.samples - 10
+    assert "first at t = 0.500 s: raised ValueError: lost" in s.reason
+    assert s.contacts == 0 and s.min_geometric_clearance > 0.05
+    assert s.fallback_kinds["hover"] > 0
 
 
 @pytest.mark.parametrize(
@@ -138,7 +163,7 @@ def test_a_raising_controller_is_named_braked_clear_of_the_obstacle_and_logged(p
 )  # fmt: skip
 def test_an_output_that_is_not_an_input_is_counted_and_named(project, what, named):
     s = vtol_mj.run(_scenario(project, f"plugins:Returns{what}", duration=1.0), trust_code=True).summary
-    assert s.outcome == "controller_error" and s.controller_errors == s.samples == 20
+    assert s.outcome == "controller_error" and s.controller_errors == s.samples == STALLED_SAMPLES
     assert named in s.reason and s.contacts == 0
 
 
@@ -166,7 +191,11 @@ def test_a_constructor_that_raises_is_one_line_and_leaves_nothing(project):
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr
     assert "BrokenInit(context), raised RuntimeError: cannot build (plugins.py:" in lines[0]
-    assert sorted(p.name for p in project.iterdir()) == ["paper.toml", "plugins.py"]  # no out/, no out.partial-*
+    assert sorted(p.name for p in project.iterdir() if p.name != "__pycache__") == [
+        "paper.toml",
+        "plugins.py",
+        "waypoint_lqr.py",
+    ]  # no out/, no out.partial-*
 
 
 def test_a_direct_controller_that_fails_stops_the_run(project):

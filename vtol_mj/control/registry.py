@@ -156,7 +156,8 @@ def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | 
 
     ``name`` is an entry point of :data:`ENTRY_POINTS`, or ``module:Class`` — ``module.py`` in
     ``search_dir`` (the scenario file's folder: imported only with ``trust_code``, :func:`trusted`, or from
-    the bundled scenarios), else an installed module (not one in the working directory).
+    the bundled scenarios; its folder is then put on ``sys.path``, for the modules it imports beside it),
+    else an installed module (not one in the working directory).
     """
     if (ep := _entry_point(name)) is not None:
         return ep.load()
@@ -172,6 +173,8 @@ def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | 
         if key in sys.modules:
             module = sys.modules[key]
         elif path is not None:
+            if (folder := str(path.parent.resolve())) not in sys.path:  # its own imports of modules beside it
+                sys.path.insert(0, folder)
             spec = importlib.util.spec_from_file_location(key, path)
             module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
             sys.modules[key] = module

@@ -47,6 +47,9 @@ class _Abort(Exception):
     pass
 
 
+#: A run whose controller gave no plan of its own (every solve failed, or it raised) in this many samples from
+#: the start is stopped: what it would go on to measure is the fallback chain, not the controller.
+STALLED_SAMPLES = 10
 #: The abort reason while the log writer's own report is not known yet (:func:`log_failure`).
 LOG_STOPPED = "the log writer stopped"
 #: What a full disk (or a file size limit, or a quota) says.
@@ -156,6 +159,7 @@ def run(
             trace, reason, wall = _fly(setup, n, start_pose, recorder, progress, stop, compiled)
         if reason == LOG_STOPPED:
             reason = log_failure(recorder)
+
         def summary_of(reason: str | None) -> Summary:
             return summarize(
                 sc, plant, trace, reason=reason, inflation=setup.inflation, setup_time=setup_time, wall_time=wall
@@ -184,6 +188,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     noisy = bool(np.any(sigma > 0))
     reason = None
     completed = i = 0  # samples and physics steps completed
+    never_ok = True  # no sample so far had a plan of the controller's own
     wall_start = time.perf_counter()
     try:
         for k in range(n):
@@ -237,6 +242,10 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
                 if not np.all(np.isfinite(tr.ctrl[i])):  # its controls, written before the step
                     raise _Abort(f"non-finite control from the DFL law in {step} (MuJoCo warning {', '.join(bad)})")
                 raise _Abort(f"MuJoCo warning {', '.join(bad)} in {step} (simulation invalid)")
+            never_ok = never_ok and not plan.ok
+            if never_ok and completed >= STALLED_SAMPLES:
+                raise _Abort(f"no plan of the controller's own in its first {completed} samples (its status: "
+                             f"{plan.status}): the run stopped, it would measure the fallback chain alone")  # fmt: skip
             if progress is not None:
                 progress(k + 1, n)
     except (SingularDecouplingError, _Abort) as err:
