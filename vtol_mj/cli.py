@@ -281,32 +281,73 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
 
 
 def _cmd_replay(args) -> int:
+    import stat
+
     from .io.reader import LogError, read_log, summary_from_log
-    from .io.rerun import write_rrd
+    from .io.rerun import RrdFile
+    from .sim.scenario import ScenarioError
 
     try:
         log = read_log(args.log)
-    except (LogError, ValueError) as err:
+    except LogError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    if log.salvaged:
-        print(f"vtol-mj: warning: {args.log} has no footer (its run did not finish writing it): salvaged "
-              f"{len(log.trace.t)} samples up to its last complete chunk", file=sys.stderr)  # fmt: skip
     target = Path(args.output) if args.output else Path(args.log).with_suffix(".rrd")
-    if args.output or not args.summary:
+    writes = args.output or not args.summary
+    if writes:
+        # The recording is written beside its target and renamed onto it (rerun.RrdFile): the target may
+        # only be a regular file, never the log itself, and one that exists is replaced only with --force.
+        subject = f"-o: {target}" if args.output else f"replay would write the recording to {target}, which"
+        elsewhere = "" if args.output else ": give -o FILE to write it elsewhere"
+        force = ": add --force to overwrite it" + ("" if args.output else ", or -o FILE to write it elsewhere")
+        why: str | None = None
+        try:
+            st = os.stat(target) if target.parent.is_dir() else None
+            itself = st is not None and os.path.samestat(st, os.stat(args.log))
+        except FileNotFoundError:
+            st, itself = None, False
+        except OSError as err:
+            st, itself, why = None, False, f"{subject}: cannot be checked ({err.strerror})"
         if not target.parent.is_dir():
-            print(f"vtol-mj: -o: folder {target.parent} does not exist", file=sys.stderr)
+            why = f"-o: folder {target.parent} does not exist"
+        elif itself:
+            why = f"{subject} is the log itself{elsewhere}"
+        elif st is not None and not stat.S_ISREG(st.st_mode):
+            why = f"{subject} is not a regular file (a directory, device, FIFO or socket){elsewhere}"
+        elif st is not None and not args.force:
+            why = f"{subject} exists{force}"
+        if why is None:  # a folder one cannot write in (Rerun's error would come with a second line)
+            try:
+                fd, probe = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+                os.close(fd)
+                os.unlink(probe)
+            except OSError as err:
+                why = f"{'-o: ' if args.output else ''}cannot write in {target.parent} ({err.strerror})"
+        if why:
+            print(f"vtol-mj: {why}", file=sys.stderr)
             return 2
-        if target.exists() and not args.force:
-            print(f"vtol-mj: -o: {target} exists (use --force to overwrite it)", file=sys.stderr)
+    try:
+        summary = summary_from_log(log).as_dict() if args.summary else None
+    except (LogError, ScenarioError) as err:
+        print(f"vtol-mj: {args.log}: {err}", file=sys.stderr)
+        return 2
+    if writes:
+        rrd = RrdFile(log.begin, target)
+        try:
+            rrd.finish(log.trace)
+        except (OSError, RuntimeError) as err:  # Rerun's file sink raises RuntimeError for what open() would
+            rrd.discard()
+            reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err).splitlines()[0]
+            print(f"vtol-mj: {'-o: ' if args.output else ''}cannot write {target}: {reason}", file=sys.stderr)
             return 2
-    if args.summary:
-        print(json.dumps(summary_from_log(log).as_dict(), indent=2))
-        if not args.output:
-            return 0
-    write_rrd(log.begin, log.trace, target)
-    if not args.summary:
-        print(f"wrote {target} ({len(log.trace.t)} samples, {len(log.trace.t_physics)} physics steps)")
+    n = len(log.trace.t)
+    if log.damage:  # said once the replay has succeeded: a refusal is the one line then
+        read = f"salvaged the {n} samples before it" if log.salvaged else f"all {n} samples were read"
+        print(f"vtol-mj: warning: {args.log}: {log.damage}; {read}", file=sys.stderr)
+    if summary is not None:
+        print(json.dumps(summary, indent=2))
+    elif writes:
+        print(f"wrote {target} ({n} samples, {len(log.trace.t_physics)} physics steps)")
     return 0
 
 

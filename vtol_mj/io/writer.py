@@ -65,8 +65,9 @@ class _McapFile:
 
         self._file = open(path, "wb")
         # 256 KiB chunks (not the library's 1 MiB): a log cut short (a full disk, a killed writer) loses at
-        # most its last chunk, about a second of simulation, in salvage mode (vtol_mj.io.reader).
-        self.w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
+        # most its last chunk, about a second of simulation, in salvage mode (vtol_mj.io.reader). The data
+        # section's CRC covers what the chunks' CRCs do not: the metadata (the configuration) and the headers.
+        self.w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES, enable_data_crcs=True)
         self.w.start(profile="", library="vtol-mj")
         self._pose_msg = PoseInFrame(frame_id=FRAME)
         self._SceneUpdate = SceneUpdate
