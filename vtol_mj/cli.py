@@ -27,12 +27,16 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _write_json(path: Path, data) -> None:
-    """Write JSON atomically (temp file + rename): never a half-written file, no temporary left on
-    failure (a full disk); mode 0644 like the logs."""
+    """Write strict JSON (a non-finite float as null, never ``Infinity`` or ``NaN``) atomically (temp
+    file + rename): never a half-written file, no temporary left on failure (a full disk); mode 0644
+    like the logs."""
+    from .io.channels import plain
+
+    text = json.dumps(plain(data), indent=2, allow_nan=False)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
+            f.write(text)
             f.write("\n")
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)

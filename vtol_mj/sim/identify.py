@@ -17,6 +17,10 @@ body's subtree):
 A vehicle the cascade cannot fly is refused with :class:`VehicleError` (one line): an actuator that
 pushes sideways or is not a force actuator, joints inside the airframe, or actuators that do not
 span thrust plus three independent torques (rank of ``B`` below 4).
+
+An actuator's control is limited as MuJoCo limits it (``actuator_ctrllimited``; unlimited: +-inf).
+MuJoCo (``autolimits``) leaves unlimited an actuator whose ``ctrlrange`` is empty, ``lo >= hi``:
+``0 0``, its default, means no range, but any other empty range is a mistake in the file and refused.
 """
 
 from __future__ import annotations
@@ -153,6 +157,14 @@ def identify(m: mujoco.MjModel, d: mujoco.MjData, root: int, name: str, source: 
     actuators = tuple((m.actuator(i).name or str(i)).removeprefix(m.body(root).name) for i in range(m.nu))
     check_rank(list(actuators), B)
     limited = m.actuator_ctrllimited.astype(bool)
+    lo, hi = m.actuator_ctrlrange.T
+    empty = np.flatnonzero(~limited & (lo >= hi) & ((lo != 0) | (hi != 0)))
+    if len(empty):
+        i = empty[0]
+        raise VehicleError(
+            f"actuator {actuators[i]!r}: ctrlrange {lo[i]:g} {hi[i]:g} is empty (lo >= hi), which MuJoCo takes as no "
+            f"limit: give lo < hi, or no ctrlrange for an unlimited actuator"
+        )
     ranges = np.where(limited[:, None], m.actuator_ctrlrange, [-np.inf, np.inf])
     vehicle = Vehicle(
         name=name,

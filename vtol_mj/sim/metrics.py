@@ -143,6 +143,7 @@ def summarize(
     wrench = vehicle.wrench(np.clip(applied, lo, hi))  # what MuJoCo applied (it clamps to ctrlrange)
     torques = np.abs(wrench[:, 1:])
     limit = np.maximum(np.abs(lo), np.abs(hi))
+    limit[~np.isfinite(limit)] = np.nan  # an unlimited actuator has no fraction of a limit (None, not 0)
     fraction = np.abs(applied).max(axis=0) / limit if len(applied) else np.full(len(lo), np.nan)
     bounds = agility(vehicle, c.acc_max, c.snap_max, c.yaw_acc_max)
     if reason is not None:

@@ -2,7 +2,12 @@
 
 Every field is typed and checked; unknown keys are rejected with a "did you
 mean" hint. Any problem raises :class:`ScenarioError` with one line naming
-``file: field``, which the CLI prints and exits 2 on.
+``file: field``, which the CLI prints and exits 2 on. The types are strict: an
+integer field takes a TOML integer, a float field an integer or a float, a
+boolean only ``true``/``false``, a string only a string (``seed = true`` or
+``horizon = "20"`` are refused, not converted). Positions and radii lie within
+:data:`ARENA`, and the rates, weights and variances whose absurd values overflow
+the numerics are bounded where they do.
 """
 
 from __future__ import annotations
@@ -15,7 +20,16 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    Strict,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from ..control import registry
 from ..control.options import FastPath
@@ -28,10 +42,35 @@ from .vehicles import PRESETS
 __all__ = ["ScenarioError"]
 
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], Field()]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+#: Largest |coordinate| and radius [m] of a scenario's positions (start, goal, obstacles, bounds, floor):
+#: squared distances overflow near 1e154 m (an obstacle at 1e300 m wrote Infinity into summary.json).
+ARENA = 1e6
+#: Largest weight, rate bound, variance and density: where 1e300 overflowed (the LQR's DARE, the
+#: envelope's squared accelerations, the filter's noise covariance, MuJoCo's drag), 1e6 runs clean.
+LARGE = 1e6
+
+
+def _python_scalar(value: Any) -> Any:
+    """A NumPy scalar as Python's (the Python API may pass ``np.int64``): still no bool for an integer."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
+#: An integer: a TOML (or Python, or NumPy) integer, never a bool, a float or a string.
+Int = Annotated[int, BeforeValidator(_python_scalar), Strict()]
+Bool = Annotated[bool, Strict()]
+Text = Annotated[str, Strict(), Field(min_length=1)]
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+Positive = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Strict(), Field(ge=0, allow_inf_nan=False)]
+Coordinate = Annotated[float, Strict(), Field(ge=-ARENA, le=ARENA, allow_inf_nan=False)]
+Vec3 = Annotated[tuple[Coordinate, Coordinate, Coordinate], Field()]
+Force3 = Annotated[tuple[FiniteFloat, FiniteFloat, FiniteFloat], Field()]
+Radius = Annotated[float, Strict(), Field(gt=0, le=ARENA, allow_inf_nan=False)]
+#: A weight, a bound on a rate, a variance: 0 (or ``lo``) up to :data:`LARGE`.
+Bounded = Annotated[float, Strict(), Field(ge=0, le=LARGE, allow_inf_nan=False)]
+PositiveBounded = Annotated[float, Strict(), Field(gt=0, le=LARGE, allow_inf_nan=False)]
+#: The weight on a chain's first state (position, yaw): the DARE needs it; below 1e-6 it failed.
+LeadWeight = Annotated[float, Strict(), Field(ge=1e-6, le=LARGE, allow_inf_nan=False)]
 
 
 class _Section(BaseModel):
@@ -43,8 +82,8 @@ class Vehicle(_Section):
     relative to the scenario file; ``body`` names its free body when it has several)."""
 
     preset: Literal[tuple(PRESETS)] | None = None  # type: ignore[valid-type]
-    mjcf: Annotated[str, Field(min_length=1)] | None = None
-    body: Annotated[str, Field(min_length=1)] | None = None
+    mjcf: Text | None = None
+    body: Text | None = None
 
     @model_validator(mode="after")
     def _one_source(self):
@@ -72,7 +111,7 @@ class Goal(Pose):
 
 class Obstacle(_Section):
     center: Vec3
-    radius: Positive
+    radius: Radius
 
 
 class Controller(_Section):
@@ -81,45 +120,47 @@ class Controller(_Section):
     safety: Literal["cbf", "ed"] = "cbf"
     #: osqp / ipopt: the cascade's MPC backends; cbf-qp, nmpc: the baselines; or a user's controller,
     #: "module:Class" or an entry-point name (vtol_mj.control.registry).
-    solver: Annotated[str, Field(min_length=1)] = "osqp"
-    horizon: Annotated[int, Field(ge=1, le=500)] = 20
-    gamma: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
-    dt: Positive = 0.05
-    inflate: bool = True
-    q_chain: tuple[NonNegative, NonNegative, NonNegative, NonNegative] = (1.0, 1.0, 0.2, 0.01)
-    q_yaw: tuple[NonNegative, NonNegative] = (1.0, 0.5)
-    r: tuple[Positive, Positive] = (0.01, 0.1)
+    solver: Text = "osqp"
+    horizon: Annotated[Int, Field(ge=1, le=500)] = 20
+    gamma: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
+    #: The sample period [s], at most a second.
+    dt: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.05
+    inflate: Bool = True
+    q_chain: tuple[LeadWeight, Bounded, Bounded, Bounded] = (1.0, 1.0, 0.2, 0.01)
+    q_yaw: tuple[LeadWeight, Bounded] = (1.0, 0.5)
+    r: tuple[PositiveBounded, PositiveBounded] = (0.01, 0.1)
     #: Bounds on |snap| [m/s^4] and |yaw acceleration| [rad/s^2] (the chains' input v); default:
     #: derived from the vehicle's actuators (vtol_mj.model.envelope; README: motor limits).
-    snap_max: Positive | None = None
-    yaw_acc_max: Positive | None = None
+    snap_max: PositiveBounded | None = None
+    yaw_acc_max: PositiveBounded | None = None
     position_min: Vec3 = (-50.0, -50.0, -50.0)
     position_max: Vec3 = (50.0, 50.0, 50.0)
     #: Bound on |x, y, z acceleration| [m/s^2] (z3, z7, z11): keeps the tilt below pi/2 and the
     #: thrust positive (Assumption 2). A very large value gives the paper's formulation. Default:
     #: derived from the vehicle's actuators, at most 6 (vtol_mj.model.envelope).
-    acc_max: tuple[Positive, Positive, Positive] | None = None
+    acc_max: tuple[PositiveBounded, PositiveBounded, PositiveBounded] | None = None
     yaw_min: FiniteFloat = -2 * math.pi
     yaw_max: FiniteFloat = 2 * math.pi
     slack_penalty: Positive = 1e6
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
-    terminal_horizon: Annotated[int, Field(ge=0, le=500)] = 0
+    terminal_horizon: Annotated[Int, Field(ge=0, le=500)] = 0
     #: Noise-aware tightening: the constrained spheres grow by ``noise_margin * sigma_position`` [m]
-    #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]).
-    noise_margin: NonNegative = 0.0
+    #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]);
+    #: at most 1e3, so that the growth stays within the arena.
+    noise_margin: Annotated[float, Strict(), Field(ge=0, le=1e3, allow_inf_nan=False)] = 0.0
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. Default: the vehicle's
     #: bounding radius less its hull's (vtol_mj.sim.build.max_slack_for; README: the slack rule).
-    max_slack: Annotated[float, Field(gt=0)] | None = None
+    max_slack: Annotated[float, Strict(), Field(gt=0)] | None = None
     #: The fast path (solver = "osqp"): the QP library of each convexification, the cap on
     #: convexification iterations per sample, the wall-time budget of a sample's iterations [s]
     #: (default none: a cut depends on the machine, and a run's path would too), and whether a plan
     #: that fails the exact check is re-solved on IPOPT inside the loop
     #: (vtol_mj.control.options.FastPath; README: performance).
     qp_solver: Literal["daqp", "osqp"] = FastPath.qp_solver  # type: ignore[assignment]
-    scp_iterations: Annotated[int, Field(ge=1, le=50)] = FastPath.scp_iterations
-    time_budget: Annotated[float, Field(gt=0)] = FastPath.time_budget
-    exact_fallback: bool = FastPath.exact_fallback
+    scp_iterations: Annotated[Int, Field(ge=1, le=50)] = FastPath.scp_iterations
+    time_budget: Annotated[float, Strict(), Field(gt=0)] = FastPath.time_budget
+    exact_fallback: Bool = FastPath.exact_fallback
     #: The NLP solver of the nmpc baseline: fatrop (structure exploiting, the faster one here: README,
     #: performance) or ipopt.
     nlp_solver: Literal["fatrop", "ipopt"] = "fatrop"
@@ -128,8 +169,6 @@ class Controller(_Section):
     def _bounds_ordered(self):
         if any(lo >= hi for lo, hi in zip(self.position_min, self.position_max)) or self.yaw_min >= self.yaw_max:
             raise ValueError("position_min/yaw_min must be below position_max/yaw_max")
-        if self.q_chain[0] <= 0:
-            raise ValueError("q_chain[0] (position weight) must be > 0")
         return self
 
     def fast_path(self) -> FastPath:
@@ -146,14 +185,15 @@ class Controller(_Section):
 
 class Noise(_Section):
     """Gaussian feedback noise on the 12 states the MPC reads: ``variance`` on all of them, or per
-    signal group where given (position [m^2], attitude [rad^2], velocity [(m/s)^2], rates [(rad/s)^2])."""
+    signal group where given (position [m^2], attitude [rad^2], velocity [(m/s)^2], rates [(rad/s)^2]),
+    each at most :data:`LARGE`."""
 
-    variance: NonNegative = 0.0
-    position: NonNegative | None = None
-    attitude: NonNegative | None = None
-    velocity: NonNegative | None = None
-    rates: NonNegative | None = None
-    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    variance: Bounded = 0.0
+    position: Bounded | None = None
+    attitude: Bounded | None = None
+    velocity: Bounded | None = None
+    rates: Bounded | None = None
+    seed: Annotated[Int, Field(ge=0, lt=2**63)] = 0
 
     def variances(self) -> np.ndarray:
         """Per-state variances (12,) in the plant's state order ``[p, eta, v, omega]``."""
@@ -168,25 +208,25 @@ class Estimator(_Section):
 
     kind: Literal["none", "kalman"] = "none"
     #: Unmodelled snap of the x, y, z chains [m/s^4] and yaw acceleration [rad/s^2], standard deviations.
-    process_std: tuple[Positive, Positive, Positive, Positive] = (1.0, 1.0, 1.0, 1.0)
+    process_std: tuple[PositiveBounded, PositiveBounded, PositiveBounded, PositiveBounded] = (1.0, 1.0, 1.0, 1.0)
 
 
 class Disturbance(_Section):
     """Plant-side disturbances and model mismatch: MuJoCo has them, the controller's model does not."""
 
     #: Constant force on the vehicle in the world frame [N].
-    wind_force: Vec3 = (0.0, 0.0, 0.0)
+    wind_force: Force3 = (0.0, 0.0, 0.0)
     #: Gusts: on each world axis ``gust_amplitude * sin(2 pi t / gust_period + phase)`` [N], phases
     #: drawn from ``noise.seed``.
     gust_amplitude: NonNegative = 0.0
     gust_period: Positive = 2.0
     #: Plant mass and inertia relative to the preset the controller uses [%].
-    mass_error_percent: Annotated[float, Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
-    inertia_error_percent: Annotated[float, Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
+    mass_error_percent: Annotated[float, Strict(), Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
+    inertia_error_percent: Annotated[float, Strict(), Field(gt=-90, le=200, allow_inf_nan=False)] = 0.0
     #: First-order lag of all four actuators, ``act_dot = (ctrl - act) / motor_tau`` [s]; 0 = none.
-    motor_tau: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    motor_tau: Annotated[float, Strict(), Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
     #: The MPC reads the state of this many physics steps ago (the DFL law reads the current one).
-    sensing_delay_steps: Annotated[int, Field(ge=0, le=10000)] = 0
+    sensing_delay_steps: Annotated[Int, Field(ge=0, le=10000)] = 0
 
 
 class Physics(_Section):
@@ -194,10 +234,10 @@ class Physics(_Section):
     replaced, and the summary says so); the air's ``density`` [kg/m^3] and ``viscosity`` [Pa s] (MuJoCo's
     fluid drag) are the vehicle file's ``<option>`` unless given here."""
 
-    timestep: Annotated[float, Field(gt=0, le=0.05, allow_inf_nan=False)] = 0.002
-    floor_height: FiniteFloat | None = None
-    density: NonNegative | None = None
-    viscosity: NonNegative | None = None
+    timestep: Annotated[float, Strict(), Field(gt=0, le=0.05, allow_inf_nan=False)] = 0.002
+    floor_height: Coordinate | None = None
+    density: Bounded | None = None
+    viscosity: Bounded | None = None
 
 
 #: Largest scenario file read [bytes]: a scenario is a few kB; anything larger is not one.
@@ -205,7 +245,7 @@ MAX_FILE_BYTES = 4 << 20
 
 
 class Scenario(_Section):
-    name: Annotated[str, Field(min_length=1, max_length=100)]
+    name: Annotated[str, Strict(), Field(min_length=1, max_length=100)]
     duration: Positive
     vehicle: Vehicle = Vehicle()
     start: Pose
@@ -353,13 +393,15 @@ def load_scenario(path: str | Path) -> Scenario:
             f"{path}: {path.stat().st_size} bytes: larger than a scenario ({MAX_FILE_BYTES >> 20} MB at most)"
         )
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a byte-order mark (Windows editors write one) dropped
     except (OSError, UnicodeDecodeError) as err:
         raise ScenarioError(f"{path}: cannot read: {getattr(err, 'strerror', None) or err}") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: invalid TOML: {err}") from None
+    except RecursionError:  # tomllib nests by recursion
+        raise ScenarioError(f"{path}: invalid TOML: arrays or tables nested too deeply") from None
     for private in ("source_text", "source_dir"):
         if private in data:
             raise ScenarioError(f"{path}: {private}: unknown key")

@@ -5,8 +5,11 @@ one). The vehicle's free joint is moved from its free body onto the attachment f
 allows free joints only on top-level bodies, and the body is put at the frame's origin and axes, so
 that the free joint's pose is the body's own (as in a model of the vehicle file alone). What else
 the vehicle file's worldbody holds besides that body (other bodies, geoms, sites) and its keyframes
-are left out. The harness sets the timestep and the RK4 integrator; the air's density and viscosity
-are the vehicle file's ``<option>`` unless the scenario gives them. The vehicle
+are left out. The physics is the harness's: its timestep, the RK4 integrator and gravity
+``-GRAVITY e3``, and MuJoCo's defaults for every other ``<option>``, ``<flag>`` and ``<size>``
+attribute; those the vehicle file set are replaced, and the summary names each one
+(``physics_settings.replaced_from_vehicle_file``). Only the air's density and viscosity are the
+vehicle file's ``<option>`` unless the scenario gives them. The vehicle
 (:class:`~vtol_mj.model.vehicle.Vehicle`) is identified from the compiled scene
 (:mod:`vtol_mj.sim.identify`).
 """
@@ -30,9 +33,10 @@ from .identify import VehicleError, identify, reference_data, subtree
 from .vehicles import VehicleFile, load, reason_of
 
 PREFIX = "quadrotor"
-#: The vehicle file's ``<option>`` attributes the harness replaces (the summary names those a file set).
-HARNESS_OPTIONS = ("timestep", "integrator")
-#: Its fluid attributes, kept unless the scenario gives them.
+#: The vehicle file's only ``<option>`` attributes kept (unless the scenario gives them): the air. Its
+#: timestep, integrator and gravity are replaced by the harness's, every other ``<option>``,
+#: ``<option><flag>`` and ``<size>`` attribute by MuJoCo's default (the arena sets none), and the
+#: summary names each one the file set.
 FLUID_OPTIONS = ("density", "viscosity")
 
 
@@ -66,9 +70,26 @@ class Scene:
 POSE_ATTRIBUTES = ("pos", "quat", "axisangle", "xyaxes", "zaxis", "euler")
 
 
-def _detach(quad: mjcf.RootElement, body_name: str) -> dict[str, Any]:
+def _take(element) -> dict[str, Any]:
+    """The attributes ``element`` sets, cleared from it."""
+    given = element.get_attributes()
+    for a in given:
+        setattr(element, a, None)
+    return given
+
+
+def _mjcf_text(value: Any) -> str:
+    """An attribute's value as MJCF writes it (arrays space-separated)."""
+    return " ".join(str(v) for v in np.ravel(value)) if isinstance(value, np.ndarray) else str(value)
+
+
+def _detach(quad: mjcf.RootElement, body_name: str) -> tuple[dict[str, Any], dict[str, str]]:
     """Leave the vehicle's free body only (joint removed: the frame gets it), at the frame's origin and
-    axes, drop keyframes, and take the file's ``<option>`` out (returned: the arena sets the options).
+    axes, drop keyframes, and take the file's physics settings out: its ``<option>`` (the fluid ones
+    returned, to be kept unless the scenario gives them), every ``<flag>`` and ``<size>`` attribute (the
+    rest returned as MJCF text, ``flag.NAME`` and ``size.NAME``, for the summary: the arena's values or
+    MuJoCo's defaults replace them). The file's headlight is the arena's too (rendering only, never
+    reported).
 
     The body's pose in the file's world (Menagerie's vehicles sit at ``pos="0 0 0.1"``) is where a
     viewer first shows it, nothing more: clearing it puts the free joint on the body's own frame, so
@@ -84,10 +105,13 @@ def _detach(quad: mjcf.RootElement, body_name: str) -> dict[str, Any]:
         setattr(body, attribute, None)
     for key in quad.keyframe.all_children():
         key.remove()
-    given = {a: getattr(quad.option, a) for a in (*HARNESS_OPTIONS, *FLUID_OPTIONS)}
-    for a in given:
-        setattr(quad.option, a, None)
-    return {a: v for a, v in given.items() if v is not None}
+    quad.visual.headlight.ambient = None
+    options = _take(quad.option)
+    fluid = {a: options.pop(a) for a in FLUID_OPTIONS if a in options}
+    replaced = {a: _mjcf_text(v) for a, v in options.items()}
+    for prefix, element in (("flag", quad.option.flag), ("size", quad.size)):
+        replaced.update({f"{prefix}.{a}": _mjcf_text(v) for a, v in _take(element).items()})
+    return fluid, replaced
 
 
 def compose(
@@ -112,7 +136,7 @@ def compose(
     if motor_tau > 0:
         for act in quad.actuator.all_children():
             act.dyntype, act.dynprm = "filter", [motor_tau]
-    file_options = _detach(quad, body_name)
+    file_fluid, replaced = _detach(quad, body_name)
 
     arena = mjcf.RootElement(model="arena")
     arena.option.timestep = timestep
@@ -121,7 +145,7 @@ def compose(
     fluid = {"density": density, "viscosity": viscosity}
     for a in FLUID_OPTIONS:
         if fluid[a] is None:
-            fluid[a] = float(file_options.get(a, 0.0))
+            fluid[a] = float(file_fluid.get(a, 0.0))
         setattr(arena.option, a, fluid[a])
     arena.visual.headlight.ambient = [0.4, 0.4, 0.4]
     arena.worldbody.add("light", name="sun", pos=[0, 0, 20], dir=[0, 0, -1], directional=True)
@@ -140,9 +164,12 @@ def compose(
             contype=1,
             conaffinity=1,
         )
-    frame = arena.worldbody.attach(quad)
-    frame.add("freejoint", name="root")
     label = f"vehicle.mjcf: {source.path}"
+    try:
+        frame = arena.worldbody.attach(quad)
+    except Exception as err:  # dm_control: a setting of the file's that conflicts with the arena's
+        raise VehicleError(f"{label}: cannot attach it to the arena ({reason_of(err)})") from None
+    frame.add("freejoint", name="root")
     try:
         physics = mjcf.Physics.from_mjcf_model(arena)
     except Exception as err:  # MuJoCo's compiler: a missing mesh or texture, a bad attribute
@@ -175,12 +202,7 @@ def compose(
         }
         for g in vehicle_geoms
     ]
-    settings = {
-        "timestep": timestep,
-        "integrator": "RK4",
-        **fluid,
-        "replaced_from_vehicle_file": {a: str(v) for a, v in file_options.items() if a in HARNESS_OPTIONS},
-    }
+    settings = {"timestep": timestep, "integrator": "RK4", **fluid, "replaced_from_vehicle_file": replaced}
     return Scene(
         arena, physics, vehicle, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), root,
         tuple(bodies), reach[core], settings, shapes,

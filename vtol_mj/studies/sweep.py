@@ -72,6 +72,12 @@ def _value(text: str) -> Any:
         return text
 
 
+def _number(value: Any) -> Any:
+    """A grid word ``inf``, ``-inf`` or ``nan`` as the float it names (JSON has no word for them; the grid,
+    its hashes and rows keep the word); any other value as it is."""
+    return float(value) if isinstance(value, str) and value.strip().lower().lstrip("+-") in ("inf", "nan") else value
+
+
 def parse_seeds(spec: str) -> range:
     """``"A:B"`` -> ``range(A, B)`` (half-open); ``"S"`` -> ``range(S, S + 1)``."""
     a, sep, b = spec.partition(":")
@@ -100,7 +106,7 @@ def scenario_for(base: Scenario, config: dict[str, Any], seed: int) -> Scenario:
     data = base.model_dump(mode="json")
     for field, value in config.items():
         try:
-            set_field(data, field, value)
+            set_field(data, field, _number(value))
         except ScenarioError as err:
             raise ScenarioError(f"--grid: {err}") from None
     data["noise"]["seed"] = seed
