@@ -256,3 +256,20 @@ def test_six_rotors_go_through_the_pseudo_inverse(tmp_path):
     s = vtol_mj.run(sc).summary
     assert s.outcome == "reached" and s.saturated_steps == 0 and s.max_prediction_error < 1e-4
     assert len(s.max_actuator_fraction) == 6
+
+
+def test_settings_a_vehicle_file_shares_with_the_harness_are_not_called_replaced(tmp_path):
+    """The probe: a file with integrator="RK4" was told "the vehicle file's integrator RK4 replaced". What the file
+    sets to the harness's own value (its timestep, RK4, its gravity) is not named; what differs is."""
+    text = MENAGERIE_STYLE.read_text()
+    same = text.replace('<option timestep="0.01"', '<option timestep="0.002" integrator="RK4" gravity="0 0 -9.81"')
+    (tmp_path / "same.xml").write_text(same)
+    assert (
+        compose(user_file("same.xml", None, str(tmp_path)), NONE, timestep=0.002).physics_settings[
+            "replaced_from_vehicle_file"
+        ]
+        == {}
+    )
+    (tmp_path / "other.xml").write_text(same.replace('integrator="RK4"', 'integrator="Euler"'))
+    settings = compose(user_file("other.xml", None, str(tmp_path)), NONE, timestep=0.002).physics_settings
+    assert settings["replaced_from_vehicle_file"] == {"integrator": "Euler"}

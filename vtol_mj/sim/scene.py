@@ -70,6 +70,10 @@ class Scene:
 POSE_ATTRIBUTES = ("pos", "quat", "axisangle", "xyaxes", "zaxis", "euler")
 
 
+#: The ``<option>`` attributes the harness sets itself (every other one is MuJoCo's default).
+HARNESS = ("timestep", "integrator", "gravity")
+
+
 def _take(element) -> dict[str, Any]:
     """The attributes ``element`` sets, cleared from it."""
     given = element.get_attributes()
@@ -142,6 +146,8 @@ def compose(
     arena.option.timestep = timestep
     arena.option.integrator = "RK4"
     arena.option.gravity = [0.0, 0.0, -GRAVITY]
+    # What the file sets to the harness's own value is not replaced (a Crazyflie's integrator="RK4").
+    replaced = {a: v for a, v in replaced.items() if a not in HARNESS or v != _mjcf_text(getattr(arena.option, a))}
     fluid = {"density": density, "viscosity": viscosity}
     for a in FLUID_OPTIONS:
         if fluid[a] is None:
