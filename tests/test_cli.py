@@ -108,3 +108,17 @@ def test_the_summary_names_the_method_that_flew(summary, solver, says, never):
     text = " ".join(" ".join(_summary_lines(dict(summary, solver=solver), [])).split())
     assert says in text
     assert not [word for word in never if word in text]
+
+
+def test_what_json_prints_is_strict_json(summary):
+    """``--json``, ``replay --summary``, ``bench --json``, the sweep's journal and aggregates: a non-finite number
+    is null, never ``Infinity`` or ``NaN`` (which JSON has not)."""
+    import json
+
+    from vtol_mj.cli import _json
+    from vtol_mj.studies.sweep import flatten
+
+    text = _json(dict(summary, max_constraint_violation=float("inf"), max_torque=[float("nan"), 1.0]))
+    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in JSON"))
+    assert data["max_constraint_violation"] is None and data["max_torque"] == [None, 1.0]
+    assert flatten({"a": [float("inf")]}) == {"a": "[null]"}

@@ -29,9 +29,7 @@ def _write_json(path: Path, data) -> None:
     """Write strict JSON (a non-finite float as null, never ``Infinity`` or ``NaN``) atomically (temp
     file + rename): never a half-written file, no temporary left on failure (a full disk); mode 0644
     like the logs."""
-    from .io.channels import plain
-
-    text = json.dumps(plain(data), indent=2, allow_nan=False)
+    text = _json(data)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
         with os.fdopen(fd, "w") as f:
@@ -42,6 +40,13 @@ def _write_json(path: Path, data) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _json(data) -> str:
+    """What ``--json`` prints: strict JSON (:func:`vtol_mj.io.channels.strict_json`), indented."""
+    from .io.channels import strict_json
+
+    return strict_json(data, indent=2)
 
 
 def _fmt(v, unit="", digits=3):
@@ -311,7 +316,7 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
     if recorder.error:
         print(f"vtol-mj: warning: the logs in {out} are incomplete: {recorder.error}", file=sys.stderr)
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(_json(summary))
     else:
         _print_summary(summary, out)
     if summary["controller_errors"]:
@@ -385,7 +390,7 @@ def _cmd_replay(args) -> int:
         read = f"salvaged the {n} samples before it" if log.salvaged else f"all {n} samples were read"
         print(f"vtol-mj: warning: {args.log}: {log.damage}; {read}", file=sys.stderr)
     if summary is not None:
-        print(json.dumps(summary, indent=2))
+        print(_json(summary))
     elif writes:
         print(f"wrote {target} ({n} samples, {len(log.trace.t_physics)} physics steps)")
     return 0
@@ -477,7 +482,7 @@ def _cmd_bench(args) -> int:
             bar.set_postfix_str(label)
 
         result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, extra=extra, progress=progress)
-    print(json.dumps(result, indent=2) if args.json else bench.table(result))
+    print(_json(result) if args.json else bench.table(result))
     missed = [f"{r['method']} N={r['horizon'] or '-'} obstacles={r['obstacles']} ({r['deadline_misses']})"
               for r in result["rows"] if r["deadline_misses"]]  # fmt: skip
     if args.check and missed:

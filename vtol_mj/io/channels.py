@@ -146,6 +146,14 @@ def plain(x):
     return x
 
 
+def strict_json(data: Any, **options: Any) -> str:
+    """``data`` as strict JSON text: a non-finite float is null (never ``NaN`` or ``Infinity``, which JSON has
+    not), arrays are lists (:func:`plain`); ``options`` as ``json.dumps`` takes them."""
+    import json
+
+    return json.dumps(plain(data), allow_nan=False, **options)
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(

@@ -8,7 +8,6 @@ reproduced it).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import asdict, dataclass, field
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..io.channels import strict_json
 from . import campaign, executor
 
 #: Distance from the straight start-goal line that counts as "deviating" [m].
@@ -520,7 +520,7 @@ def write(results: list[dict[str, Any]], scenario, inflation: float, out: Path, 
         "backends_agree": agree,
         "noise_campaign": summary,
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out / "report.json").write_text(strict_json(report, indent=2) + "\n")
     (out / "REPORT.md").write_text(_markdown(report, rows, solvers, inflation))
     return report
 

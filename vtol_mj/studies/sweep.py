@@ -31,6 +31,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from .. import __version__
+from ..io.channels import strict_json
 from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_field
 from . import executor
 
@@ -361,7 +362,7 @@ def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
         if isinstance(v, dict):
             out.update(flatten(v, f"{prefix}{k}."))
         else:
-            out[f"{prefix}{k}"] = json.dumps(v) if isinstance(v, list) else v
+            out[f"{prefix}{k}"] = strict_json(v) if isinstance(v, list) else v
     return out
 
 
@@ -392,7 +393,7 @@ class Journal:
         return list(rows.values())
 
     def append(self, row: dict[str, Any]) -> None:
-        self._file.write(json.dumps(row) + "\n")
+        self._file.write(strict_json(row) + "\n")
         self._file.flush()
 
     def close(self) -> None:
@@ -491,7 +492,7 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
 def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
     """``aggregate.json`` and ``aggregate.csv`` (written to temporary names, then renamed)."""
     tmp = out / ".aggregate.json.tmp"
-    tmp.write_text(json.dumps(table, indent=2) + "\n")
+    tmp.write_text(strict_json(table, indent=2) + "\n")
     tmp.replace(out / "aggregate.json")
     write_table(out / "aggregate.csv", table)
 
