@@ -16,7 +16,8 @@ is taken once two consecutive captures are identical, and the viewer's state is 
 The time panel is collapsed to its one-line bar, which still shows the current time, to leave room for the plots.
 
 Needs: rerun-sdk 0.46 (field numbers of its `viewer_control.proto`), `websockets`, and Chromium (`apt-get install
-chromium`, or the lighter `chromium-headless-shell`, whose chase view comes out inside the hull; or --chromium PATH). Software rendering is slow: it takes 20-40 s to load, then 15-60 s per screenshot.
+chromium`, or the lighter `chromium-headless-shell`, whose chase view comes out inside the hull; or --chromium
+PATH). Software rendering is slow: it takes 20-40 s to load, then 15-60 s per screenshot.
 """
 
 from __future__ import annotations
