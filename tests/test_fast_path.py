@@ -95,7 +95,7 @@ def test_deadline_misses_count_samples_longer_than_the_period(tmp_path):
         "            time.sleep(0.06)\n        return np.zeros(4)\n"
     )
     data = {**BASE_SCENARIO, "duration": 1.0, "obstacles": [], "controller": {"solver": "slow:Slow"}}
-    r = vtol_mj.run(from_dict(data, source_dir=str(tmp_path)))
+    r = vtol_mj.run(from_dict(data, source_dir=str(tmp_path)), trust_code=True)
     late = set(np.flatnonzero(r.trace.step_time > 0.05))
     assert {9, 19} <= late  # the slow samples, whatever else a loaded machine adds
     assert r.summary.deadline_misses == len(late) and r.summary.step_time_ms.max > 50.0
