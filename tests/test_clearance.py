@@ -99,7 +99,10 @@ def test_the_summarys_geometric_clearance_is_the_vehicle_files_own(tmp_path, nam
     assert len(poses) == s.physics_steps
     (obstacle,) = task["obstacles"]
     expected = _recomputed(_standalone(text, obstacle["center"], obstacle["radius"]), poses)
-    assert s.min_geometric_clearance == pytest.approx(expected, abs=1e-6)
+    # 0.1 mm: the same poses in two models whose geom poses agree to roundoff; mj_geomDistance between ellipsoids
+    # is iterative, and MuJoCo 3.2's (libccd) gave 5e-5 m apart here, its later versions 1e-9 (the defect was 1e-3
+    # to 4e-2 m).
+    assert s.min_geometric_clearance == pytest.approx(expected, abs=1e-4)
     assert s.min_geometric_clearance <= s.min_center_clearance
     assert expected < 1.0  # the flight passed near the obstacle: the comparison means something
     # replay --summary measures it from the log alike

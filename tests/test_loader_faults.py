@@ -223,7 +223,12 @@ def test_the_files_physics_settings_are_replaced_and_reported(tmp_path, plain_sc
     """Every <option> attribute but the air's, every <flag>, every <size>: MuJoCo runs with the harness's
     values (the same model as from the file without them), and physics_settings names each one."""
     snippet, reported = OPTIONS[case]
-    scene = _scene(_with_top(tmp_path, snippet))
+    try:
+        scene = _scene(_with_top(tmp_path, snippet))
+    except VehicleError as err:  # sleep_tolerance, actuatorgroupdisable: newer than the oldest dm_control allowed
+        if "is not a valid attribute" not in str(err):
+            raise
+        pytest.skip(f"{case}: not in this dm_control's MJCF schema ({err})")
     assert _options(scene.model) == _options(plain_scene.model)
     assert scene.model.nuserdata == plain_scene.model.nuserdata and scene.model.nkey == plain_scene.model.nkey
     replaced = scene.physics_settings["replaced_from_vehicle_file"]
@@ -261,7 +266,10 @@ def test_a_massless_vehicle_is_named_in_vtol_mjs_words(tmp_path):
     for mass in ('mass=".4"', 'mass=".2"', 'mass=".05"', 'mass=".12"'):
         text = text.replace(mass, 'mass="0"')
     (tmp_path / "v.xml").write_text(text)
-    _refused(tmp_path / "v.xml", "mass and inertia of moving bodies must be larger than mjMINVAL", "free body")
+    # MuJoCo's words differ by version: "mass and inertia of moving bodies must be larger than mjMINVAL" (3.3 on,
+    # the free body named), "body mass is too small, cannot compute center of mass ('quad')" (3.2).
+    message = _refused(tmp_path / "v.xml", "MuJoCo cannot compile it", "mass")
+    assert "free body" in message or "'quad'" in message, message
 
 
 # -- scenario types and bounds -------------------------------------------------------------------

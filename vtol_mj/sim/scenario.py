@@ -56,7 +56,7 @@ def _python_scalar(value: Any) -> Any:
 
 
 #: An integer: a TOML (or Python, or NumPy) integer, never a bool, a float or a string.
-Int = Annotated[int, BeforeValidator(_python_scalar), Strict()]
+Int = Annotated[int, Strict(), BeforeValidator(_python_scalar)]  # Strict first: pydantic 2.6 refuses it after
 Bool = Annotated[bool, Strict()]
 Text = Annotated[str, Strict(), Field(min_length=1)]
 FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
