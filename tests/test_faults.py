@@ -256,14 +256,24 @@ def test_bad_scenario_files_are_one_line(tmp_path, capsys, text, message):
 def test_concurrent_resumes_neither_double_nor_lose_rows(tmp_path):
     """A second sweep or `--resume` into a folder in use fails fast (the folder is locked); a journal with
     a row written twice (the old race) counts each task once."""
+    from vtol_mj.io.outdir import lock
+
     out = tmp_path / "S"
     args = ("sweep", str(PAPER), "--grid", "duration=1.5", "--seeds", "0:3", "--workers", "1", "--out", str(out))
     first = _start(*args)
     _wait_for(lambda: (out / "sweep.json").exists())
     second = _cli(*args, "--resume")
-    assert second.returncode == 2 and "in use by another vtol-mj process" in _one_line(second.stderr)
     first.communicate(timeout=600)
     assert first.returncode == 0
+    # The second may start after the first has finished (three short runs): then it resumed a whole sweep. The
+    # lock is checked for certain by holding it here, as a running sweep does.
+    assert second.returncode == 0 or "in use by another vtol-mj process" in _one_line(second.stderr)
+    held = lock(out)
+    try:
+        blocked = _cli(*args, "--resume")
+    finally:
+        os.close(held)
+    assert blocked.returncode == 2 and "in use by another vtol-mj process" in _one_line(blocked.stderr)
     journal = out / "runs.jsonl"
     lines = journal.read_text().splitlines()
     journal.write_text("\n".join([*lines, lines[0]]) + "\n")
