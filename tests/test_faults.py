@@ -302,7 +302,8 @@ def test_a_sweep_with_configurations_that_cannot_fly_exits_1(tmp_path):
     assert len(bad) == 1 and bad[0]["invalid"] == 2 and bad[0]["runs"] == 0
 
 
-def test_a_diverged_simulation_is_aborted_never_counted_safe(tmp_path):
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_diverged_simulation_is_aborted_never_counted_safe(tmp_path, compiled):
     """All masses 1e-9: MuJoCo warns and resets the state (the vehicle would jump back to its reference pose, far
     from the sphere). The run ends at that step, aborted with the warning named, the reset pose not recorded, and a
     sweep counts it failed."""
@@ -312,9 +313,9 @@ def test_a_diverged_simulation_is_aborted_never_counted_safe(tmp_path):
     (tmp_path / "tiny.xml").write_text(re.sub(r'mass="[.0-9]+"', 'mass="1e-9"', text))
     data = {"name": "tiny", "duration": 2.0, "vehicle": {"mjcf": "tiny.xml"}, "start": {"position": [7, 7, 0]},
             "goal": {"position": [0, 0, 0]}, "obstacles": [{"center": [3.5, 3.5, 0], "radius": 1.0}]}  # fmt: skip
-    result = vtol_mj.run(from_dict(data, source_dir=str(tmp_path)))
+    result = vtol_mj.run(from_dict(data, source_dir=str(tmp_path)), compiled=compiled)
     s = result.summary
-    assert s.outcome == "aborted" and "MuJoCo warning mjWARN_" in s.reason and s.physics_steps < 25
+    assert s.outcome == "aborted" and s.reason.startswith("MuJoCo warning mjWARN_") and s.physics_steps < 25
     np.testing.assert_allclose(result.trace.com_position, [[7, 7, 0]] * s.physics_steps, atol=1e-3)
     row = {"task": "t", "config": sweep.config_id({}), **sweep.flatten(s.as_dict())}
     (agg,) = sweep.aggregate([row], [{}])

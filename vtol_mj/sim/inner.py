@@ -61,12 +61,13 @@ class PythonSubsteps:
             except SingularDecouplingError as err:
                 return j, law, str(err)
             law += time.perf_counter() - t0
+            i = i0 + j
             plant.actuate(u)
+            tr.ctrl[i] = u  # before the step, as the compiled loop: a step MuJoCo warns about keeps its controls
             plant.step()
             if plant.warning_count() != warned:
                 return j, law, None
-            i = i0 + j
-            tr.t_physics[i], tr.pose[i], tr.ctrl[i] = plant.time, plant.pose(), u
+            tr.t_physics[i], tr.pose[i] = plant.time, plant.pose()
             self.velocity[i] = plant.qvel()
             tr.contacts[i] = plant.obstacle_contacts()
         return n, law, None
