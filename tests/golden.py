@@ -16,7 +16,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "golden" / "clearance.json"
 #: |clearance - golden| allowed [m]. A run is deterministic for a given build; across CPUs and
-#: library builds, floating point moves OSQP's ADMM iterates (stopping at 1e-6) and IPOPT's
+#: library builds, floating point moves the QP solvers' iterates (stopping at 1e-6) and IPOPT's
 #: Newton steps by far less than a millimetre of path. 1 cm stays far below the effects the
 #: suite must catch: gamma 0.1 -> 0.3 costs 0.35 m of clearance, dropping inflation 0.4 m.
 TOLERANCE = 0.01
@@ -26,21 +26,21 @@ METRICS = ("min_center_clearance", "min_geometric_clearance")
 #: gain moved seed 1's clearance by 2.2 cm, OSQP's eps 1e-6 -> 1e-7 moved seed 0's by 0.9 m. Their
 #: golden values are recorded for information and their safety (no contact, positive clearance, the
 #: outcome) is checked; the clearance *distribution* under noise is a campaign's to measure.
-SAMPLE_PATHS = ("paper-cbf-noise-s1-osqp", "paper-robust-s1-osqp")
+SAMPLE_PATHS = ("paper-cbf-noise-s1-rti", "paper-robust-s1-rti")
 
 #: case name -> (scenario file, overrides, slow)
 CASES: dict[str, tuple[str, dict, bool]] = {
-    "paper-cbf-osqp": ("paper.toml", {}, False),
-    "paper-cbf-ipopt": ("paper.toml", {"solver": "ipopt"}, True),
-    "paper-ed-osqp": ("paper-ed.toml", {}, False),
-    "paper-ed-ipopt": ("paper-ed.toml", {"solver": "ipopt"}, True),
-    "paper-cbf-N10-g0.05-osqp": ("paper.toml", {"horizon": 10, "gamma": 0.05}, False),
-    "paper-cbf-noise-s1-osqp": ("paper.toml", {"noise_var": 0.05, "seed": 1}, True),
-    "paper-robust-s1-osqp": ("paper-robust.toml", {"seed": 1}, True),
-    "offset-cbf-osqp": ("offset.toml", {}, False),
-    "multi-cbf-osqp": ("multi.toml", {}, False),
-    "multi-ed-osqp": ("multi.toml", {"safety": "ed"}, False),
-    "realistic-cbf-osqp": ("realistic.toml", {}, False),
+    "paper-cbf-rti": ("paper.toml", {}, False),
+    "paper-cbf-qcqp": ("paper.toml", {"solver": "qcqp"}, True),
+    "paper-ed-rti": ("paper-ed.toml", {}, False),
+    "paper-ed-qcqp": ("paper-ed.toml", {"solver": "qcqp"}, True),
+    "paper-cbf-N10-g0.05-rti": ("paper.toml", {"horizon": 10, "gamma": 0.05}, False),
+    "paper-cbf-noise-s1-rti": ("paper.toml", {"noise_var": 0.05, "seed": 1}, True),
+    "paper-robust-s1-rti": ("paper-robust.toml", {"seed": 1}, True),
+    "offset-cbf-rti": ("offset.toml", {}, False),
+    "multi-cbf-rti": ("multi.toml", {}, False),
+    "multi-ed-rti": ("multi.toml", {"safety": "ed"}, False),
+    "realistic-cbf-rti": ("realistic.toml", {}, False),
     "paper-cbf-qp": ("paper.toml", {"solver": "cbf-qp"}, False),
     "paper-cbf-nmpc": ("paper.toml", {"solver": "nmpc"}, False),
 }

@@ -18,7 +18,7 @@ from vtol_mj.sim.scenario import Scenario, ScenarioError, from_dict
 
 BASE = {
     **BASE_SCENARIO,
-    "controller": {"gamma": 0.1, "horizon": 20, "dt": 0.05, "safety": "cbf", "solver": "osqp"},
+    "controller": {"gamma": 0.1, "horizon": 20, "dt": 0.05, "safety": "cbf", "solver": "rti"},
     "noise": {"variance": 0.0, "seed": 0},
     "physics": {"timestep": 0.002},
 }
@@ -115,7 +115,7 @@ ARGS = st.lists(
             "x",
             "1e309",
             "cbf",
-            "ipopt",
+            "qcqp",
             "--bogus",
         ]
     ),

@@ -49,28 +49,28 @@ def _row(method, n, o, median, clearance):
 
 def test_ratios_are_taken_at_the_same_horizon_and_obstacle_count():
     rows = [
-        _row("osqp", 20, 1, 0.5, 0.80),
-        _row("ipopt", 20, 1, 10.0, 0.81),
+        _row("rti", 20, 1, 0.5, 0.80),
+        _row("qcqp", 20, 1, 10.0, 0.81),
         _row("nmpc", 20, 1, 50.0, 1.0),
-        _row("osqp", 40, 1, 1.0, 0.9),
-        _row("ipopt", 40, 1, 30.0, 0.9),
+        _row("rti", 40, 1, 1.0, 0.9),
+        _row("qcqp", 40, 1, 30.0, 0.9),
         _row("cbf-qp", None, 1, 0.25, 0.7),
-        _row("osqp", 20, 16, 2.0, 0.5),
+        _row("rti", 20, 16, 2.0, 0.5),
     ]
     bench.add_ratios(rows)
-    assert rows[0]["ratios"] == pytest.approx({"speedup_vs_ipopt": 20.0, "speedup_p99_vs_ipopt": 20.0,
-                                               "clearance_minus_ipopt": -0.01, "speedup_vs_nmpc": 100.0,
+    assert rows[0]["ratios"] == pytest.approx({"speedup_vs_qcqp": 20.0, "speedup_p99_vs_qcqp": 20.0,
+                                               "clearance_minus_qcqp": -0.01, "speedup_vs_nmpc": 100.0,
                                                "speedup_p99_vs_nmpc": 100.0, "clearance_minus_nmpc": -0.2})  # fmt: skip
-    assert rows[3]["ratios"] == pytest.approx({"speedup_vs_ipopt": 30.0, "speedup_p99_vs_ipopt": 30.0,
-                                               "clearance_minus_ipopt": 0.0})  # fmt: skip
-    assert rows[5]["ratios"]["speedup_vs_ipopt"] == pytest.approx(40.0)  # cbf-qp against N = 20
-    assert "speedup_vs_ipopt" not in rows[1]["ratios"] and rows[6]["ratios"] == {}
-    assert bench.growth(rows) == pytest.approx({"osqp_N40_over_N20": 2.0, "osqp_16obs_over_1obs": 4.0})
+    assert rows[3]["ratios"] == pytest.approx({"speedup_vs_qcqp": 30.0, "speedup_p99_vs_qcqp": 30.0,
+                                               "clearance_minus_qcqp": 0.0})  # fmt: skip
+    assert rows[5]["ratios"]["speedup_vs_qcqp"] == pytest.approx(40.0)  # cbf-qp against N = 20
+    assert "speedup_vs_qcqp" not in rows[1]["ratios"] and rows[6]["ratios"] == {}
+    assert bench.growth(rows) == pytest.approx({"rti_N40_over_N20": 2.0, "rti_16obs_over_1obs": 4.0})
 
 
 def test_one_real_row_and_the_table():
     short = with_overrides(PAPER, duration=1.0)
-    row = bench.measure(short, bench.Row("osqp", 10, 4))
+    row = bench.measure(short, bench.Row("rti", 10, 4))
     assert KEYS - {"ratios"} <= set(row) and row["obstacles"] == 4 and row["horizon"] == 10
     # A count, not a goal: deadline misses depend on the machine and its load (speed lives in the bench).
     assert row["qp_solver"] == "daqp" and 0 <= row["deadline_misses"] <= 20
@@ -88,13 +88,13 @@ def test_one_real_row_and_the_table():
         "recording": {"real_time_factor": 20.0, "wall_time_s": 1.0, "simulated_time_s": 20.0},
     }
     text = bench.table(result)
-    assert "| osqp | 10 | 4 |" in text and result["machine"]["cores"] >= 1 and "mujoco" in text
+    assert "| rti | 10 | 4 |" in text and result["machine"]["cores"] >= 1 and "mujoco" in text
     json.dumps(result)  # plain data
 
 
 def test_quick_set_holds_what_the_issue_names():
     rows = bench.rows_to_run(quick=True)
-    named = {("osqp", 20, 1, None), ("osqp", 20, 1, "osqp"), ("ipopt", 20, 1, None), ("nmpc", 20, 1, None),
+    named = {("rti", 20, 1, None), ("rti", 20, 1, "osqp"), ("qcqp", 20, 1, None), ("nmpc", 20, 1, None),
              ("nmpc", 20, 1, "ipopt")}  # fmt: skip
     assert named <= set(rows)
     full = bench.rows_to_run(quick=False)

@@ -8,6 +8,7 @@ import pytest
 
 import vtol_mj
 from vtol_mj.cli import WIDTH, _summary_lines, build_parser, main
+from vtol_mj.control.options import libraries
 from vtol_mj.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,7 +22,7 @@ def summary():
 
 def test_choices_are_in_the_usage_line_and_checked_first(capsys):
     usage = build_parser()._subparsers._group_actions[0].choices["run"].format_usage()  # type: ignore[union-attr]
-    assert "--safety {cbf,ed}" in usage and "--solver {osqp,ipopt,cbf-qp,nmpc,MODULE:CLASS}" in usage
+    assert "--safety {cbf,ed}" in usage and "--solver {rti,qcqp,cbf-qp,nmpc,MODULE:CLASS}" in usage
     with pytest.raises(SystemExit) as e:
         main(["run", str(PAPER), "--safety", "cbff"])
     assert e.value.code == 2
@@ -99,13 +100,15 @@ def test_a_list_that_ends_at_the_last_column_is_not_split_inside_an_entry(summar
 
 @pytest.mark.parametrize(
     "solver, says, never",
-    [("osqp", "MPC-CBF (the fast path", ()), ("ipopt", "MPC-CBF (the exact QCQP on IPOPT)", ()),
+    [("rti", "MPC-CBF (the fast path: real-time iteration of QPs on DAQP)", ()),
+     ("qcqp", "MPC-CBF (the exact QCQP on IPOPT)", ()),
      ("cbf-qp", "CBF-QP safety filter", ("MPC-", "max constraint violation", "max slack", "slack at")),
      ("mine:Ctl", "your controller mine:Ctl", ("MPC-", "N = 20", "max constraint violation", "failed solve")),
-     ("nmpc", "NMPC with the discrete CBF", ("linear model",))],
+     ("nmpc", "NMPC with the discrete CBF on the rigid body (baseline, on fatrop)", ("linear model",))],
 )  # fmt: skip
 def test_the_summary_names_the_method_that_flew(summary, solver, says, never):
-    text = " ".join(" ".join(_summary_lines(dict(summary, solver=solver), [])).split())
+    qp, nlp = libraries(solver, "daqp", "fatrop", False)
+    text = " ".join(" ".join(_summary_lines(dict(summary, solver=solver, qp_solver=qp, nlp_solver=nlp), [])).split())
     assert says in text
     assert not [word for word in never if word in text]
 

@@ -11,7 +11,7 @@ from test_mpc import problem
 import vtol_mj
 from vtol_mj.control import registry
 from vtol_mj.control.fallback import FallbackChain, at_rest, brake_gain, braked, rollout
-from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.control.rti import RtiMpc
 from vtol_mj.io.reader import read_log
 from vtol_mj.io.writer import McapRecorder
 from vtol_mj.model.problem import meets_constraints
@@ -28,7 +28,7 @@ class Failing:
     """A backend that solves with OSQP until ``fail_from`` solves have been made, then fails."""
 
     def __init__(self, pr, fail_from: int, slack: float = 0.0):
-        self.inner, self.fail_from, self.slack, self.calls = OsqpMpc(pr), fail_from, slack, 0
+        self.inner, self.fail_from, self.slack, self.calls = RtiMpc(pr), fail_from, slack, 0
         self.problem, self.N = pr, self.inner.N
 
     def warm_start(self, plan):
@@ -139,7 +139,7 @@ class Flaky(Failing):
 
 
 def test_a_flaky_solver_in_the_closed_loop_is_counted_and_logged(monkeypatch, tmp_path):
-    monkeypatch.setitem(registry.BACKENDS, "osqp", Flaky)
+    monkeypatch.setitem(registry.BACKENDS, "rti", Flaky)
     result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=10.0, recorder=McapRecorder(tmp_path, rrd=False))
     s = result.summary
     assert s.outcome != "aborted", s.reason
@@ -162,7 +162,7 @@ class Wild(Failing):
 
 
 def test_non_finite_control_aborts_with_a_reason(monkeypatch):
-    monkeypatch.setitem(registry.BACKENDS, "osqp", Wild)
+    monkeypatch.setitem(registry.BACKENDS, "rti", Wild)
     s = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=2.0).summary
     assert s.outcome == "aborted"
     # The step MuJoCo warned about (it zeroes a bad control) is not counted as flown.

@@ -9,7 +9,7 @@ import vtol_mj
 from vtol_mj.control import checked
 from vtol_mj.control.checked import CheckedMpc
 from vtol_mj.control.options import FastPath
-from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.control.rti import RtiMpc
 from vtol_mj.model.problem import MpcSettings, build_problem, cost, meets_constraints
 from vtol_mj.model.safety import Spheres
 from vtol_mj.model.state import Z_POSITION, goal_state
@@ -36,11 +36,12 @@ def _sequence(mpc, n, start):
 def test_daqp_and_osqp_solve_the_same_qps():
     """On the same states, with the safety rows active, the two QP solvers give plans that meet the
     exact constraints and agree to their tolerances (DAQP is exact at its active set, OSQP stops at
-    eps 1e-6): positions within 2 mm, costs within 1e-5 relative."""
+    eps 1e-6): positions within 2 mm, costs within 1e-5 relative. Up to 10 convexifications a sample, so
+    that both iterations converge: the comparison is of the QP libraries, not of a truncated iteration."""
     pr = _problem()
     start = goal_state([7.0, 6.0, 0.0], 0.0)
-    daqp = _sequence(OsqpMpc(pr, qp_solver="daqp"), 60, start)
-    mpc = OsqpMpc(pr, qp_solver="osqp")
+    daqp = _sequence(RtiMpc(pr, FastPath("daqp", scp_iterations=10)), 60, start)
+    mpc = RtiMpc(pr, FastPath("osqp", scp_iterations=10))
     active = 0
     for plan in daqp[::3]:
         ref = mpc.solve(plan.z[0], ORIGIN, ORIGIN[P])
@@ -58,9 +59,9 @@ def test_daqp_enforces_a_state_bound_the_relaxation_left_out():
     solved again with every row."""
     start = goal_state([7.0, 7.0, 0.0], 0.0)
     acc = [i + 2 for i in P]
-    free = _sequence(OsqpMpc(_problem(), qp_solver="daqp"), 40, start)
+    free = _sequence(RtiMpc(_problem()), 40, start)
     assert max(np.abs(p.z[1:, acc]).max() for p in free) > 1.5
-    bounded = _sequence(OsqpMpc(_problem(acc_max=(1.0, 1.0, 1.0)), qp_solver="daqp"), 40, start)
+    bounded = _sequence(RtiMpc(_problem(acc_max=(1.0, 1.0, 1.0))), 40, start)
     assert all(p.ok for p in bounded) and any(p.iterations > 0 for p in bounded)  # the safety rows were on
     assert max(np.abs(p.z[1:, acc]).max() for p in bounded) <= 1.0 + 1e-6
 
@@ -81,7 +82,7 @@ def test_a_plan_that_fails_the_exact_check(monkeypatch, exact_fallback):
 def test_the_cap_bounds_the_convexifications():
     pr = _problem()
     for cap in (1, 3):
-        plans = _sequence(OsqpMpc(pr, qp_solver="daqp", scp_max_iter=cap), 60, goal_state([7.0, 7.0, 0.0], 0.0))
+        plans = _sequence(RtiMpc(pr, FastPath(scp_iterations=cap)), 60, goal_state([7.0, 7.0, 0.0], 0.0))
         assert max(p.iterations for p in plans) <= cap
         assert any(p.iterations == cap for p in plans)
 
@@ -136,21 +137,21 @@ def test_an_infeasible_hard_qp_is_reported_and_its_soft_qp_matches_osqp():
     pr = _problem(horizon=10)
     z0 = goal_state([4.9, 4.7, 0.0], 0.0)
     z0[[1, 5]] = -2.5
-    daqp, osqp = OsqpMpc(pr, qp_solver="daqp"), OsqpMpc(pr, qp_solver="osqp", eps=1e-9, max_qp_iter=100000)
+    daqp, osqp = RtiMpc(pr), RtiMpc(pr, FastPath("osqp"), eps=1e-9, max_qp_iter=100000)
     fixed, coef, lower = _qp_data(daqp, z0)
     nv = pr.horizon * 4
-    assert daqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).info.status == "primal infeasible"
-    assert osqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).info.status == "primal infeasible"
+    assert daqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).status == "primal infeasible"
+    assert osqp.hard.solve(*fixed, coef, lower, np.zeros(nv)).status == "primal infeasible"
     soft_d = daqp.soft.solve(*fixed, coef, lower, np.zeros(nv))
     soft_o = osqp.soft.solve(*fixed, coef, lower, np.zeros(nv))
-    assert soft_d.info.status == soft_o.info.status == "solved"
+    assert soft_d.status == soft_o.status == "solved"
     assert soft_d.x[nv:].max() > 0.1  # the slack is real
     np.testing.assert_allclose(soft_d.x[:nv], soft_o.x[:nv], atol=1e-6 * np.abs(soft_o.x[:nv]).max())
     np.testing.assert_allclose(soft_d.x[nv:], np.abs(soft_o.x[nv:]), atol=1e-6)
     # After the failed hard solve, the next one (from rest, feasible) starts cold and is right.
     fixed, coef, lower = _qp_data(daqp, goal_state([7.0, 6.0, 0.0], 0.0))
     hard_d, hard_o = (m.hard.solve(*fixed, coef, lower, np.zeros(nv)) for m in (daqp, osqp))
-    assert hard_d.info.status == hard_o.info.status == "solved"
+    assert hard_d.status == hard_o.status == "solved"
     np.testing.assert_allclose(hard_d.x, hard_o.x, atol=1e-5 * np.abs(hard_o.x).max())
 
 
@@ -159,11 +160,25 @@ def test_the_time_budget_stops_the_iterations():
     from vtol_mj.control.options import TIME_BUDGET
 
     pr = _problem()
-    plans = _sequence(
-        OsqpMpc(pr, qp_solver="daqp", scp_max_iter=10, time_budget=1e-9), 40, goal_state([7.0, 6.5, 0.0], 0.0)
-    )
+    plans = _sequence(RtiMpc(pr, FastPath(scp_iterations=10, time_budget=1e-9)), 40, goal_state([7.0, 6.5, 0.0], 0.0))
     assert max(p.iterations for p in plans) == 1
-    cut = [p for p in plans if TIME_BUDGET in p.status]
-    assert cut and all(p.ok for p in cut)
-    free = _sequence(OsqpMpc(pr, qp_solver="daqp", scp_max_iter=10), 40, goal_state([7.0, 6.5, 0.0], 0.0))
-    assert max(p.iterations for p in free) > 1 and not any(TIME_BUDGET in p.status for p in free)
+    cut = [p for p in plans if p.budget_cut]
+    assert cut and all(p.ok and TIME_BUDGET in p.status for p in cut)
+    assert not any(TIME_BUDGET in p.status for p in plans if not p.budget_cut)
+    free = _sequence(RtiMpc(pr, FastPath(scp_iterations=10)), 40, goal_state([7.0, 6.5, 0.0], 0.0))
+    assert max(p.iterations for p in free) > 1 and not any(p.budget_cut or TIME_BUDGET in p.status for p in free)
+
+
+def test_budget_cuts_are_counted_from_the_plans_and_read_back_from_a_log(tmp_path):
+    """A run with a budget no iteration fits in counts its cuts from ``Plan.budget_cut``; its log holds the
+    flag, and a log written before the flag existed reads it from the status's mark."""
+    from vtol_mj.io.reader import _missing, read_log, summary_from_log
+    from vtol_mj.io.writer import McapRecorder
+
+    sc = from_dict({**BASE_SCENARIO, "duration": 1.0, "controller": {"scp_iterations": 10, "time_budget": 1e-9}})
+    result = vtol_mj.run(sc, recorder=McapRecorder(tmp_path, rrd=False))
+    assert result.summary.time_budget_cuts == int(result.trace.budget_cut.sum()) > 0
+    replayed = summary_from_log(read_log(tmp_path / "run.mcap"))
+    assert replayed.time_budget_cuts == result.summary.time_budget_cuts
+    assert _missing({"status": "solved (time budget)"}, "budget_cut") is True
+    assert _missing({"status": "solved"}, "budget_cut") is False

@@ -189,7 +189,7 @@ def test_sigkill_of_the_writer_aborts_the_run(tmp_path):
 
 def test_ctrl_c_during_the_setup_writes_nothing(tmp_path):
     out = tmp_path / "D"
-    p = _start("run", str(PAPER), "--solver", "ipopt", "--horizon", "200", "--out", str(out))
+    p = _start("run", str(PAPER), "--solver", "qcqp", "--horizon", "200", "--out", str(out))
     _wait_for(lambda: any(q.name.startswith("D.partial-") for q in tmp_path.iterdir()))
     time.sleep(0.5)  # the setup (IPOPT's N = 200 problem) takes seconds
     p.send_signal(signal.SIGINT)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.control.options import FastPath
+from vtol_mj.control.rti import RtiMpc
 from vtol_mj.model.dfl import linear_equivalent
 from vtol_mj.model.problem import MpcSettings, build_problem, cost, discretize, terminal_cbf_holds, terminal_constraints
 from vtol_mj.model.safety import Spheres, TieBreak, barrier, constraint_margin, linearize_barrier, tie_broken_points
@@ -109,7 +110,7 @@ def test_terminal_cbf_condition():
 
 def test_condensed_prediction_matches_recursion():
     pr = problem()
-    mpc = OsqpMpc(pr)
+    mpc = RtiMpc(pr)
     rng = np.random.default_rng(0)
     z0, v = rng.normal(size=14), rng.normal(size=(pr.horizon, 4))
     z = [z0]
@@ -151,8 +152,9 @@ def test_tie_break_turns_only_head_on_points():
 
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
 def test_qp_safety_rows_are_the_linearized_constraints(safety):
+    """Read off OSQP's sparse matrix (DAQP's dense rows are the same: test_fast_path compares the solvers)."""
     pr = problem(safety)
-    mpc = OsqpMpc(pr)
+    mpc = RtiMpc(pr, FastPath("osqp"))
     rng = np.random.default_rng(2)
     z0 = goal_state([7, 6.5, 0.3], 0.0)
     z0[[1, 5]] = -1.0
@@ -176,7 +178,7 @@ def test_qp_safety_rows_are_the_linearized_constraints(safety):
 
 def test_mpc_from_rest_is_feasible_without_slack():
     pr = problem()
-    plan = OsqpMpc(pr).solve(goal_state([7, 7, 0], 0), goal_state([0, 0, 0], 0), np.zeros(3))
+    plan = RtiMpc(pr).solve(goal_state([7, 7, 0], 0), goal_state([0, 0, 0], 0), np.zeros(3))
     assert plan.ok and plan.status in ("solved", "solved (safety inactive)")
     assert plan.slack.max() == 0.0
     assert plan.violation < 1e-3
@@ -199,7 +201,7 @@ def test_the_qp_minimizes_the_cost(terminal_horizon):
         MpcSettings(dt=DT, horizon=12, safety="cbf", gamma=0.1, terminal_horizon=terminal_horizon),
         Spheres(np.array([[3.5, 3.5, 0.0]]), np.array([1.42])),
     )
-    mpc = OsqpMpc(pr)
+    mpc = RtiMpc(pr)
     rng = np.random.default_rng(11)
     z0, z_ref = rng.normal(size=14), goal_state(rng.normal(size=3), 0.3)
     q = mpc.linear_cost(z0, z_ref)

@@ -69,7 +69,7 @@ def test_first_solve_from_hover(safety):
     """From hover at (7, 7, 0) towards the origin past the inflated sphere: a feasible plan that heads for the goal."""
     pr = paper_problem(safety=safety)
     N = pr.horizon
-    mpc = Nmpc(PAPER, pr, PAPER.ranges)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt")
     assert mpc.delta == SCENARIO.controller.dt
     x0 = hover(START)
     plan = mpc.solve(x0, GOAL, 0.0)
@@ -96,7 +96,7 @@ def test_closed_loop_on_the_model(horizon):
     N = 20, 2.3 m at N = 10).
     """
     pr = paper_problem(horizon=horizon)
-    mpc = Nmpc(PAPER, pr, PAPER.ranges)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt")
     x = hover(START)
     path = [x[:3]]
     for _ in range(60):
@@ -120,7 +120,7 @@ def test_unsafe_start_falls_back_to_slack():
     which is below ``(1 - gamma) H(p_0)``: the first CBF row cannot hold for any input.
     """
     pr = paper_problem()
-    mpc = Nmpc(PAPER, pr, PAPER.ranges)
+    mpc = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt")
     x0 = hover(pr.spheres.centers[0] + [2.0, 0.0, 0.0])
     x0[6] = -5.0
     delta, r, c = mpc.delta, pr.spheres.radii[0], pr.spheres.centers[0]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_nmpc import GOAL, PAPER, START, hover, paper_problem
 
-from vtol_mj.control.nmpc import NLP_SOLVERS, Nmpc
+from vtol_mj.control.nmpc import Nmpc
 
 #: Tolerance on the inputs of fatrop's plan, relative to the largest input of IPOPT's.
 U_RTOL = 1e-4
@@ -23,8 +23,7 @@ def assert_same_plan(fatrop, ipopt) -> None:
 
 
 def test_unknown_solver_is_refused():
-    assert NLP_SOLVERS == ("ipopt", "fatrop")
-    with pytest.raises(ValueError, match="nlp_solver must be one of ipopt, fatrop, not 'snopt'"):
+    with pytest.raises(ValueError, match="nlp_solver must be one of fatrop, ipopt, not 'snopt'"):
         Nmpc(PAPER, paper_problem(), PAPER.ranges, nlp_solver="snopt")
 
 
@@ -44,7 +43,8 @@ def test_matches_ipopt_along_a_closed_loop():
     that of the first step, the one applied, from sample 26 on, as the path skirts the inflated sphere.
     """
     pr = paper_problem()
-    ipopt, fatrop = Nmpc(PAPER, pr, PAPER.ranges), Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="fatrop")
+    ipopt = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt")
+    fatrop = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="fatrop")
     x = hover(START)
     active, active_first = 0, 0
     for _ in range(35):
@@ -66,7 +66,7 @@ def test_matches_ipopt_from_cold_starts(horizon, safety):
     states around the sphere, moving and tilted: the same plans (measured: 40 of 40 such states at N = 20
     with the CBF, another seed, 5 of them softened)."""
     pr = paper_problem(horizon=horizon, safety=safety)
-    ipopt = Nmpc(PAPER, pr, PAPER.ranges)
+    ipopt = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt")
     fatrop = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="fatrop")
     rng = np.random.default_rng(3)
     c, r = pr.spheres.centers[0], pr.spheres.radii[0]
@@ -89,7 +89,7 @@ def test_unsafe_start_falls_back_to_slack_as_ipopt():
     pr = paper_problem()
     x0 = hover(pr.spheres.centers[0] + [2.0, 0.0, 0.0])
     x0[6] = -5.0
-    a = Nmpc(PAPER, pr, PAPER.ranges).solve(x0, GOAL, 0.0)
+    a = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="ipopt").solve(x0, GOAL, 0.0)
     b = Nmpc(PAPER, pr, PAPER.ranges, nlp_solver="fatrop").solve(x0, GOAL, 0.0)
     assert a.softened and b.softened and b.status == "fatrop Success"
     assert b.slack.max() > 0.0 and b.margin[0, 0] < 0.0

@@ -98,7 +98,7 @@ def test_the_example_in_a_sweep_and_the_bench_by_name(tmp_path):
         "sweep",
         str(EXAMPLE),
         "--grid",
-        "solver=osqp,waypoint_lqr:WaypointLqr",
+        "solver=rti,waypoint_lqr:WaypointLqr",
         "--grid",
         "duration=1.0",
         "--seeds",
@@ -111,7 +111,7 @@ def test_the_example_in_a_sweep_and_the_bench_by_name(tmp_path):
     )
     assert r.returncode == 0, r.stderr
     rows = [json.loads(x) for x in (tmp_path / "s" / "runs.jsonl").read_text().splitlines()]
-    assert sorted(row["solver"] for row in rows) == ["osqp", "waypoint_lqr:WaypointLqr"]
+    assert sorted(row["solver"] for row in rows) == ["rti", "waypoint_lqr:WaypointLqr"]
     assert all(row["outcome"] == "timeout" and row["contacts"] == 0 for row in rows)
     assert bench.Row("waypoint_lqr:WaypointLqr", 20, 1) in bench.rows_to_run(True, ("waypoint_lqr:WaypointLqr",))
     assert load_scenario(EXAMPLE).controller.solver == "waypoint_lqr:WaypointLqr"

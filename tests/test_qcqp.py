@@ -1,4 +1,4 @@
-"""IpoptMpc: the exact QCQP on IPOPT, against the unconstrained optimum and against OsqpMpc."""
+"""QcqpMpc: the exact QCQP on IPOPT, against the unconstrained optimum and against the real-time iteration."""
 
 import dataclasses
 
@@ -8,9 +8,9 @@ import scipy.linalg
 from test_mpc import problem
 
 from vtol_mj.control.checked import CheckedMpc
-from vtol_mj.control.ipopt_mpc import IpoptMpc
 from vtol_mj.control.options import FastPath
-from vtol_mj.control.osqp_mpc import OsqpMpc
+from vtol_mj.control.qcqp import QcqpMpc
+from vtol_mj.control.rti import RtiMpc
 from vtol_mj.model.problem import cost, meets_constraints, prediction_matrices
 from vtol_mj.model.safety import Spheres, tie_broken_points
 from vtol_mj.model.state import Z_POSITION, goal_state
@@ -20,13 +20,15 @@ START, ORIGIN = goal_state([7, 7, 0], 0.0), goal_state([0, 0, 0], 0.0)
 CENTER, REAL_RADIUS, RADIUS = np.array([3.5, 3.5, 0.0]), 1.0, 1.42
 
 
-def osqp_sequence(pr, n, start=START):
-    """States ``z_0..z_{n-1}`` and plans of OsqpMpc fed back through the model from ``start``.
+def rti_sequence(pr, n, start=START):
+    """States ``z_0..z_{n-1}`` and plans of RtiMpc fed back through the model from ``start``.
 
-    With tighter settings than the closed loop's (OSQP eps 1e-6, SCP tolerance 1e-4 m) so that
-    its plans are exact enough to compare with IPOPT's KKT points.
+    With tighter settings than the closed loop's (QPs on OSQP, eps 1e-6; up to 10 convexifications a
+    sample, SCP tolerance 1e-4 m) so that its plans are converged SCP fixed points, exact enough to
+    compare with IPOPT's KKT points.
     """
-    mpc, z, states, plans = OsqpMpc(pr, eps=1e-6, scp_tol=1e-4), start, [], []
+    converged = FastPath("osqp", scp_iterations=10)
+    mpc, z, states, plans = RtiMpc(pr, converged, eps=1e-6, scp_tol=1e-4), start, [], []
     for _ in range(n):
         plan = mpc.solve(z, ORIGIN, ORIGIN[P])
         states.append(z), plans.append(plan)
@@ -59,7 +61,7 @@ def test_unconstrained_plan_is_the_condensed_optimum(safety, spheres):
     H = Gamma.T @ Qb @ Gamma + np.kron(np.eye(N), pr.R)
     V = np.linalg.solve(H, -Gamma.T @ Qb @ ((Phi_N @ z0).ravel() - np.tile(z_ref, N))).reshape(N, 4)
     assert np.all(np.abs(V) < pr.v_max)  # the box is inactive too
-    mpc = IpoptMpc(pr)
+    mpc = QcqpMpc(pr)
     plan = mpc.solve(z0, z_ref, z_ref[P])
     assert plan.ok and plan.iterations == 1 and plan.qp_iterations > 0 and mpc.previous is plan
     assert plan.z.shape == (N + 1, 14) and plan.v.shape == (N, 4)
@@ -74,8 +76,8 @@ def _head_on(pr, path):
 
 
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
-def test_exact_constraints_and_agreement_with_osqp(safety):
-    """IPOPT (cold) from the states of OsqpMpc's sequence from (7, 6, 0), every other sample to 80.
+def test_exact_constraints_and_agreement_with_rti(safety):
+    """IPOPT (cold) from the states of RtiMpc's sequence from (7, 6, 0), every other sample to 80.
 
     Compared where neither backend's head-on tie-break is engaged (OSQP's plan and IPOPT's
     cold guess both off the obstacle-goal line), so both solve the exact problem. Where OSQP's
@@ -87,10 +89,10 @@ def test_exact_constraints_and_agreement_with_osqp(safety):
     measured up to 1.1e-3 m: asserted 2e-3 m).
     """
     pr = problem(safety)
-    states, plans = osqp_sequence(pr, 81, goal_state([7.0, 6.0, 0.0], 0.0))  # off the head-on line
+    states, plans = rti_sequence(pr, 81, goal_state([7.0, 6.0, 0.0], 0.0))  # off the head-on line
     compared = active = 0
     for k in range(0, 81, 2):
-        mpc = IpoptMpc(pr)
+        mpc = QcqpMpc(pr)
         plan, ref = mpc.solve(states[k], ORIGIN, ORIGIN[P]), plans[k]
         assert plan.ok, k
         cold_guess = mpc.predict(states[k], np.zeros((pr.horizon, 4)))[1:, P]
@@ -114,11 +116,11 @@ def test_head_on_optimum_is_symmetric_without_the_tie_break():
 
     At rest at (5.5, 5.5, 0) the CBF rows are active; from an initial guess pushed sideways the
     exact plan (tie-break off: ``goal`` given off the line) comes back to ``x_k = y_k``. With the
-    tie-break (the real goal) the plan leaves the line counterclockwise, as OsqpMpc's does.
+    tie-break (the real goal) the plan leaves the line counterclockwise, as RtiMpc's does.
     """
     pr, z0 = problem("cbf"), goal_state([5.5, 5.5, 0.0], 0.0)
     off_line = np.array([100.0, -100.0, 0.0])
-    mpc = IpoptMpc(pr)
+    mpc = QcqpMpc(pr)
     plan = mpc.solve(z0, ORIGIN, off_line)
     assert plan.ok and plan.violation < 1e-6 and plan.margin.min() < 1e-6
     v = plan.v + np.array([0.0, 10.0, 0.0, 0.0])
@@ -127,13 +129,13 @@ def test_head_on_optimum_is_symmetric_without_the_tie_break():
     assert again.ok
     np.testing.assert_allclose(again.z[:, 0], again.z[:, 4], atol=1e-9)
     np.testing.assert_allclose(again.z, plan.z, atol=1e-6)
-    broken = IpoptMpc(pr).solve(z0, ORIGIN, ORIGIN[P])
+    broken = QcqpMpc(pr).solve(z0, ORIGIN, ORIGIN[P])
     assert broken.ok and broken.violation < 1e-6
     assert np.all(broken.z[-1, 4] - broken.z[-1, 0] > 0.01)  # counterclockwise: y > x seen from the goal
 
 
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
-def test_closed_loop_clearance_matches_osqp(safety):
+def test_closed_loop_clearance_matches_rti(safety):
     """The paper's sequence (150 samples fed back through the model), OSQP against IPOPT.
 
     Both backends apply the same head-on tie-break, so IPOPT runs from (7, 7, 0) too. Every
@@ -141,9 +143,9 @@ def test_closed_loop_clearance_matches_osqp(safety):
     constrained radius 1.42, and the two minimum clearances |p - c| - 1 agree within 0.02 m.
     """
     pr = problem(safety)
-    states, _ = osqp_sequence(pr, 150)
+    states, _ = rti_sequence(pr, 150)
     clearance = np.linalg.norm(np.array(states)[:, P] - CENTER, axis=1) - REAL_RADIUS
-    mpc, z, ours = IpoptMpc(pr), START, []
+    mpc, z, ours = QcqpMpc(pr), START, []
     for _ in range(150):
         ours.append(np.linalg.norm(z[P] - CENTER) - REAL_RADIUS)
         plan = mpc.solve(z, ORIGIN, ORIGIN[P])
@@ -157,7 +159,7 @@ def test_closed_loop_clearance_matches_osqp(safety):
 
 def test_failure_keeps_the_iterate():
     """An iteration limit is a failure (ok False) that still returns IPOPT's finite iterate."""
-    plan = IpoptMpc(problem(), max_iter=1).solve(START, ORIGIN, ORIGIN[P])
+    plan = QcqpMpc(problem(), max_iter=1).solve(START, ORIGIN, ORIGIN[P])
     assert not plan.ok and plan.status == "Maximum_Iterations_Exceeded"
     assert np.all(np.isfinite(plan.z)) and np.all(plan.slack >= 0.0)
 
@@ -167,11 +169,11 @@ def test_relaxation_shortcut_is_the_scp_fixed_point():
     iteration returns when started at it: the shortcut changes no plan, only its cost."""
     pr = dataclasses.replace(problem(), spheres=Spheres(np.array([[3.5, -3.5, 0.0]]), np.array([1.42])))
     z0 = goal_state([7.0, 6.0, 0.0], 0.0)
-    fast = OsqpMpc(pr)
+    fast = RtiMpc(pr)
     plan = fast.solve(z0, ORIGIN, ORIGIN[P])
     assert plan.status == "solved (safety inactive)" and plan.iterations == 0
     assert np.all(plan.margin >= 0) and plan.violation < 1e-5
-    full = OsqpMpc(pr)
+    full = RtiMpc(pr)
     full.free = None  # the iteration alone
     ref = full.solve(z0, ORIGIN, ORIGIN[P])
     assert ref.iterations >= 1
@@ -196,7 +198,7 @@ def test_checked_path_falls_back_to_the_exact_solve():
     plan = strict.solve(START, ORIGIN, ORIGIN[P])
     assert plan.fallback == "exact" and plan.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
     assert plan.violation < 1e-6 and strict.fast.previous is plan
-    ref = IpoptMpc(pr).solve(START, ORIGIN, ORIGIN[P])
+    ref = QcqpMpc(pr).solve(START, ORIGIN, ORIGIN[P])
     np.testing.assert_allclose(plan.z[:, P], ref.z[:, P], atol=1e-5)
 
 
@@ -204,7 +206,7 @@ def test_the_exact_nlp_minimizes_the_cost():
     """The IPOPT problem's objective is :func:`cost` (slacks at zero), at random states and inputs."""
     import casadi as ca
 
-    from vtol_mj.control.ipopt_mpc import exact_nlp
+    from vtol_mj.control.qcqp import exact_nlp
 
     pr = problem("cbf")
     N, o = pr.horizon, pr.spheres.count

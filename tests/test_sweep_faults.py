@@ -116,7 +116,7 @@ def test_the_identity_names_the_file_that_changed(tmp_path):
     path = tmp_path / "s.toml"
     path.write_text(PAPER.read_text().replace('preset = "paper"', 'mjcf = "drone.xml"'))
     base = load_scenario(path)
-    grid = sweep.parse_grid(["solver=osqp,ctl:C"])  # a controller module named by a grid value
+    grid = sweep.parse_grid(["solver=rti,ctl:C"])  # a controller module named by a grid value
     configs = sweep.configurations(base, grid)
 
     def identity():
@@ -293,7 +293,7 @@ class Dies:
 def test_a_controller_that_kills_its_worker_is_an_aborted_row(tmp_path, dask):
     (tmp_path / "dying.py").write_text(textwrap.dedent(_DYING))
     scenario = tmp_path / "paper.toml"
-    scenario.write_text(PAPER.read_text().replace('solver = "osqp"', 'solver = "dying:Dies"'))
+    scenario.write_text(PAPER.read_text().replace('solver = "rti"', 'solver = "dying:Dies"'))
     args = ["sweep", str(scenario), "--seeds", "0:3", "--grid", "duration=0.5", "--workers", "2", "--out", "S",
             "--trust-code"]  # fmt: skip
     r = _cli(*args, *(["--dask", dask] if dask else []), cwd=tmp_path)

@@ -14,10 +14,12 @@ import os
 import signal
 import sys
 import tempfile
+import warnings
 from datetime import datetime
 from pathlib import Path
 
 from . import __version__
+from .control.options import NLP_SOLVERS, QP_SOLVERS, Method
 
 
 class _Parser(argparse.ArgumentParser):
@@ -70,13 +72,17 @@ def _plural(n: int, word: str) -> str:
     return f"{n} {word}" if n == 1 else f"{n} {head}s" + (f" with {tail}" if tail else "")
 
 
-#: The built-in methods, as the summary names them ({safety}, {N}, {gamma} filled in).
+#: The built-in methods, as the summary names them ({safety}, {N}, {gamma}, {qp}, {nlp}: the libraries).
 METHODS = {
-    "osqp": "MPC-{safety} (the fast path: real-time iteration of QPs), N = {N}{gamma}",
-    "ipopt": "MPC-{safety} (the exact QCQP on IPOPT), N = {N}{gamma}",
-    "cbf-qp": "CBF-QP safety filter on the chains (baseline){gamma}",
-    "nmpc": "NMPC with the discrete CBF on the rigid body (baseline), N = {N}{gamma}",
+    Method.RTI: "MPC-{safety} (the fast path: real-time iteration of QPs on {qp}), N = {N}{gamma}",
+    Method.QCQP: "MPC-{safety} (the exact QCQP on {nlp}), N = {N}{gamma}",
+    Method.CBF_QP: "CBF-QP safety filter on the chains (baseline, on {qp}){gamma}",
+    Method.NMPC: "NMPC with the discrete CBF on the rigid body (baseline, on {nlp}), N = {N}{gamma}",
 }
+#: The methods whose rows measure an MPC (a prediction's constraint violation and slack).
+MPC_METHODS = (Method.RTI, Method.QCQP, Method.NMPC)
+#: The libraries by the names their projects give them.
+LIBRARY_NAMES = {"daqp": "DAQP", "osqp": "OSQP", "ipopt": "IPOPT", "fatrop": "fatrop"}
 
 
 def _method(s: dict) -> str:
@@ -85,7 +91,8 @@ def _method(s: dict) -> str:
     template = METHODS.get(s["solver"])
     if template is None:
         return f"your controller {s['solver']}"
-    return template.format(safety=s["safety"].upper(), N=s["horizon"], gamma=gamma)
+    qp, nlp = (LIBRARY_NAMES.get(s.get(k) or "", s.get(k)) for k in ("qp_solver", "nlp_solver"))
+    return template.format(safety=s["safety"].upper(), N=s["horizon"], gamma=gamma, qp=qp, nlp=nlp)
 
 
 def _summary_lines(s: dict, written: list[Path]) -> list[str]:
@@ -95,7 +102,7 @@ def _summary_lines(s: dict, written: list[Path]) -> list[str]:
     reasons = [_plural(n, REJECTION_WORDS.get(why, why)) for why, n in s.get("fallback_reasons", {}).items() if n]
     because = f" because of {' and '.join(reasons)}" if reasons else ""
     fallbacks = f"{_plural(s['fallbacks'], 'plan')} replaced{because} ({', '.join(kinds)})" if kinds else "none"
-    mpc = s["solver"] in ("osqp", "ipopt", "nmpc")
+    mpc = s["solver"] in MPC_METHODS
     model = f"max prediction error {s['max_prediction_error']:.2e}"
     if mpc:
         model += f", max constraint violation {s['max_constraint_violation']:.2e}, max slack {s['max_slack']:.2e}"
@@ -277,7 +284,7 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
     from .sim.scenario import ScenarioError
 
     out = folder.path
-    # Start the log writer before importing MuJoCo, CasADi and OSQP: its own imports overlap ours.
+    # Start the log writer before importing MuJoCo, CasADi and the QP libraries: its own imports overlap ours.
     recorder = McapRecorder(staging, rrd=not args.no_rrd)
     from tqdm import tqdm
 
@@ -651,8 +658,13 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run one scenario in MuJoCo; write DIR/summary.json, run.mcap, run.rrd")
     r.add_argument("scenario", help=f"scenario TOML file, or a bundled one by name ({BUNDLED_HELP})")
     r.add_argument("--safety", choices=("cbf", "ed"), help="the safety constraint: CBF decay or Euclidean distance")
-    r.add_argument("--solver", metavar="{osqp,ipopt,cbf-qp,nmpc,MODULE:CLASS}",
-                   help="osqp (the fast path), ipopt (exact QCQP), a baseline (cbf-qp, nmpc), or yours")  # fmt: skip
+    r.add_argument(
+        "--solver",
+        metavar="{rti,qcqp,cbf-qp,nmpc,MODULE:CLASS}",
+        help="the method: rti (the fast path), qcqp (the exact QCQP), a baseline (cbf-qp, nmpc), or yours",
+    )
+    r.add_argument("--qp-solver", choices=QP_SOLVERS, dest="qp_solver", help="the QP library of rti")
+    r.add_argument("--nlp-solver", choices=NLP_SOLVERS, dest="nlp_solver", help="the NLP library of nmpc")  # fmt: skip
     r.add_argument("--horizon", type=int, help="prediction horizon N")
     r.add_argument("--gamma", type=float, help="CBF decay, 0 < gamma <= 1")
     r.add_argument("--noise-var", type=float, dest="noise_var", help="feedback noise variance")
@@ -678,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("report", help="reproduce the paper's Fig. 1 in MuJoCo: figures, report.json, REPORT.md")
     q.add_argument("--out", help="output folder (default: a new folder under logs/)")
     q.add_argument("--scenario", default=default, help="base scenario (default: paper, bundled)")
-    q.add_argument("--solvers", default="osqp,ipopt", help="comma-separated MPC backends (default: osqp,ipopt)")
+    q.add_argument("--solvers", default="rti,qcqp", help="comma-separated MPC methods (default: rti,qcqp)")
     q.add_argument("--workers", type=int, help="parallel processes (default: all cores)")
     q.add_argument("--seeds", type=int, default=1000,
                    help="seeds of the noise campaign that decides the robustness claim (default: 1000)")  # fmt: skip
@@ -687,13 +699,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_report)
     b = sub.add_parser(
         "bench",
-        help="time osqp, ipopt, nmpc and cbf-qp side by side at N = 10, 20, 40 and 1, 4, 16 "
+        help="time rti, qcqp, nmpc and cbf-qp side by side at N = 10, 20, 40 and 1, 4, 16 "
         "obstacles; print the table and the ratios",
     )
     b.add_argument(
         "--quick",
         action="store_true",
-        help="a subset (osqp/ipopt/nmpc/cbf-qp at N = 20 with 1 obstacle, osqp at N = 40 and with 16 obstacles)",
+        help="a subset (rti/qcqp/nmpc/cbf-qp at N = 20 with 1 obstacle, rti at N = 40 and with 16 obstacles)",
     )
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
     b.add_argument("--check", action="store_true", help="exit 1 (one line on stderr) if any row misses a deadline")
@@ -729,11 +741,19 @@ def main(argv: list[str] | None = None) -> int:
         from .control.registry import TRUST_ENV
 
         os.environ[TRUST_ENV] = "1"
+    formatwarning, warnings.formatwarning = warnings.formatwarning, _note
     try:
         return args.func(args)
     except BrokenPipeError:  # the reader of stdout went away (e.g. `| head`): not an error of ours
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    finally:
+        warnings.formatwarning = formatwarning
+
+
+def _note(message, category, filename, lineno, line=None) -> str:
+    """A warning as the CLI prints it: one line, no source location."""
+    return f"vtol-mj: note: {message}\n"
 
 
 if __name__ == "__main__":

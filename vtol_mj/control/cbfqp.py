@@ -22,7 +22,7 @@ Each sample solves, for the measured ``z`` held over the sample::
     v_nom = clip(-K (z - z_ref), v_min, v_max)        (the MPC's LQR gain)
 
 and, only when that QP is infeasible, the same QP with one free slack per obstacle row under
-``slack_penalty / 2 * s^2`` (the box stays hard), as :class:`~vtol_mj.control.osqp_mpc.OsqpMpc` does. The
+``slack_penalty / 2 * s^2`` (the box stays hard), as :class:`~vtol_mj.control.rti.RtiMpc` does. The
 state bounds of :class:`~vtol_mj.model.problem.MpcProblem` are not constraints of the filter; the returned
 plan reports their violation. ``psi_4 >= 0`` is imposed at the sample instants with ``v`` held
 in between: the guarantee above is the continuous-time one.
@@ -47,7 +47,7 @@ from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
 from ..model.safety import TIE_BREAK_ANGLE, Spheres
 from ..model.state import N_V, Z_CHAIN, Z_POSITION
-from .solvers import OSQP_SOLVED, osqp_setup, osqp_solve
+from .solvers import QP_SOLVED, QpResult, osqp_setup, osqp_solve
 
 #: OSQP's eps_abs = eps_rel.
 _EPS = 1e-8
@@ -150,8 +150,8 @@ class _FilterQP:
         self.u = np.concatenate([v_max, np.full(o, np.inf)])
         self.solver = osqp_setup(P, self.q, A, self.l, self.u, eps=eps, max_iter=max_iter)
 
-    def solve(self, v_nom: np.ndarray, coef: np.ndarray, lower: np.ndarray):
-        """Write the values (the pattern never changes) and solve; returns OSQP's result."""
+    def solve(self, v_nom: np.ndarray, coef: np.ndarray, lower: np.ndarray) -> QpResult:
+        """Write the values (the pattern never changes) and solve."""
         self.q[:N_V] = -2.0 * v_nom
         self.l[N_V:] = lower
         self.A_data[self.safe_idx] = coef
@@ -167,12 +167,12 @@ class CbfQp:
     (:func:`tie_broken_nominal`) and ``a`` = ``pole`` or :func:`default_pole`. Each safety row is
     divided by ``2 |d|`` to read ``d/|d| . s >= lower`` in m/s^4 (the unit of the slack), and
     raised by ``backoff`` (OSQP's primal tolerance, below 1e-6 m/s^4), so that a solution within
-    OSQP's tolerance meets ``psi_4 >= 0`` exactly. Same interface as :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`;
+    OSQP's tolerance meets ``psi_4 >= 0`` exactly. Same interface as :class:`~vtol_mj.control.rti.RtiMpc`;
     ``solve`` returns a one-step :class:`~vtol_mj.model.plan.Plan` whose margins are the MPC's exact
     discrete ones (``problem.safety``, ``gamma``) of ``z_0, A_d z_0 + B_d v``.
     """
 
-    #: Stages of a plan (``OsqpMpc.N`` is the horizon): the filter ignores ``problem.horizon``.
+    #: Stages of a plan (``RtiMpc.N`` is the horizon): the filter ignores ``problem.horizon``.
     N = 1
 
     def __init__(self, problem: MpcProblem, *, pole: float | None = None):
@@ -208,17 +208,17 @@ class CbfQp:
         scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=1), 1e-9)
         coef, lower = grad * scale[:, None], self.backoff - offset * scale
         res = self.hard.solve(v_nom, coef, lower)
-        qp_iters, soft = res.info.iter, False
-        if res.info.status not in OSQP_SOLVED and self.soft is not None:
+        qp_iters, soft = res.iterations, False
+        if res.status not in QP_SOLVED and self.soft is not None:
             res = self.soft.solve(v_nom, coef, lower)
-            qp_iters, soft = qp_iters + res.info.iter, True
-        ok = res.info.status in OSQP_SOLVED
+            qp_iters, soft = qp_iters + res.iterations, True
+        ok = res.status in QP_SOLVED
         v = res.x[:N_V].copy() if ok else v_nom  # no QP solved: the nominal input, flagged not ok
         plan = one_step_plan(
             pr,
             z0,
             v,
-            status=res.info.status,
+            status=res.status,
             iterations=1,
             qp_iterations=int(qp_iters),
             solve_time=time.perf_counter() - t0,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Protocol
 
 import numpy as np
 import scipy.linalg
@@ -40,8 +41,23 @@ from ..model.plan import Plan
 from ..model.problem import MpcProblem, exact_violation, meets_constraints
 from ..model.safety import constraint_margin
 from ..model.state import Z_CHAIN, Z_OUTPUT, Z_POSITION
+from .options import Fallback, Rejection
 
 P = list(Z_POSITION)
+
+
+class MpcBackend(Protocol):
+    """What the chain wraps (the built-in MPCs, the CBF-QP filter, a user's ``"v"`` controller): plans of ``N``
+    stages for ``problem``, warm-started from the plan that was flown."""
+
+    problem: MpcProblem
+    N: int
+
+    def warm_start(self, plan: Plan | None) -> None: ...
+
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan: ...
+
+
 #: The braking check runs until the braking law's slowest mode has decayed to this fraction.
 STOP_DECAY = 1e-2
 
@@ -107,7 +123,7 @@ class FallbackChain:
     Same interface as the backend it wraps: ``solve(z0, z_ref, goal) -> Plan``, ``problem``, ``N``.
     """
 
-    def __init__(self, mpc, max_slack: float = math.inf):
+    def __init__(self, mpc: MpcBackend, max_slack: float = math.inf):
         self.mpc, self.max_slack = mpc, max_slack
         self.problem: MpcProblem = mpc.problem
         self.N = mpc.N
@@ -117,13 +133,13 @@ class FallbackChain:
         self._accepted: Plan | None = None  # the last plan accepted from the solver
         self._age = 0  # samples since it was solved
 
-    def rejects(self, plan: Plan) -> str:
-        """Why the solver's plan is rejected (:data:`~vtol_mj.sim.trace.REJECTIONS`), or "" if it is not."""
+    def rejects(self, plan: Plan) -> Rejection:
+        """Why the solver's plan is rejected, or :attr:`Rejection.NONE` if it is not."""
         if plan.error:
-            return "controller error"
+            return Rejection.CONTROLLER_ERROR
         if not plan.ok or not np.all(np.isfinite(plan.v)):
-            return "failed solve"
-        return "too much slack" if float(plan.slack.max(initial=0.0)) > self.max_slack else ""
+            return Rejection.FAILED_SOLVE
+        return Rejection.TOO_MUCH_SLACK if float(plan.slack.max(initial=0.0)) > self.max_slack else Rejection.NONE
 
     def safe(self, z: np.ndarray) -> bool:
         """A candidate's check: its path clear, and the stop from its first sample on clear too."""
@@ -146,14 +162,14 @@ class FallbackChain:
             self._accepted, self._age = plan, 0
             return plan
         pr, n = self.problem, self.check_horizon
-        candidates: list[tuple[str, np.ndarray, np.ndarray]] = []
+        candidates: list[tuple[Fallback, np.ndarray, np.ndarray]] = []
         if np.all(np.isfinite(plan.v)) and len(plan.v) == self.N:
-            candidates.append(("own", plan.v, z_ref))
+            candidates.append((Fallback.OWN, plan.v, z_ref))
         if self._accepted is not None and self._age < self.N:
-            candidates.append(("shifted", self._accepted.v[self._age :], z_ref))
-        candidates.append(("lqr", np.zeros((0, 4)), z_ref))
+            candidates.append((Fallback.SHIFTED, self._accepted.v[self._age :], z_ref))
+        candidates.append((Fallback.LQR, np.zeros((0, 4)), z_ref))
         rolled = ((name, *rollout(pr, z0, v_head, target, n)) for name, v_head, target in candidates)
-        kind, z, v = next((c for c in rolled if self.safe(c[1])), ("hover", *braked(pr, z0, self._brake, n)))
+        kind, z, v = next((c for c in rolled if self.safe(c[1])), (Fallback.HOVER, *braked(pr, z0, self._brake, n)))
         z, v = z[: self.N + 1], v[: self.N]  # the planner's own stages are what is flown and logged
         margin, violation = exact_violation(pr, z)
         fallback = Plan(
@@ -173,6 +189,6 @@ class FallbackChain:
             traceback=plan.traceback,
         )
         self.mpc.warm_start(fallback)  # the solver's next linearization follows what is flown
-        if kind == "own":  # flown as the solver gave it: the plan to shift from next
+        if kind is Fallback.OWN:  # flown as the solver gave it: the plan to shift from next
             self._accepted, self._age = fallback, 0
         return fallback

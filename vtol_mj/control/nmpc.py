@@ -35,7 +35,7 @@ The tilt bound 1.2 rad (69 deg) keeps the prediction away from the ZYX Euler sin
 ``|theta| = pi/2`` (``W(eta)^-1`` has ``1 / cos(theta)``); it stands in for the linear MPC's
 acceleration bound, which has no state here (``problem.bounded`` beyond x, y, z, psi is ignored).
 
-As :class:`~vtol_mj.control.ipopt_mpc.IpoptMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
+As :class:`~vtol_mj.control.qcqp.QcqpMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
 parameters; each solve is first attempted hard (slacks pinned at 0), and only if that fails with
 the slacks free; it is warm started from the previous solution shifted by one sample (the last
 stage extended by one more RK4 step under the last input), primal and dual, with
@@ -68,10 +68,9 @@ from ..model.problem import MpcProblem
 from ..model.safety import barrier, condition, constraint_margin
 from ..model.state import N_U, N_X
 from ..model.vehicle import GRAVITY, Vehicle
+from .options import NLP_SOLVER, NLP_SOLVERS
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
-#: The NLP solvers of :class:`Nmpc`: IPOPT (general sparse), fatrop (stage-wise, structure exploiting).
-NLP_SOLVERS = ("ipopt", "fatrop")
 #: IPOPT's ``nlp_scaling_max_gradient``: the fatrop variant scales its objective as IPOPT does by default.
 OBJECTIVE_MAX_GRADIENT = 100.0
 #: fatrop's return flags (``stats()["fatrop"]["return_flag"]``, its ``IpSolverReturnFlag``), by value.
@@ -220,7 +219,7 @@ class Nmpc:
         tol: float = 1e-6,
         max_iter: int = 100,
         ipopt_options: dict | None = None,
-        nlp_solver: str = "ipopt",
+        nlp_solver: str = NLP_SOLVER,
         fatrop_options: dict | None = None,
     ):
         if nlp_solver not in NLP_SOLVERS:

@@ -1,9 +1,10 @@
 """Controllers by name: the built-in ones, and the user's (``module:Class`` or an entry point).
 
-Built in (``controller.solver``): ``osqp`` (the checked fast path: OSQP, and the exact QCQP on
-IPOPT when its plan fails the exact check), ``ipopt`` (the exact QCQP) and the ``cbf-qp``
-baseline give ``v`` to the DFL law, each inside the fallback chain; the ``nmpc`` baseline drives
-the actuators itself. Any other name is a user's controller (:mod:`vtol_mj.control.protocol`).
+Built in (``controller.solver``, :class:`~vtol_mj.control.options.Method`): ``rti`` (the checked fast path:
+the real-time iteration on ``qp_solver``, its plan checked exactly), ``qcqp`` (the exact QCQP on IPOPT) and the
+``cbf-qp`` baseline give ``v`` to the DFL law, each inside the fallback chain; the ``nmpc`` baseline (on
+``nlp_solver``) drives the actuators itself. Any other name is a user's controller
+(:mod:`vtol_mj.control.protocol`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import os
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,34 +29,36 @@ from ..model.problem import MpcProblem
 from ..model.safety import Spheres, constraint_margin
 from ..model.state import Z_YAW
 from ..model.vehicle import Vehicle
-from .options import FastPath
+from .options import NLP_SOLVER, FastPath, Method
 from .protocol import Context, Observation
 
 if TYPE_CHECKING:
     from ..model.dfl import DFL
     from .cascade import Cascade, Direct
     from .estimator import ChainKalman
+    from .fallback import MpcBackend
+    from .nmpc import Nmpc
 
 
-def _checked(problem: MpcProblem, fast_path: FastPath) -> Any:
+def _checked(problem: MpcProblem, fast_path: FastPath) -> MpcBackend:
     from .checked import CheckedMpc
 
     return CheckedMpc(problem, fast_path)
 
 
-def _ipopt(problem: MpcProblem, fast_path: FastPath) -> Any:
-    from .ipopt_mpc import IpoptMpc
+def _qcqp(problem: MpcProblem, fast_path: FastPath) -> MpcBackend:
+    from .qcqp import QcqpMpc
 
-    return IpoptMpc(problem)
+    return QcqpMpc(problem)
 
 
-def _cbfqp(problem: MpcProblem, fast_path: FastPath) -> Any:
+def _cbfqp(problem: MpcProblem, fast_path: FastPath) -> MpcBackend:
     from .cbfqp import CbfQp
 
     return CbfQp(problem)
 
 
-def _nmpc(vehicle: Vehicle, problem: MpcProblem, ctrl_range: np.ndarray, nlp_solver: str = "fatrop") -> Any:
+def _nmpc(vehicle: Vehicle, problem: MpcProblem, ctrl_range: np.ndarray, nlp_solver: str = NLP_SOLVER) -> Nmpc:
     from .nmpc import Nmpc
 
     return Nmpc(vehicle, problem, ctrl_range, nlp_solver=nlp_solver)
@@ -62,9 +66,13 @@ def _nmpc(vehicle: Vehicle, problem: MpcProblem, ctrl_range: np.ndarray, nlp_sol
 
 #: The cascade's built-in planners of ``v``: factories of a problem and the fast path's settings (the
 #: solver libraries are imported when one is built, so that validating a scenario stays light).
-BACKENDS = {"osqp": _checked, "ipopt": _ipopt, "cbf-qp": _cbfqp}
+BACKENDS: dict[str, Callable[[MpcProblem, FastPath], MpcBackend]] = {
+    Method.RTI: _checked,
+    Method.QCQP: _qcqp,
+    Method.CBF_QP: _cbfqp,
+}
 #: Built-in controllers of the actuators.
-DIRECT = {"nmpc": _nmpc}
+DIRECT: dict[str, Callable[..., Nmpc]] = {Method.NMPC: _nmpc}
 BUILTIN = (*BACKENDS, *DIRECT)
 #: Entry-point group under which packages register controllers by name.
 ENTRY_POINTS = "vtol_mj.controllers"
@@ -319,7 +327,7 @@ def controller_for(
     search_dir: str | Path | None = None,
     fast_path: FastPath | None = None,
     estimator: ChainKalman | None = None,
-    nlp_solver: str = "fatrop",
+    nlp_solver: str = NLP_SOLVER,
     trust_code: bool | None = None,
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's

@@ -1,5 +1,7 @@
-"""The numerical solvers as the controllers use them, set up in one place: OSQP for the QPs (the
-fast path, the CBF-QP filter), IPOPT through CasADi for the NLPs (the exact QCQP, the NMPC).
+"""The numerical libraries as the controllers use them, set up in one place: OSQP for the QPs (the real-time
+iteration with ``qp_solver = "osqp"``, the CBF-QP filter), IPOPT through CasADi for the NLPs (the exact QCQP,
+the NMPC with ``nlp_solver = "ipopt"``). DAQP is set up by :mod:`vtol_mj.control.qp`, fatrop by
+:mod:`vtol_mj.control.nmpc`.
 
 Both libraries catch SIGINT themselves during a solve; a Ctrl-C that lands there is handed back
 to Python as a :class:`KeyboardInterrupt`, so the run stops as it would anywhere else.
@@ -7,16 +9,28 @@ to Python as a :class:`KeyboardInterrupt`, so the run stops as it would anywhere
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import casadi as ca
+import numpy as np
 import osqp
 from osqp.interface import SolverStatus
 
-#: OSQP's statuses of a usable solution.
-OSQP_SOLVED = ("solved", "solved inaccurate")
+#: The statuses of a usable QP solution (OSQP's words; DAQP's exit flags are mapped onto them).
+QP_SOLVED = ("solved", "solved inaccurate")
 #: IPOPT's statuses of a usable solution.
 IPOPT_SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass(frozen=True)
+class QpResult:
+    """A QP solve, whichever library: the solution ``x`` (the QP's variables), the library's ``status``
+    (:data:`QP_SOLVED` if usable) and its ``iterations``."""
+
+    x: np.ndarray
+    status: str
+    iterations: int
 
 
 def osqp_setup(P, q, A, l, u, *, eps: float, max_iter: int, **settings: Any) -> osqp.OSQP:
@@ -32,12 +46,12 @@ def osqp_setup(P, q, A, l, u, *, eps: float, max_iter: int, **settings: Any) -> 
     return solver
 
 
-def osqp_solve(solver: osqp.OSQP) -> Any:
+def osqp_solve(solver: osqp.OSQP) -> QpResult:
     """Solve; OSQP's own SIGINT listener's catch becomes a KeyboardInterrupt."""
     res = solver.solve(raise_error=False)
     if res.info.status_val == SolverStatus.OSQP_SIGINT:
         raise KeyboardInterrupt("SIGINT")
-    return res
+    return QpResult(res.x, res.info.status, int(res.info.iter))
 
 
 def ipopt_solver(name: str, nlp: dict, *, tol: float, max_iter: int, **options: Any) -> ca.Function:

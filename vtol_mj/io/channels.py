@@ -47,6 +47,7 @@ FRAME = "world"
 #: MJCF body that carries the free joint; a model of the vehicle file alone has it as its free joint's
 #: ``qpos``), not its centre of mass, which lies at ``com`` (begin record) in that frame.
 POSE_METADATA = {"pose_of": "vehicle body frame (the free joint's qpos)", "center_of_mass": "begin record: com"}
+#: The packages whose versions a log and a benchmark record (fatrop and IPOPT come with casadi).
 PACKAGES = (
     "mujoco",
     "dm-control",
@@ -54,6 +55,7 @@ PACKAGES = (
     "scipy",
     "casadi",
     "osqp",
+    "daqp",
     "mcap",
     "mcap-protobuf-support",
     "foxglove-schemas-protobuf",
@@ -86,6 +88,7 @@ CONTROL_SCHEMA = {
         "prediction_error": {"type": ["number", "null"]},
         "ok": {"type": "boolean"},
         "used_slack": {"type": "boolean"},
+        "budget_cut": {"type": "boolean", "description": "the solver stopped iterating at its wall-time budget"},
         "status": {"type": "string"},
         "fallback": {
             "type": "string",
@@ -165,6 +168,7 @@ def git_commit() -> str:
 
 
 def versions() -> dict[str, str]:
+    """Python's version and each of :data:`PACKAGES`' ("not installed" if it is not)."""
     out = {"python": sys.version.split()[0]}
     for name in PACKAGES:
         try:
@@ -194,7 +198,8 @@ FLOATS = (
 
 #: Control-rate fields that are not floats, in packing order, with the type each is logged as.
 FIELDS = (("ok", bool), ("used_slack", bool), ("terminal_cbf", bool), ("status", str), ("iterations", int),
-          ("qp_iterations", int), ("fallback", str), ("rejected", str), ("error", str), ("traceback", str))  # fmt: skip
+          ("qp_iterations", int), ("fallback", str), ("rejected", str), ("error", str), ("traceback", str),
+          ("budget_cut", bool))  # fmt: skip
 
 
 def unpack(packed: tuple, o: int) -> dict[str, Any]:

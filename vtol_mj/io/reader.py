@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import orjson
 
+from ..control.options import TIME_BUDGET
 from ..sim.trace import Trace
 from .channels import CONTROL, FIELDS, FLOATS, OBSTACLES, PLAN, POSE, RUN
 
@@ -199,6 +200,14 @@ def _object(data: bytes, what: str) -> dict:
 ADDED = {"used_slack": False, "terminal_cbf": True, "fallback": "", "rejected": "", "error": "", "traceback": ""}
 
 
+def _missing(record: dict, name: str) -> Any:
+    """What a record written before field ``name`` existed reads as: :data:`ADDED`, or for ``budget_cut`` the mark
+    the fast path put in its status (:data:`~vtol_mj.control.options.TIME_BUDGET`)."""
+    if name == "budget_cut":
+        return TIME_BUDGET in str(record.get("status", ""))
+    return ADDED.get(name)
+
+
 def _control(data: bytes, o: int, nu: int) -> dict[str, Any]:
     """A control record, each field checked and as an array: :data:`FLOATS` numbers (null: NaN; a
     missing one-number field reads as NaN) of their width (o: per obstacle), :data:`FIELDS` of their
@@ -212,7 +221,7 @@ def _control(data: bytes, o: int, nu: int) -> dict[str, Any]:
         if name == "fallback" and isinstance(rec.get(name), bool):  # logs before the fallback chain
             out[name] = rec[name]
         else:
-            out[name] = _typed(rec, name, kind, ADDED.get(name))
+            out[name] = _typed(rec, name, kind, _missing(rec, name))
     out["physics_ctrl"] = _floats(rec.get("physics_ctrl"), "physics_ctrl", (None, nu))
     contacts = _floats(rec.get("physics_contacts"), "physics_contacts", (len(out["physics_ctrl"]),))
     if not (contacts == np.round(contacts)).all():
@@ -519,7 +528,7 @@ class Columns:
             value = record.get(name)
             self.floats[name].frombytes(np.asarray(np.nan if value is None else value, dtype=float).tobytes())
         for name in self.flags:
-            value = _fallback(record) if name == "fallback" else record.get(name, ADDED.get(name))
+            value = _fallback(record) if name == "fallback" else record.get(name, _missing(record, name))
             self.flags[name].append(sys.intern(value) if isinstance(value, str) else bool(value))
         for name, column in self.counts.items():
             column.append(int(record[name]))
@@ -541,6 +550,7 @@ class Columns:
             **{name: column(name, width) for name, width in FLOATS},
             ok=np.array(self.flags["ok"], dtype=bool),
             used_slack=np.array(self.flags["used_slack"], dtype=bool),
+            budget_cut=np.array(self.flags["budget_cut"], dtype=bool),
             terminal_cbf=np.array(self.flags["terminal_cbf"], dtype=bool),
             fallback=np.array(self.flags["fallback"], dtype="<U8"),
             rejected=np.array(self.flags["rejected"], dtype="<U16"),

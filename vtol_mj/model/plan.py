@@ -28,7 +28,7 @@ class Plan:
     status : str
         The solver's word; ``ok`` whether it succeeded.
     iterations, qp_iterations : int
-        Outer (SCP / IPOPT) and inner (ADMM) iterations.
+        Outer (SCP / NLP) and inner (QP) iterations.
     solve_time : float
         [s].
     z : ndarray (N+1, 14)
@@ -39,12 +39,14 @@ class Plan:
         Largest slack on the bound and terminal rows.
     softened : bool
         The hard problem failed and a softened one was solved (even if its slack came out 0).
+    budget_cut : bool
+        The solver stopped iterating at its wall-time budget (the fast path's ``time_budget``).
     fallback : str
         "" for the solver's own plan, else what replaced it
-        (:data:`~vtol_mj.sim.trace.FALLBACK_KINDS`: ``exact``, the checked path's exact solve, or a
+        (:class:`~vtol_mj.control.options.Fallback`: ``exact``, the checked path's exact solve, or a
         link of :class:`~vtol_mj.control.fallback.FallbackChain`).
     rejected : str
-        Why the fallback chain replaced the solver's plan (:data:`~vtol_mj.sim.trace.REJECTIONS`), or "".
+        Why the fallback chain replaced the solver's plan (:class:`~vtol_mj.control.options.Rejection`), or "".
     error : str
         A user's controller failed at this sample: what it raised or returned, one line ("" otherwise).
     traceback : str
@@ -64,6 +66,7 @@ class Plan:
     x: np.ndarray = field(default_factory=lambda: np.zeros((0, N_X)))
     terminal_slack: float = 0.0
     softened: bool = False
+    budget_cut: bool = False
     fallback: str = ""
     rejected: str = ""
     error: str = ""

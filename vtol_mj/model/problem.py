@@ -24,6 +24,7 @@ import numpy as np
 import scipy.linalg
 
 from .dfl import linear_equivalent
+from .envelope import AGILITY
 from .safety import Safety, Spheres, constraint_margin
 from .state import N_V, N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION
 
@@ -162,7 +163,8 @@ def lqr_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> 
 
 @dataclass(frozen=True)
 class MpcSettings:
-    """What a user chooses of the MPC (a scenario's ``[controller]`` section gives it).
+    """What a user chooses of the MPC (a scenario's ``[controller]`` section gives it; these defaults are the
+    section's too, the agility bounds :data:`~vtol_mj.model.envelope.AGILITY` before the vehicle's limits).
 
     ``q_chain`` weighs (position, velocity, acceleration, jerk) of each of x, y, z; ``q_yaw``
     (psi, psi_dot); ``r`` = (snap weight, yaw-acceleration weight); ``snap_max``, ``yaw_acc_max``
@@ -170,20 +172,20 @@ class MpcSettings:
     bounds ``|z3|, |z7|, |z11|`` (None: no acceleration bound, the paper's form).
     """
 
-    dt: float
-    horizon: int
-    safety: Safety
-    gamma: float
+    dt: float = 0.05
+    horizon: int = 20
+    safety: Safety = "cbf"
+    gamma: float = 0.1
     q_chain: tuple[float, float, float, float] = (1.0, 1.0, 0.2, 0.01)
     q_yaw: tuple[float, float] = (1.0, 0.5)
     r: tuple[float, float] = (0.01, 0.1)
-    snap_max: float = 40.0
-    yaw_acc_max: float = 4.0
+    snap_max: float = AGILITY[1]
+    yaw_acc_max: float = AGILITY[2]
     position_min: tuple[float, float, float] = (-50.0, -50.0, -50.0)
     position_max: tuple[float, float, float] = (50.0, 50.0, 50.0)
     yaw_min: float = -2 * math.pi
     yaw_max: float = 2 * math.pi
-    acc_max: tuple[float, float, float] | None = (6.0, 6.0, 6.0)
+    acc_max: tuple[float, float, float] | None = AGILITY[0]
     slack_penalty: float = 1e6
     terminal_horizon: int = 0
 

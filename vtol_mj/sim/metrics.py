@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..control.options import TIME_BUDGET
 from ..model.envelope import agility
 from .plant import Plant
 from .scenario import Scenario
@@ -62,6 +61,8 @@ class Summary:
     vehicle: str
     safety: str
     solver: str
+    qp_solver: str | None
+    nlp_solver: str | None
     horizon: int
     gamma: float
     dt: float
@@ -175,11 +176,14 @@ def summarize(
     def worst(a):
         return float(np.max(a, initial=0.0))
 
+    qp_solver, nlp_solver = c.libraries()
     return Summary(
         scenario=sc.name,
         vehicle=sc.vehicle.name,
         safety=c.safety,
         solver=c.solver,
+        qp_solver=qp_solver,
+        nlp_solver=nlp_solver,
         horizon=c.horizon,
         gamma=c.gamma,
         dt=c.dt,
@@ -201,7 +205,7 @@ def summarize(
         step_time_ms=TimeStats.of(trace.step_time),
         solve_time_ms=TimeStats.of(trace.solve_time),
         deadline_misses=int(np.count_nonzero(trace.step_time > c.dt)),
-        time_budget_cuts=int(sum(TIME_BUDGET in str(s) for s in trace.status)),
+        time_budget_cuts=int(np.count_nonzero(trace.budget_cut)),
         max_prediction_error=worst(pred),
         max_constraint_violation=worst(trace.violation),
         max_slack=worst(trace.slack),

@@ -214,7 +214,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.geometric_clearance[k] = [plant.geometric_clearance(pose, j) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
-            tr.used_slack[k], tr.fallback[k] = plan.used_slack, plan.fallback
+            tr.used_slack[k], tr.budget_cut[k], tr.fallback[k] = plan.used_slack, plan.budget_cut, plan.fallback
             tr.rejected[k], tr.error[k], tr.traceback[k] = plan.rejected, plan.error, plan.traceback
             tr.terminal_cbf[k] = controller.terminal_cbf(plan)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations

@@ -32,7 +32,7 @@ from pydantic import (
 )
 
 from ..control import registry
-from ..control.options import FastPath
+from ..control.options import NLP_SOLVER, FastPath, Method, libraries, method_name
 from ..model.envelope import Agility
 from ..model.problem import MpcSettings
 from ..model.safety import Spheres
@@ -114,36 +114,41 @@ class Obstacle(_Section):
     radius: Radius
 
 
+#: The MPC's defaults (one set: the scenario's fields below take theirs from it).
+_MPC = MpcSettings()
+
+
 class Controller(_Section):
     """MPC settings; see :class:`vtol_mj.model.problem.MpcSettings` for the weights' meaning."""
 
-    safety: Literal["cbf", "ed"] = "cbf"
-    #: osqp / ipopt: the cascade's MPC backends; cbf-qp, nmpc: the baselines; or a user's controller,
-    #: "module:Class" or an entry-point name (vtol_mj.control.registry).
-    solver: Text = "osqp"
-    horizon: Annotated[Int, Field(ge=1, le=500)] = 20
-    gamma: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.1
+    safety: Literal["cbf", "ed"] = _MPC.safety
+    #: The method (vtol_mj.control.options.Method): rti (the fast path) or qcqp (the exact QCQP), the
+    #: cascade's MPCs; cbf-qp, nmpc: the baselines; or a user's controller, "module:Class" or an entry-point
+    #: name (vtol_mj.control.registry). The old names osqp and ipopt are read as rti and qcqp, with a note.
+    solver: Text = Method.RTI.value
+    horizon: Annotated[Int, Field(ge=1, le=500)] = _MPC.horizon
+    gamma: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = _MPC.gamma
     #: The sample period [s], at most a second.
-    dt: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = 0.05
+    dt: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = _MPC.dt
     inflate: Bool = True
-    q_chain: tuple[LeadWeight, Bounded, Bounded, Bounded] = (1.0, 1.0, 0.2, 0.01)
-    q_yaw: tuple[LeadWeight, Bounded] = (1.0, 0.5)
-    r: tuple[PositiveBounded, PositiveBounded] = (0.01, 0.1)
+    q_chain: tuple[LeadWeight, Bounded, Bounded, Bounded] = _MPC.q_chain
+    q_yaw: tuple[LeadWeight, Bounded] = _MPC.q_yaw
+    r: tuple[PositiveBounded, PositiveBounded] = _MPC.r
     #: Bounds on |snap| [m/s^4] and |yaw acceleration| [rad/s^2] (the chains' input v); default:
     #: derived from the vehicle's actuators (vtol_mj.model.envelope; README: motor limits).
     snap_max: PositiveBounded | None = None
     yaw_acc_max: PositiveBounded | None = None
-    position_min: Vec3 = (-50.0, -50.0, -50.0)
-    position_max: Vec3 = (50.0, 50.0, 50.0)
+    position_min: Vec3 = _MPC.position_min
+    position_max: Vec3 = _MPC.position_max
     #: Bound on |x, y, z acceleration| [m/s^2] (z3, z7, z11): keeps the tilt below pi/2 and the
     #: thrust positive (Assumption 2). A very large value gives the paper's formulation. Default:
     #: derived from the vehicle's actuators, at most 6 (vtol_mj.model.envelope).
     acc_max: tuple[PositiveBounded, PositiveBounded, PositiveBounded] | None = None
-    yaw_min: FiniteFloat = -2 * math.pi
-    yaw_max: FiniteFloat = 2 * math.pi
-    slack_penalty: Positive = 1e6
+    yaw_min: FiniteFloat = _MPC.yaw_min
+    yaw_max: FiniteFloat = _MPC.yaw_max
+    slack_penalty: Positive = _MPC.slack_penalty
     #: Constraint-checking horizon N_c of the terminal constraints (Theorem 1); 0 = none.
-    terminal_horizon: Annotated[Int, Field(ge=0, le=500)] = 0
+    terminal_horizon: Annotated[Int, Field(ge=0, le=500)] = _MPC.terminal_horizon
     #: Noise-aware tightening: the constrained spheres grow by ``noise_margin * sigma_position`` [m]
     #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]);
     #: at most 1e3, so that the growth stays within the arena.
@@ -152,7 +157,7 @@ class Controller(_Section):
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. Default: the vehicle's
     #: bounding radius less its hull's (vtol_mj.sim.build.max_slack_for; README: the slack rule).
     max_slack: Annotated[float, Strict(), Field(gt=0)] | None = None
-    #: The fast path (solver = "osqp"): the QP library of each convexification, the cap on
+    #: The fast path (solver = "rti"): the QP library of each convexification, the cap on
     #: convexification iterations per sample, the wall-time budget of a sample's iterations [s]
     #: (default none: a cut depends on the machine, and a run's path would too), and whether a plan
     #: that fails the exact check is re-solved on IPOPT inside the loop
@@ -161,15 +166,24 @@ class Controller(_Section):
     scp_iterations: Annotated[Int, Field(ge=1, le=50)] = FastPath.scp_iterations
     time_budget: Annotated[float, Strict(), Field(gt=0)] = FastPath.time_budget
     exact_fallback: Bool = FastPath.exact_fallback
-    #: The NLP solver of the nmpc baseline: fatrop (structure exploiting, the faster one here: README,
-    #: performance) or ipopt.
-    nlp_solver: Literal["fatrop", "ipopt"] = "fatrop"
+    #: The NLP library of the nmpc baseline: fatrop (structure exploiting, the faster one here: README,
+    #: performance) or ipopt (the exact QCQP, qcqp, runs on ipopt only).
+    nlp_solver: Literal["fatrop", "ipopt"] = NLP_SOLVER  # type: ignore[assignment]
+
+    @field_validator("solver", mode="before")
+    @classmethod
+    def _method(cls, value: Any) -> Any:
+        return method_name(str(value)) if isinstance(value, str) else value
 
     @model_validator(mode="after")
     def _bounds_ordered(self):
         if any(lo >= hi for lo, hi in zip(self.position_min, self.position_max)) or self.yaw_min >= self.yaw_max:
             raise ValueError("position_min/yaw_min must be below position_max/yaw_max")
         return self
+
+    def libraries(self) -> tuple[str | None, str | None]:
+        """The QP and NLP libraries the method runs on (vtol_mj.control.options.libraries)."""
+        return libraries(self.solver, self.qp_solver, self.nlp_solver, self.exact_fallback)
 
     def fast_path(self) -> FastPath:
         """The fast path's part of this section."""
@@ -313,6 +327,8 @@ class Scenario(_Section):
 OVERRIDES = {
     "safety": "controller.safety",
     "solver": "controller.solver",
+    "qp_solver": "controller.qp_solver",
+    "nlp_solver": "controller.nlp_solver",
     "horizon": "controller.horizon",
     "gamma": "controller.gamma",
     "noise_var": "noise.variance",

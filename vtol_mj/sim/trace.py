@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..control.options import Fallback, Rejection
+
 if TYPE_CHECKING:
     from .metrics import Summary
 
@@ -25,7 +27,7 @@ class Trace:
     ``center_clearance`` and ``geometric_clearance`` (n, n_obs), ``margin`` (n, n_obs: exact
     first-stage safety margin of the plan), ``slack`` (n, n_obs: largest over the horizon),
     ``violation`` (n), ``prediction_error`` (n: ``|z_pred(k|k-1) - Phi(xbar_k)|_inf``, NaN at k = 0),
-    ``ok``, ``used_slack``, ``fallback``
+    ``ok``, ``used_slack``, ``budget_cut`` (n: the solver stopped at its wall-time budget), ``fallback``
     (n strings: "" or what replaced the solver's plan, :data:`FALLBACK_KINDS`), ``rejected`` (n: "" or why,
     :data:`REJECTIONS`), ``error`` (n: "" or what a user's controller raised or returned instead of its
     output, one line), ``traceback`` (n: that error's traceback where it is first seen, else ""), ``terminal_cbf``
@@ -52,6 +54,7 @@ class Trace:
     prediction_error: np.ndarray
     ok: np.ndarray
     used_slack: np.ndarray
+    budget_cut: np.ndarray
     fallback: np.ndarray
     rejected: np.ndarray
     error: list
@@ -91,6 +94,7 @@ class Trace:
             prediction_error=f(n),
             ok=np.zeros(n, bool),
             used_slack=np.zeros(n, bool),
+            budget_cut=np.zeros(n, bool),
             fallback=np.full(n, "", dtype="<U8"),
             rejected=np.full(n, "", dtype="<U16"),
             error=[""] * n,
@@ -136,13 +140,10 @@ class Trace:
         return com_positions(self.pose, self.com)
 
 
-#: What can replace a solver's plan (``Plan.fallback``, "" when nothing did): the checked path's
-#: exact solve (vtol_mj.control.checked.CheckedMpc), or a link of the fallback chain (vtol_mj.control.fallback).
-FALLBACK_KINDS = ("exact", "own", "shifted", "lqr", "hover")
-#: Why the fallback chain replaced a plan (``Plan.rejected``): the solver failed (its status says how; a
-#: non-finite input too), its plan needed more slack than ``controller.max_slack``, or a user's
-#: controller raised or returned what is not its input (``Plan.error`` says which).
-REJECTIONS = ("failed solve", "too much slack", "controller error")
+#: What can replace a solver's plan, as the trace and the log hold it (vtol_mj.control.options.Fallback).
+FALLBACK_KINDS = tuple(kind.value for kind in Fallback if kind)
+#: Why the fallback chain replaced a plan (vtol_mj.control.options.Rejection).
+REJECTIONS = tuple(why.value for why in Rejection if why)
 
 
 class Recorder:

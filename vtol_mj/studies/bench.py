@@ -1,13 +1,13 @@
 """``vtol-mj bench``: the controllers side by side on the same scenarios, in one process.
 
-Methods (``controller.solver``): ``osqp`` (the checked fast path of MPC-CBF on the
-linear-equivalent model), ``ipopt`` (the same MPC as an exact QCQP), ``nmpc`` (nonlinear MPC
+Methods (``controller.solver``): ``rti`` (the checked fast path of MPC-CBF on the
+linear-equivalent model), ``qcqp`` (the same MPC as an exact QCQP), ``nmpc`` (nonlinear MPC
 with the same discrete-time CBF on the 12-state rigid body) and ``cbf-qp`` (an LQR filtered by
 a high-order CBF QP; it has no horizon, so it runs once per obstacle count). Every row is one
 closed-loop run of the base scenario in MuJoCo with ``N`` in :data:`HORIZONS` and the obstacle
 fields of :func:`obstacle_field`; rows run one after another in this process (no parallel
 runs: they would share the cores they are timed on). Ratios are taken within the one run:
-``speedup_vs_ipopt = ipopt median step / this median step`` at the same N and obstacle count.
+``speedup_vs_qcqp = qcqp median step / this median step`` at the same N and obstacle count.
 """
 
 from __future__ import annotations
@@ -17,20 +17,24 @@ import os
 import platform
 from collections.abc import Callable
 from dataclasses import asdict
-from importlib import metadata
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..control.options import NLP_SOLVERS, QP_SOLVERS, Method
+from ..io.channels import versions
 from ..sim.scenario import Scenario, from_dict, with_overrides
 
-METHODS = ("osqp", "ipopt", "nmpc", "cbf-qp")
+METHODS = (Method.RTI, Method.QCQP, Method.NMPC, Method.CBF_QP)
 HORIZONS = (10, 20, 40)
 OBSTACLE_COUNTS = (1, 4, 16)
 #: The inner solvers a method may run on, the scenario's default first: the fast path's QP solver
 #: (``controller.qp_solver``) and the NMPC's NLP solver (``controller.nlp_solver``). The default runs
 #: in every row of its method, the others beside it at N = 20.
-INNER = {"osqp": ("qp_solver", ("daqp", "osqp")), "nmpc": ("nlp_solver", ("fatrop", "ipopt"))}
+INNER: dict[str, tuple[str, tuple[str, ...]]] = {
+    Method.RTI: ("qp_solver", QP_SOLVERS),
+    Method.NMPC: ("nlp_solver", NLP_SOLVERS),
+}
 
 
 class Row(NamedTuple):
@@ -52,9 +56,9 @@ class Row(NamedTuple):
 
 #: ``--quick``: the fast path against both baselines and each with its other inner solver at N = 20
 #: with one obstacle, and the two growth ratios of the fast path.
-QUICK = (Row("osqp", 20, 1), Row("osqp", 20, 1, "osqp"), Row("ipopt", 20, 1), Row("nmpc", 20, 1),
-         Row("nmpc", 20, 1, "ipopt"), Row("cbf-qp", 20, 1), Row("osqp", 40, 1), Row("osqp", 20, 16))  # fmt: skip
-PACKAGES = ("vtol-mj", "mujoco", "dm-control", "numpy", "scipy", "casadi", "osqp", "mcap", "rerun-sdk")
+QUICK = (Row(Method.RTI, 20, 1), Row(Method.RTI, 20, 1, "osqp"), Row(Method.QCQP, 20, 1), Row(Method.NMPC, 20, 1),
+         Row(Method.NMPC, 20, 1, "ipopt"), Row(Method.CBF_QP, 20, 1), Row(Method.RTI, 40, 1),
+         Row(Method.RTI, 20, 16))  # fmt: skip
 
 
 def obstacle_field(base: Scenario, count: int) -> Scenario:
@@ -121,8 +125,8 @@ def measure(base: Scenario, row: Row) -> dict[str, Any]:
     positions = np.vstack([tr.start_pose[:3], tr.position])
     return {
         "method": row.label,
-        "qp_solver": sc.controller.qp_solver if method == "osqp" else None,
-        "nlp_solver": sc.controller.nlp_solver if method == "nmpc" else None,
+        "qp_solver": s.qp_solver,
+        "nlp_solver": s.nlp_solver,
         "horizon": horizon if method in METHODS and method not in SINGLE_STEP else None,
         "obstacles": obstacles,
         "outcome": s.outcome.value,
@@ -139,7 +143,7 @@ def measure(base: Scenario, row: Row) -> dict[str, Any]:
 
 
 def add_ratios(rows: list[dict[str, Any]]) -> None:
-    """``ratios`` of each row against ``ipopt`` and ``nmpc`` at the same N and obstacle count.
+    """``ratios`` of each row against ``qcqp`` and ``nmpc`` at the same N and obstacle count.
 
     ``speedup_vs_X``: X's median step time over this row's (``speedup_p99_vs_X``: the same of the
     99th percentiles); ``clearance_minus_X`` [m]. For ``cbf-qp`` (no horizon) the N = 20 rows are
@@ -149,7 +153,7 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
     for r in rows:
         ratios = {}
         n = r["horizon"] if r["horizon"] is not None else 20
-        for ref in ("ipopt", "nmpc"):
+        for ref in (Method.QCQP, Method.NMPC):
             other = index.get((ref, n, r["obstacles"]))
             if other is None or other is r:
                 continue
@@ -164,10 +168,11 @@ def growth(rows: list[dict[str, Any]]) -> dict[str, float]:
     """The fast path's cost growth: median step at N = 40 over N = 20, and 16 over 1 obstacle."""
     index = {(r["method"], r["horizon"], r["obstacles"]): r["step_ms"]["median"] for r in rows}
     out = {}
-    if ("osqp", 40, 1) in index and ("osqp", 20, 1) in index:
-        out["osqp_N40_over_N20"] = index[("osqp", 40, 1)] / index[("osqp", 20, 1)]
-    if ("osqp", 20, 16) in index and ("osqp", 20, 1) in index:
-        out["osqp_16obs_over_1obs"] = index[("osqp", 20, 16)] / index[("osqp", 20, 1)]
+    rti = Method.RTI
+    if (rti, 40, 1) in index and (rti, 20, 1) in index:
+        out["rti_N40_over_N20"] = index[(rti, 40, 1)] / index[(rti, 20, 1)]
+    if (rti, 20, 16) in index and (rti, 20, 1) in index:
+        out["rti_16obs_over_1obs"] = index[(rti, 20, 16)] / index[(rti, 20, 1)]
     return out
 
 
@@ -176,7 +181,7 @@ def recording_row(base: Scenario, out_dir: str) -> dict[str, Any]:
     from ..io.writer import McapRecorder
     from ..sim.runner import run
 
-    sc = with_overrides(base, solver="osqp")
+    sc = with_overrides(base, solver=Method.RTI.value)
     recorder = McapRecorder(out_dir, rrd=True)
     s = run(sc, recorder=recorder).summary
     return {
@@ -194,13 +199,7 @@ def machine() -> dict[str, Any]:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    versions: dict[str, str | None] = {}
-    for p in PACKAGES:
-        try:
-            versions[p] = metadata.version(p)
-        except metadata.PackageNotFoundError:
-            versions[p] = None
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "packages": versions}
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "packages": versions()}
 
 
 def bench(
@@ -221,7 +220,7 @@ def bench(
     add_ratios(rows)
     recording = recording_row(base, recording_dir)
     if progress is not None:
-        progress("osqp with recording")
+        progress("rti with recording")
     return {
         "machine": machine(),
         "scenario": base.name,
@@ -236,7 +235,7 @@ def table(result: dict[str, Any]) -> str:
     """The bench as a Markdown table (what the README shows)."""
     head = (
         "| method | N | obstacles | step median / p95 / p99 / max [ms] | solve median [ms] | RTF | path [m] "
-        "| min clearance [m] | deadline misses | x ipopt (p99) | x nmpc (p99) | outcome |"
+        "| min clearance [m] | deadline misses | x qcqp (p99) | x nmpc (p99) | outcome |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in result["rows"]:
@@ -247,7 +246,7 @@ def table(result: dict[str, Any]) -> str:
             f"{st['median']:.2f} / {st['p95']:.2f} / {st['p99']:.2f} / {st['max']:.1f} | "
             f"{r['solve_ms']['median']:.2f} | "
             f"{r['real_time_factor']:.1f} | {r['path_length']:.2f} | {cc} | {r['deadline_misses']} | "
-            f"{_ratio(ra, 'speedup_vs_ipopt')} ({_ratio(ra, 'speedup_p99_vs_ipopt')}) | "
+            f"{_ratio(ra, 'speedup_vs_qcqp')} ({_ratio(ra, 'speedup_p99_vs_qcqp')}) | "
             f"{_ratio(ra, 'speedup_vs_nmpc')} ({_ratio(ra, 'speedup_p99_vs_nmpc')}) | {r['outcome']} |"
         )
     m = result["machine"]
@@ -256,7 +255,7 @@ def table(result: dict[str, Any]) -> str:
     lines += [
         "",
         f"growth: {g or 'n/a'}",
-        f"recording on (MCAP + RRD), {result['scenario']} on osqp: real-time factor {rec['real_time_factor']:.1f} "
+        f"recording on (MCAP + RRD), {result['scenario']} on rti: real-time factor {rec['real_time_factor']:.1f} "
         f"({rec['simulated_time_s']:.0f} s simulated in {rec['wall_time_s']:.2f} s)",
         f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}; "
         + ", ".join(f"{k} {v}" for k, v in m["packages"].items()),

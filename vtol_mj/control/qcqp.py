@@ -1,7 +1,8 @@
-"""The exact MPC of :class:`~vtol_mj.model.problem.MpcProblem` as a QCQP on IPOPT (through CasADi).
+"""The exact MPC (method ``qcqp``) of :class:`~vtol_mj.model.problem.MpcProblem` as a QCQP on IPOPT (through
+CasADi).
 
-Unlike :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`, ``H`` is not linearized: the safety rows are the
-exact quadratic margins of :func:`~vtol_mj.model.safety.constraint_margin`. As in OsqpMpc, the
+Unlike the real-time iteration (:class:`~vtol_mj.control.rti.RtiMpc`), ``H`` is not linearized: the safety rows
+are the exact quadratic margins of :func:`~vtol_mj.model.safety.constraint_margin`. As in RtiMpc, the
 problem is first solved hard (every slack pinned at 0); only if that fails is it solved with
 one slack per safety, bound and terminal row under ``slack_penalty / 2 * s^2``, so both
 backends relax an infeasible problem the same way (an L1 penalty here made the two part by up
@@ -20,7 +21,7 @@ IPOPT iteration instead of 1.5 (the Hessian and Jacobians stay sparse: a safety 
 three states instead of up to 3(k+1) inputs, and the output bounds are simple bounds instead
 of 4N general rows), is faster cold (8.5 against 12 ms median) and as fast warm (4 ms), and
 builds in 0.1 s instead of 0.5 s. IPOPT is a Newton method: the ``delta^4 / 24`` entries of
-``B_d`` that make the sparse form hard for OSQP do not hurt it.
+``B_d`` that make the sparse form hard for a first-order QP method (OSQP's ADMM) do not hurt it.
 
 The NLP is built once, with ``z_0`` and ``z_ref`` as parameters. Each solve is warm started
 from the previous solution shifted by one sample, primal and dual (IPOPT's
@@ -29,10 +30,10 @@ about half the iterations of a cold start (2-5 against 7-11 on the paper's seque
 
 On the obstacle-goal line (the paper's start (7, 7, 0), goal at the origin, obstacle at
 (3.5, 3.5, 0)) the exact problem is symmetric and its optimum is the symmetric plan that
-brakes in front of the obstacle: IPOPT returns it from every initial guess tried (OsqpMpc's
+brakes in front of the obstacle: IPOPT returns it from every initial guess tried (RtiMpc's
 plans, the plan turned by up to 45 deg, random input sequences), and the closed loop stalls
 until rounding breaks the symmetry. IPOPT solves that problem as posed; ``goal`` (which
-:class:`~vtol_mj.control.osqp_mpc.OsqpMpc` uses for its tie-break) is ignored.
+:class:`~vtol_mj.control.rti.RtiMpc` uses for its tie-break) is ignored.
 """
 
 from __future__ import annotations
@@ -112,8 +113,8 @@ def _shift_stages(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
     return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in (b.reshape(N, -1) for b in blocks)])
 
 
-class IpoptMpc:
-    """The exact MPC QCQP of :class:`MpcProblem` on IPOPT; same interface as :class:`OsqpMpc`.
+class QcqpMpc:
+    """The exact MPC QCQP of :class:`MpcProblem` on IPOPT; same interface as :class:`~vtol_mj.control.rti.RtiMpc`.
 
     Parameters
     ----------
@@ -144,9 +145,9 @@ class IpoptMpc:
             else self._bounds["ubx"],
         }
         options = {"tol": tol, "max_iter": max_iter, **(ipopt_options or {})}
-        self._solver = ipopt_solver("ipopt_mpc", nlp, **options)
+        self._solver = ipopt_solver("qcqp", nlp, **options)
         # The hard attempt gives up early: an infeasible problem is handed to the softened one.
-        self._hard_solver = ipopt_solver("ipopt_mpc_hard", nlp, **{**options, "max_iter": min(max_iter, 60)})
+        self._hard_solver = ipopt_solver("qcqp_hard", nlp, **{**options, "max_iter": min(max_iter, 60)})
         self._multipliers: dict[str, np.ndarray] = {}
         self.previous: Plan | None = None
 
@@ -160,7 +161,7 @@ class IpoptMpc:
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,); ``goal`` sets the
-        head-on tie-break, as in :class:`~vtol_mj.control.osqp_mpc.OsqpMpc`."""
+        head-on tie-break, as in :class:`~vtol_mj.control.rti.RtiMpc`."""
         t0 = time.perf_counter()
         pr, N, o = self.problem, self.N, self.o
         v_guess = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, N_V))
@@ -171,7 +172,7 @@ class IpoptMpc:
         turned = np.any(pts != p_guess[:, None, :], axis=2).astype(float)
         G, h0 = linearize_barrier(pts, pr.spheres)
         params = np.concatenate([z0, z_ref, turned.ravel(), G.ravel(), h0.ravel()])
-        # As OsqpMpc: the hard problem first (slacks pinned at 0); only if it is infeasible, the
+        # As RtiMpc: the hard problem first (slacks pinned at 0); only if it is infeasible, the
         # softened one, so slack is used exactly when the constraints cannot be met.
         x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), np.zeros(N * o + self._n_extra)])
         sol = self._hard_solver(x0=x0, p=params, **self._hard, **self._multipliers)
