@@ -45,7 +45,7 @@ import scipy.sparse as sp
 
 from ..model.plan import Plan, one_step_plan
 from ..model.problem import MpcProblem
-from ..model.safety import TIE_BREAK_ANGLE, Spheres
+from ..model.safety import TIE_BREAK_ANGLE, Spheres, barrier, tie_break_plane
 from ..model.state import N_V, Z_CHAIN, Z_POSITION
 from .solvers import OSQP_SOLVED, osqp_setup, osqp_solve
 
@@ -67,14 +67,7 @@ def barrier_derivatives(z: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np
     """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3)."""
     p, p1, p2, p3 = z[Z_CHAIN]
     d = p - spheres.centers  # (o, 3)
-    H = np.stack(
-        [
-            np.einsum("oi,oi->o", d, d) - spheres.radii**2,
-            2.0 * d @ p1,
-            2.0 * (p1 @ p1 + d @ p2),
-            2.0 * (3.0 * p1 @ p2 + d @ p3),
-        ]
-    )
+    H = np.stack([barrier(p, spheres), 2.0 * d @ p1, 2.0 * (p1 @ p1 + d @ p2), 2.0 * (3.0 * p1 @ p2 + d @ p3)])
     drift = np.full(spheres.count, 2.0 * (3.0 * p2 @ p2 + 4.0 * p1 @ p3))
     return H, drift, 2.0 * d
 
@@ -101,15 +94,14 @@ def tie_broken_nominal(
     """The nominal input ``v`` (4,) at the position ``p`` (3,), turned off a head-on course.
 
     Where the snap ``v_xyz`` points within :data:`~vtol_mj.model.safety.TIE_BREAK_ANGLE` of an obstacle's
-    centre (bearings in the plane of :func:`~vtol_mj.model.safety.tie_broken_points`: normal to world z,
+    centre (bearings in the plane of :func:`~vtol_mj.model.safety.tie_break_plane`: normal to world z,
     or to world y when the goal lies straight above or below the obstacle), it is turned about that
     axis onto the bearing ``-TIE_BREAK_ANGLE`` from the centre. That moves the vehicle round the
     obstacle in the positive sense, the side the MPC's tie-break passes on. A turned snap that
     leaves ``[v_min, v_max]`` (which contains 0) is shrunk back into it, its direction kept.
     """
     s = v[:3].copy()
-    for c, away in zip(spheres.centers, spheres.centers - goal):
-        i, j = (2, 0) if math.hypot(away[0], away[1]) <= 1e-9 * np.linalg.norm(away) else (0, 1)
+    for c, i, j in zip(spheres.centers, *tie_break_plane(spheres, goal)):
         w = c - p
         if math.hypot(s[i], s[j]) <= 1e-12 or math.hypot(w[i], w[j]) <= 1e-12:
             continue
@@ -193,7 +185,7 @@ class CbfQp:
     def nominal(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """``v_nom = clip(-K (z0 - z_ref), v_min, v_max)``, turned off a head-on course."""
         pr = self.problem
-        v = np.clip(-pr.K @ (z0 - z_ref), pr.v_min, pr.v_max)
+        v = pr.terminal_law(z0, z_ref)
         return tie_broken_nominal(v, z0[list(Z_POSITION)], pr.spheres, goal, pr.v_min, pr.v_max)
 
     def warm_start(self, plan: Plan | None) -> None:

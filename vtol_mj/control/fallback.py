@@ -50,13 +50,13 @@ def rollout(
     problem: MpcProblem, z0: np.ndarray, v_head: np.ndarray, z_ref: np.ndarray, N: int, gain: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """States ``z_0..z_N`` and inputs ``v_0..v_{N-1}``: ``v_head`` first, then the law
-    ``v = clip(-gain (z - z_ref), v_min, v_max)`` (``gain``: the terminal LQR gain ``K`` by default)."""
-    K = problem.K if gain is None else gain
+    ``v = clip(-gain (z - z_ref), v_min, v_max)`` (:meth:`~vtol_mj.model.problem.MpcProblem.terminal_law`;
+    ``gain``: the terminal LQR gain ``K`` by default)."""
     z = np.empty((N + 1, len(z0)))
     v = np.empty((N, problem.B.shape[1]))
     z[0] = z0
     for k in range(N):
-        v[k] = v_head[k] if k < len(v_head) else np.clip(-K @ (z[k] - z_ref), problem.v_min, problem.v_max)
+        v[k] = v_head[k] if k < len(v_head) else problem.terminal_law(z[k], z_ref, gain)
         z[k + 1] = problem.A @ z[k] + problem.B @ v[k]
     return z, v
 

@@ -43,9 +43,9 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ..model.plan import Plan, shift
-from ..model.problem import MpcProblem, exact_violation, prediction_matrices, terminal_constraints
-from ..model.safety import barrier, condition, linearize_barrier, tie_broken_points
+from ..model.plan import Plan, shift, shift_stages
+from ..model.problem import MpcProblem, exact_violation, predict, prediction_matrices, terminal_constraints
+from ..model.safety import barrier, condition, linearize_barrier, scaled_margin, tie_broken_points
 from ..model.state import N_V, N_Z, Z_POSITION
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
@@ -88,7 +88,7 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
                 lin = sum(G[3 * r + i] * path[k + 1, i] for i in range(3)) + h0[r]
                 H_next = W[r] * lin + (1 - W[r]) * H[k + 1, j]
                 row = condition(H_next, H[k, j], pr.safety, pr.gamma)
-                rows.append(row / (2.0 * pr.spheres.radii[j]) + s_safe[r])
+                rows.append(scaled_margin(row, pr.spheres.radii[j]) + s_safe[r])
     bounded = ca.vertcat(*[Z[i, k] for k in range(N) for i in pr.bounded])
     g_term = ca.mtimes(ca.DM(T), Z[:, -1]) - ca.mtimes(ca.DM(C), z_ref) if nt else ca.SX(0, 1)
     g = ca.vertcat(ca.vec(dynamics), *rows, bounded + s_bound, bounded - s_bound, g_term + s_term, g_term - s_term)
@@ -104,12 +104,6 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     )
     nlp = {"x": ca.vertcat(ca.vec(Z), ca.vec(V), slacks), "p": ca.vertcat(z0, z_ref, W, G, h0), "f": cost, "g": g}
     return nlp, bounds
-
-
-def _shift_stages(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
-    """Shift stage-major blocks of ``N * width`` entries by one stage, repeating the last stage."""
-    blocks = np.split(x, np.cumsum([N * w for w in widths])[:-1])
-    return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in (b.reshape(N, -1) for b in blocks)])
 
 
 class IpoptMpc:
@@ -156,7 +150,7 @@ class IpoptMpc:
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4): ``Phi_N z_0 + Gamma V``."""
-        return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
+        return predict(self.Phi_N, self.Gamma, z0, v)
 
     def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
         """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,); ``goal`` sets the
@@ -165,7 +159,7 @@ class IpoptMpc:
         pr, N, o = self.problem, self.N, self.o
         v_guess = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, N_V))
         z_guess = self.predict(z0, v_guess)
-        s_guess = np.maximum(-exact_violation(pr, z_guess)[0] / (2.0 * pr.spheres.radii), 0.0)
+        s_guess = np.maximum(scaled_margin(-exact_violation(pr, z_guess)[0], pr.spheres.radii), 0.0)
         p_guess = z_guess[1:, list(Z_POSITION)]
         pts = tie_broken_points(p_guess, pr.spheres, goal)  # (N, o, 3)
         turned = np.any(pts != p_guess[:, None, :], axis=2).astype(float)
@@ -194,8 +188,8 @@ class IpoptMpc:
             n_stage = N * (N_Z + N_V + o + nb)
             n_rows = N * (N_Z + o + 2 * nb)
             self._multipliers = {  # stage-major blocks shifted by one stage; terminal rows kept
-                "lam_x0": np.concatenate([_shift_stages(lam_x[:n_stage], (N_Z, N_V, o, nb), N), lam_x[n_stage:]]),
-                "lam_g0": np.concatenate([_shift_stages(lam_g[:n_rows], (N_Z, o, nb, nb), N), lam_g[n_rows:]]),
+                "lam_x0": np.concatenate([shift_stages(lam_x[:n_stage], (N_Z, N_V, o, nb), N), lam_x[n_stage:]]),
+                "lam_g0": np.concatenate([shift_stages(lam_g[:n_rows], (N_Z, o, nb, nb), N), lam_g[n_rows:]]),
             }
         else:
             v, slack, ok, self._multipliers = v_guess, np.zeros((N, o)), False, {}

@@ -63,9 +63,9 @@ import numpy as np
 import scipy.linalg
 
 from ..model.dynamics import rigid_body
-from ..model.plan import Plan
+from ..model.plan import Plan, shift_stages
 from ..model.problem import MpcProblem
-from ..model.safety import barrier, condition, constraint_margin
+from ..model.safety import barrier, condition, constraint_margin, scaled_margin
 from ..model.state import N_U, N_X
 from ..model.vehicle import GRAVITY, Vehicle
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
@@ -122,12 +122,6 @@ def weights(vehicle: Vehicle, problem: MpcProblem) -> tuple[np.ndarray, np.ndarr
     )  # p (jerk y), q (jerk x), r (yaw rate)
     Rw = np.array([q[10] / m**2, r[1] * (GRAVITY / Ix) ** 2, r[0] * (GRAVITY / Iy) ** 2, r[3] / Iz**2])
     return Qx, vehicle.B.T @ np.diag(Rw) @ vehicle.B
-
-
-def _shift(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
-    """Shift stage-major blocks of ``N * width`` entries by one stage, repeating the last stage."""
-    blocks = [b.reshape(N, -1) for b in np.split(x, np.cumsum([N * w for w in widths])[:-1])]
-    return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in blocks])
 
 
 def _stage_order(N: int, o: int, slack: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -264,7 +258,7 @@ class Nmpc:
         path = np.array([[x0[i] for i in range(3)]] + [[X[i, k] for i in range(3)] for k in range(N)], dtype=object)
         H = barrier(path, problem.spheres)  # (N+1, o) of SX: p_0..p_N
         rows = [
-            condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma) / (2.0 * problem.spheres.radii[j])
+            scaled_margin(condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma), problem.spheres.radii[j])
             + s[k * o + j]
             for k in range(N)
             for j in range(o)
@@ -339,7 +333,8 @@ class Nmpc:
         iterations, used_slack = int(stats["iter_count"]), not self._solved(stats)
         if used_slack:
             path = np.vstack([x0, x_guess])[:, :3]
-            s0 = np.maximum(-constraint_margin(path, pr.spheres, pr.safety, pr.gamma) / (2.0 * pr.spheres.radii), 0.0)
+            margin = constraint_margin(path, pr.spheres, pr.safety, pr.gamma)
+            s0 = np.maximum(scaled_margin(-margin, pr.spheres.radii), 0.0)
             sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, soft=True)
             iterations += int(stats["iter_count"])
         w = np.asarray(sol["x"]).ravel()
@@ -350,8 +345,8 @@ class Nmpc:
             slack = np.maximum(w[N * (N_X + N_U) :].reshape(N, o), 0.0) if used_slack else np.zeros((N, o))
             if self.nlp_solver == "ipopt":  # fatrop takes no dual initial guess
                 lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-                self._multipliers = {"lam_x0": _shift(lam_x, (N_X, N_U, o), N),
-                                     "lam_g0": _shift(lam_g, (N_X, o), N)}  # fmt: skip
+                self._multipliers = {"lam_x0": shift_stages(lam_x, (N_X, N_U, o), N),
+                                     "lam_g0": shift_stages(lam_g, (N_X, o), N)}  # fmt: skip
         else:  # keep the shifted plan, clipped to the input bounds
             u, slack, self._multipliers = np.clip(u_guess, *self.ctrl_range.T), np.zeros((N, o)), {}
         x = self.rollout(x0, u)

@@ -17,6 +17,7 @@ from ..model.problem import (
     MpcProblem,
     exact_violation,
     meets_constraints,
+    predict,
     prediction_matrices,
     terminal_constraints,
 )
@@ -393,7 +394,7 @@ class OsqpMpc:
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
-        return np.vstack([z0, self.Phi_N @ z0 + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)])
+        return predict(self.Phi_N, self.Gamma, z0, v)
 
     def linear_cost(self, z0: np.ndarray, z_ref: np.ndarray, z_free: np.ndarray | None = None) -> np.ndarray:
         """``q = Gamma' Qb (Phi_N z_0 - z_ref)``, the QP's linear cost in V (``z_free = Phi_N z_0`` if
@@ -439,12 +440,6 @@ class OsqpMpc:
         out = p_free.copy()
         out[1:] += (self._Gamma_p_flat @ v.ravel()).reshape(self.N, 3)
         return out
-
-    def _states(self, z0: np.ndarray, z_free: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """:meth:`predict` from the free response ``Phi_N z_0`` (N, 14) already computed."""
-        z = np.empty((self.N + 1, N_Z))
-        z[0], z[1:] = z0, z_free + (self.Gamma @ v.ravel()).reshape(self.N, N_Z)
-        return z
 
     def _shifted(self, z_ref: np.ndarray) -> np.ndarray:
         """The last plan's inputs shifted by one sample (zeros before the first plan)."""
@@ -492,7 +487,7 @@ class OsqpMpc:
                 p = self.positions(p_free, v)
                 margin = constraint_margin(p, pr.spheres, pr.safety, pr.gamma)
                 if margin.min() >= 0.0 and not tie.turns(p[1:]).any():
-                    z = self._states(z0, z_free, v)
+                    z = predict(self.Phi_N, self.Gamma, z0, v, z_free)
                     _, violation = exact_violation(pr, z, margin)
                     if meets_constraints(pr, z, margin, self.verify_tol):
                         elapsed = time.perf_counter() - t0
@@ -539,7 +534,7 @@ class OsqpMpc:
         ok = v is not None
         if v is None:  # no QP solved: keep the shifted plan
             v = v_bar
-        z = self._states(z0, z_free, v)
+        z = predict(self.Phi_N, self.Gamma, z0, v, z_free)
         margin, violation = exact_violation(pr, z)
         elapsed = time.perf_counter() - t0
         plan = Plan(

@@ -82,7 +82,7 @@ class Plan:
 
 def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shift a cascade plan by one sample, extending it with the LQR gain (terminal law)."""
-    v_last = np.clip(-problem.K @ (plan.z[-1] - z_ref), problem.v_min, problem.v_max)
+    v_last = problem.terminal_law(plan.z[-1], z_ref)
     z = np.vstack([plan.z[1:], problem.A @ plan.z[-1] + problem.B @ v_last])
     v = np.vstack([plan.v[1:], v_last])
     return z, v
@@ -94,3 +94,13 @@ def one_step_plan(problem: MpcProblem, z0: np.ndarray, v: np.ndarray, **fields) 
     z = np.vstack([z0, problem.A @ z0 + problem.B @ v])
     margin, violation = exact_violation(problem, z)
     return Plan(v[None, :], np.zeros_like(margin), margin, violation, z=z, **fields)
+
+
+def shift_stages(x: np.ndarray, widths: tuple[int, ...], N: int) -> np.ndarray:
+    """Stage-major blocks shifted by one stage, the last repeated (a warm start's multipliers).
+
+    ``x`` holds one block of ``N * w`` entries per ``w`` in ``widths``, each ``(b_0, ..., b_{N-1})``
+    with ``b_k`` of ``w`` entries; each becomes ``(b_1, ..., b_{N-1}, b_{N-1})``.
+    """
+    blocks = [b.reshape(N, -1) for b in np.split(x, np.cumsum([N * w for w in widths])[:-1])]
+    return np.concatenate([np.vstack([b[1:], b[-1:]]).ravel() for b in blocks])

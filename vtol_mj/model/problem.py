@@ -24,7 +24,7 @@ import numpy as np
 import scipy.linalg
 
 from .dfl import linear_equivalent
-from .safety import Safety, Spheres, constraint_margin
+from .safety import Safety, Spheres, constraint_margin, scaled_margin
 from .state import N_V, N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION
 
 #: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
@@ -119,6 +119,12 @@ class MpcProblem:
     def A_K(self) -> np.ndarray:
         """Closed loop of the terminal law ``v = -K (z - z_ref)``: ``A_d - B_d K``."""
         return self.A - self.B @ self.K
+
+    def terminal_law(self, z: np.ndarray, z_ref: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
+        """The terminal LQR law ``v = clip(-K (z - z_ref), v_min, v_max)`` (4,) at ``z`` (14,)
+        (``gain`` in place of ``K`` if given)."""
+        K = self.K if gain is None else gain
+        return np.clip(-K @ (z - z_ref), self.v_min, self.v_max)
 
 
 def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -269,7 +275,7 @@ def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, to
     relative, ``violation <= tol * max(1, |bound|)`` (OSQP's own tolerance is relative too).
     """
     tol = VERIFY_TOL if tol is None else tol
-    if (margin / (2.0 * problem.spheres.radii)).min(initial=0.0) < -tol:
+    if scaled_margin(margin, problem.spheres.radii).min(initial=0.0) < -tol:
         return False
     bounded = z[1:, problem.bounded_index]
     scale_lo, scale_hi = problem.bound_scale
@@ -294,3 +300,15 @@ def prediction_matrices(problem: MpcProblem) -> tuple[np.ndarray, np.ndarray]:
         for j in range(k):
             Gamma[k - 1, :, j, :] = powers[k - 1 - j] @ B
     return Phi_N, Gamma
+
+
+def predict(Phi_N: np.ndarray, Gamma: np.ndarray, z0: np.ndarray, v: np.ndarray, z_free: np.ndarray | None = None):
+    """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4): ``z_0``, then ``Phi_N z_0 + Gamma V``.
+
+    ``Phi_N``, ``Gamma`` from :func:`prediction_matrices`, ``Gamma`` flattened to (14 N, 4 N);
+    ``z_free``: the free response ``Phi_N z_0`` (N, 14), if already computed.
+    """
+    N = len(Phi_N)
+    z = np.empty((N + 1, len(z0)))
+    z[0], z[1:] = z0, (Phi_N @ z0 if z_free is None else z_free) + (Gamma @ v.ravel()).reshape(N, -1)
+    return z

@@ -8,9 +8,9 @@
 * ``ed``  (MPC-ED baseline): ``H(p_k) >= 0``, k = 1..N (``p_0`` is not a decision).
 
 Both are written as ``margin >= 0`` with ``margin`` of shape (N, n_obstacles). This module is
-the one home of both equations: :func:`barrier` and :func:`condition` take NumPy arrays or
-arrays of CasADi symbols alike (the exact QCQP and the NMPC build their rows from them), the
-OSQP path linearizes them (:func:`linearize_barrier`, tested against these at random points).
+the one home of both equations: :func:`barrier`, :func:`condition` and :func:`scaled_margin` take
+NumPy arrays or arrays of CasADi symbols alike (the exact QCQP and the NMPC build their rows from
+them), the OSQP path linearizes them (:func:`linearize_barrier`, tested against these at random points).
 """
 
 from __future__ import annotations
@@ -62,11 +62,33 @@ def condition(H_next, H_now, safety: Safety, gamma: float):
     return H_next - (1.0 - gamma) * H_now if safety == "cbf" else H_next
 
 
+def scaled_margin(margin, radius):
+    """A safety margin [m^2] in metres, as the solvers pose their rows: ``margin / (2 r)``.
+
+    At the sphere, ``H = (|p - c| - r)(|p - c| + r) ~ 2 r (|p - c| - r)``: the scaled row reads as a
+    distance beyond it, the unit of a row's slack. ``margin`` (..., n_obstacles) with ``radius`` the
+    radii (n_obstacles,), or one obstacle's margin with its radius; numbers, arrays or CasADi symbols.
+    """
+    return margin / (2.0 * radius)
+
+
 def constraint_margin(path: np.ndarray, spheres: Spheres, safety: Safety, gamma: float) -> np.ndarray:
     """Exact safety margins of a path ``p_0..p_N`` (N+1, 3), shape (N, n_obstacles): :func:`condition`
     of :func:`barrier` at consecutive stages."""
     H = barrier(path, spheres)
     return condition(H[1:], H[:-1], safety, gamma)
+
+
+def tie_break_plane(spheres: Spheres, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The plane of each obstacle's head-on tie-break: in-plane axes ``(i, j)`` (o,) each, ``e_i x e_j``
+    the turn axis.
+
+    ``(x, y)`` about world z; ``(z, x)`` about world y where the goal lies straight above or below the
+    obstacle: ``|away_xy| <= 1e-9 |away|``, ``away = c - goal``.
+    """
+    away = spheres.centers - goal
+    vertical = np.hypot(away[:, 0], away[:, 1]) <= 1e-9 * np.maximum(np.linalg.norm(away, axis=1), 1e-300)
+    return np.where(vertical, 2, 0), np.where(vertical, 0, 1)
 
 
 class TieBreak:
@@ -82,10 +104,8 @@ class TieBreak:
         self.spheres, self.goal = spheres, np.array(goal, dtype=float)
         away = spheres.centers - self.goal  # (o, 3): the far side of the obstacle, seen from the goal
         far = np.linalg.norm(away, axis=1)
-        vertical = np.hypot(away[:, 0], away[:, 1]) <= 1e-9 * np.maximum(far, 1e-300)
-        # In-plane coordinates (i, j) with e_i x e_j = axis: (x, y) about z, or (z, x) about y.
         self._cols = np.arange(spheres.count)
-        self._i, self._j = np.where(vertical, 2, 0), np.where(vertical, 0, 1)
+        self._i, self._j = tie_break_plane(spheres, self.goal)
         self._away_angle = np.arctan2(away[self._cols, self._j], away[self._cols, self._i])
         self._valid = far > 1e-9
         # The far ray's in-plane direction, scaled so that the test below is cos(bearing) > cos(angle);

@@ -21,8 +21,7 @@ class WaypointLqr:
     output = "v"  # the chains' input: the DFL law turns it into thrust and torques
 
     def __init__(self, context: Context):
-        pr = context.problem
-        self.K, self.v_min, self.v_max = pr.K, pr.v_min, pr.v_max
+        self.problem = context.problem
 
     def target(self, obs: Observation) -> np.ndarray:
         """The goal's ``z_ref``, or a waypoint beside and past the first sphere on the straight way to it."""
@@ -40,4 +39,4 @@ class WaypointLqr:
         return obs.z_ref
 
     def __call__(self, obs: Observation) -> np.ndarray:
-        return np.clip(-self.K @ (obs.z - self.target(obs)), self.v_min, self.v_max)
+        return self.problem.terminal_law(obs.z, self.target(obs))  # v = clip(-K (z - z_target), v_min, v_max)
