@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import os
 import stat
 import struct
@@ -427,10 +426,9 @@ class _Reading:
             sc = from_dict(config, "config", meta["scenario"].get("text", ""), meta["scenario"].get("dir", ""))
         except ScenarioError as err:
             raise refused(str(err)) from None
-        samples = sc.duration / sc.controller.dt  # as the run counts them
         planned = {
             "obstacles": (columns.o, sc.spheres.count),
-            "samples": (begin["samples"], round(samples) if math.isfinite(samples) else samples),
+            "samples": (begin["samples"], sc.samples),
             "substeps": (begin["substeps"], sc.substeps),
             "timestep": (float(begin["timestep"]), sc.physics.timestep),
         }

@@ -79,7 +79,8 @@ def lie_terms(vehicle: Vehicle) -> LieTerms:
 
 #: Layout of :meth:`DFL.step`'s output: the state read, the state after the step (thrust states
 #: advanced), the two regularity flags, then the actuators' controls (as many as the vehicle has).
-STEP_READ, STEP_NEXT, STEP_FLAGS, STEP_CTRL = slice(0, 14), slice(14, 28), slice(28, 30), slice(30, None)
+STEP_READ, STEP_NEXT = slice(0, N_XBAR), slice(N_XBAR, 2 * N_XBAR)
+STEP_FLAGS, STEP_CTRL = slice(2 * N_XBAR, 2 * N_XBAR + 2), slice(2 * N_XBAR + 2, None)
 
 
 def regularity(xbar: ca.SX, min_thrust: float) -> ca.SX:

@@ -29,14 +29,30 @@ import numpy as np
 
 from ..control.cascade import Cascade
 from ..model.codegen import build_library, casadi_source, find_compiler
-from ..model.dfl import DFL, SingularDecouplingError
+from ..model.dfl import DFL, STEP_CTRL, STEP_FLAGS, STEP_NEXT, STEP_READ, SingularDecouplingError
+from ..model.state import N_XBAR
 from .plant import Plant
 from .trace import Trace
 
-#: The loop around the generated law (appended to CasADi's source of ``vtol_step_law``).
+#: The loop around the generated law (appended to CasADi's source of ``vtol_step_law`` and :func:`loop_defines`).
 LOOP_SOURCE = Path(__file__).with_name("inner_loop.c")
 #: The most actuators the compiled loop drives (``VTOL_MAX_NU`` of ``inner_loop.c``).
 MAX_ACTUATORS = 64
+
+
+def loop_defines() -> str:
+    """The ``#define`` lines ``inner_loop.c`` is compiled with, from the Python constants: the size of ``xbar``
+    (:data:`~vtol_mj.model.state.N_XBAR`), where each part of the law's output starts
+    (:data:`~vtol_mj.model.dfl.STEP_READ` .. :data:`~vtol_mj.model.dfl.STEP_CTRL`) and :data:`MAX_ACTUATORS`."""
+    values = {
+        "VTOL_NXBAR": N_XBAR,
+        "VTOL_READ": STEP_READ.start,
+        "VTOL_NEXT": STEP_NEXT.start,
+        "VTOL_FLAGS": STEP_FLAGS.start,
+        "VTOL_CTRL": STEP_CTRL.start,
+        "VTOL_MAX_NU": MAX_ACTUATORS,
+    }
+    return "".join(f"#define {name} {int(value)}\n" for name, value in values.items())
 
 
 class PythonSubsteps:
@@ -84,7 +100,7 @@ def _mujoco_flags() -> tuple[str, ...]:
 @lru_cache(maxsize=8)
 def _loop_function(dfl: DFL, compiler: str):
     """The compiled loop of one DFL (generated, built or found in the cache once per process)."""
-    source = casadi_source(dfl.step_fn) + LOOP_SOURCE.read_text()
+    source = casadi_source(dfl.step_fn) + loop_defines() + LOOP_SOURCE.read_text()
     fn = ctypes.CDLL(str(build_library("vtol_substeps", source, compiler, _mujoco_flags()))).vtol_substeps
     fn.restype = ctypes.c_int
     return fn

@@ -2,7 +2,11 @@
 
    CasADi's C of vtol_step_law (vtol_mj.model.dfl.DFL.step_fn: read the pose into xbar with the
    centre of mass and the yaw unwrapped, the regularity guard, the held DFL law, the thrust
-   integrator, the allocation to the nu actuators) is prepended to this file, which adds only what runs around it: MuJoCo's step and the records. */
+   integrator, the allocation to the nu actuators) is prepended to this file, which adds only what runs around it: MuJoCo's step and the records.
+   So are the #defines of the law's output layout and the loop's limits (vtol_mj.sim.inner.loop_defines,
+   from the Python constants): VTOL_NXBAR (the size of xbar), VTOL_READ, VTOL_NEXT, VTOL_FLAGS,
+   VTOL_CTRL (where the state read, the state next, the two flags and the nu controls start in the
+   law's output) and VTOL_MAX_NU (the most actuators). */
 #include <string.h>
 #include <time.h>
 #include <mujoco/mujoco.h>
@@ -13,20 +17,13 @@ static double now(void) {
   return ts.tv_sec + 1e-9 * ts.tv_nsec;
 }
 
-/* The law's output: xbar read (14), xbar next (14), two flags, then the nu controls. */
-#define VTOL_READ 0
-#define VTOL_NEXT 14
-#define VTOL_FLAGS 28
-#define VTOL_CTRL 30
-#define VTOL_MAX_NU 64
-
 static int warnings(const mjData* d) {
   int n = 0;
   for (int i = 0; i < mjNWARNING; i++) n += d->warning[i].number;
   return n;
 }
 
-/* n physics steps of the cascade. xbar (14, in/out): the controller's extended state (thrust
+/* n physics steps of the cascade. xbar (VTOL_NXBAR, in/out): the controller's extended state (thrust
    states and unwrapped yaw kept across calls). geom_kind: 1 vehicle, 2 obstacle, else 0.
    Returns the number of steps done (fewer than n if step j raised a MuJoCo warning: j, that step
    not recorded, since MuJoCo may have reset the state), or -(j + 1) if Abar is singular before
@@ -44,10 +41,10 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, do
     double t0 = now();
     vtol_step_law(arg, res, iw, w, 0);
     if (!(out[VTOL_FLAGS] != 0.0 && out[VTOL_FLAGS + 1] != 0.0)) {
-      memcpy(xbar, out + VTOL_READ, 14 * sizeof(double));
+      memcpy(xbar, out + VTOL_READ, VTOL_NXBAR * sizeof(double));
       return -(j + 1);
     }
-    memcpy(xbar, out + VTOL_NEXT, 14 * sizeof(double));
+    memcpy(xbar, out + VTOL_NEXT, VTOL_NXBAR * sizeof(double));
     for (int i = 0; i < nu; i++) d->ctrl[i] = out[VTOL_CTRL + i];
     *law_time += now() - t0;
     for (int i = 0; i < nu; i++) ctrl_out[nu * j + i] = d->ctrl[i];

@@ -72,7 +72,7 @@ STEP_BYTES, SAMPLE_BYTES = 8 * (1 + 7 + 4 + 1 + 6), 8 * 80
 
 def trace_bytes(sc: Scenario) -> int:
     """What a run's trace takes in memory [bytes], from its duration, sample and physics rates."""
-    n = int(round(sc.duration / sc.controller.dt))
+    n = sc.samples
     per_sample = SAMPLE_BYTES + 8 * (sc.controller.horizon + 1) * 3 + 8 * 5 * sc.spheres.count
     return n * (per_sample + sc.substeps * STEP_BYTES)
 
@@ -138,7 +138,7 @@ def run(
         if ready is not None:
             ready()
         recorder = recorder or Recorder()
-        n = int(round(sc.duration / sc.controller.dt))
+        n = sc.samples
         recorder.begin(
             {
                 "scenario": sc,

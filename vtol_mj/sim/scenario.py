@@ -271,11 +271,13 @@ class Scenario(_Section):
     @model_validator(mode="after")
     def _consistent(self):
         ratio = self.controller.dt / self.physics.timestep
-        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+        if not math.isfinite(ratio) or abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(
                 f"controller.dt ({self.controller.dt}) must be an integer multiple of "
                 f"physics.timestep ({self.physics.timestep})"
             )
+        if not math.isfinite(self.duration / self.controller.dt):
+            raise ValueError(f"duration ({self.duration:g} s) holds too many controller.dt samples to count")
         c = self.controller
         for label, pose in (("start", self.start), ("goal", self.goal)):
             lo, hi = c.position_min, c.position_max
@@ -297,6 +299,11 @@ class Scenario(_Section):
             np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3),
             np.array([o.radius for o in self.obstacles], dtype=float),
         )
+
+    @property
+    def samples(self) -> int:
+        """MPC samples of the run: ``round(duration / controller.dt)``."""
+        return round(self.duration / self.controller.dt)
 
     @property
     def substeps(self) -> int:
