@@ -285,12 +285,7 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
 
     try:
         with tqdm(
-            total=int(round(scenario.duration / scenario.controller.dt)),
-            unit="sample",
-            desc=scenario.name,
-            file=sys.stderr,
-            disable=None,
-            leave=False,
+            total=scenario.samples, unit="sample", desc=scenario.name, file=sys.stderr, disable=None, leave=False
         ) as bar:
             with _stdout_to_stderr():
                 result = run(scenario, progress=lambda k, n: bar.update(k - bar.n), recorder=recorder, stop=stop,
@@ -399,7 +394,7 @@ def _cmd_replay(args) -> int:
 def _cmd_report(args) -> int:
     from tqdm import tqdm
 
-    from .sim.build import scene_for
+    from .sim.build import constrained_spheres, scene_for
     from .sim.scenario import ScenarioError, load_scenario
     from .studies import campaign, report
 
@@ -440,7 +435,7 @@ def _cmd_report(args) -> int:
                 f"--quick: the noise campaign ran {seeds} seeds (a claim needs {campaign.DEFAULT_SEEDS})",
                 file=sys.stderr,
             )
-        inflation = scene_for(scenario).bounding_radius if scenario.controller.inflate else 0.0
+        inflation = constrained_spheres(scenario, scene_for(scenario))[0]
         rep = report.write(results, scenario, inflation, out, solvers, noise_campaign=noise)
     except WorkerDied as err:  # a variant's process died: the report cannot be made without it
         print(f"vtol-mj: report: {err}", file=sys.stderr)
