@@ -44,7 +44,7 @@ _LAZY = {
 
 
 def __getattr__(name):
-    """Import the heavy modules (MuJoCo, CasADi, OSQP) only when the API is used."""
+    """Import the heavy modules (MuJoCo, CasADi, the QP libraries) only when the API is used."""
     if name in _LAZY:
         import importlib
 

@@ -24,8 +24,8 @@ own deviation from the old prediction.
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
 failure) and names its kind in ``fallback``. A backend that raises (a solver library's error) is
 a failed solve like any other: its status names the error, and the chain flies.
-:class:`~vtol_mj.control.checked.CheckedMpc` marks its own fallback (the exact solve replacing an
-OSQP plan) ``exact``; all kinds are counted in the summary.
+:class:`~vtol_mj.control.checked.CheckedMpc` marks its own fallback (the exact solve replacing a
+plan of the real-time iteration) ``exact``; all kinds are counted in the summary.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The condensed QP of the real-time iteration (:class:`~vtol_mj.control.rti.RtiMpc`), one class per QP
 library: :class:`OsqpQp` (OSQP, ADMM) and :class:`DaqpQp` (DAQP, a dual active-set method). The same rows and
-cost on both; each solve returns a :class:`QpResult`."""
+cost on both; each solve returns a :class:`~vtol_mj.control.solvers.QpResult`."""
 
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 MAX_RECORD_BYTES = 32 << 20
 #: Largest chunk read, decompressed [bytes]: the writer's hold 256 KiB and at most one message more.
 MAX_CHUNK_BYTES = 16 << 20
-#: Largest JSON message read [bytes]; the paper's control records take 2.7 kB.
+#: Largest JSON message read [bytes]; the paper's control records take 3.5 kB.
 MAX_MESSAGE_BYTES = 8 << 20
 #: Most data read from one file [bytes]: the records of its data section, and its chunks decompressed
 #: (the paper's scenario logs 142 kB per simulated second: this is two hours of its flight).

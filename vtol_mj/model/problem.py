@@ -29,7 +29,7 @@ from .safety import Safety, Spheres, constraint_margin, scaled_margin
 from .state import N_V, N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION
 
 #: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
-#: bounds (ten times OSQP's eps of the fast path).
+#: bounds (ten times the fast path's QP tolerance, eps = 1e-6).
 VERIFY_TOL = 1e-4
 
 
@@ -248,7 +248,7 @@ def cost(problem: MpcProblem, z: np.ndarray, v: np.ndarray, z_ref: np.ndarray) -
               + \sum_{k=0}^{N-1} |v_k|_R^2
 
     ``z`` (N+1, 14) from the measured ``z_0``, ``v`` (N, 4). Every backend minimizes this (plus its
-    slack penalty): the condensed QP of the OSQP path as ``V' H V / 2 + q' V`` = ``J / 2`` + const,
+    slack penalty): the condensed QP of the fast path (``rti``) as ``V' H V / 2 + q' V`` = ``J / 2`` + const,
     the exact QCQP on IPOPT as written; tests check both against this function.
     """
     e = z[1:] - z_ref
@@ -274,7 +274,7 @@ def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, to
     """Whether a plan meets the QCQP's constraints within ``tol`` (:data:`VERIFY_TOL`).
 
     Safety rows scaled as the solvers pose them, ``margin_kj / (2 r_j) >= -tol`` [m]; bounds
-    relative, ``violation <= tol * max(1, |bound|)`` (OSQP's own tolerance is relative too).
+    relative, ``violation <= tol * max(1, |bound|)`` (the QP libraries' own tolerances are relative too).
     """
     tol = VERIFY_TOL if tol is None else tol
     if scaled_margin(margin, problem.spheres.radii).min(initial=0.0) < -tol:

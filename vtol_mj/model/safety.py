@@ -10,7 +10,7 @@
 Both are written as ``margin >= 0`` with ``margin`` of shape (N, n_obstacles). This module is
 the one home of both equations: :func:`barrier`, :func:`condition` and :func:`scaled_margin` take
 NumPy arrays or arrays of CasADi symbols alike (the exact QCQP and the NMPC build their rows from
-them), the OSQP path linearizes them (:func:`linearize_barrier`, tested against these at random points).
+them), the fast path (``rti``) linearizes them (:func:`linearize_barrier`, tested against these at random points).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 <!-- vtol-mj quadrotor: X frame, thrust along body z and body torques at the centre of mass.
-     The numbers here are the `paper` preset (vtol_mj/model/vehicle.py reads them from this
-     file: m = 0.7 kg, Ix = Iy = Iz = 1.241 kg m^2 as printed by Ali, Hashim, Shen, ACC 2024;
+     The numbers here are the `paper` preset (vtol_mj/sim/identify.py identifies them from the
+     compiled model: m = 0.7 kg, Ix = Iy = Iz = 1.241 kg m^2 as printed by Ali, Hashim, Shen, ACC 2024;
      arm length d = 0.3 m = the torque gears; thrust up to 4 m g; rotor radius 0.12 m).
      The scene composer writes other presets into <inertial>, the arm and rotor geoms (collision
      and visual twins alike), the torque gears and the control ranges. See models/README.md. -->
