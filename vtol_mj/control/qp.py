@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+from numpy.typing import NDArray
 
 from ..model.state import N_V
 from .solvers import QpResult, osqp_setup, osqp_solve
+
+Array = NDArray[np.float64]
 
 
 class OsqpQp:
@@ -83,7 +86,8 @@ class OsqpQp:
         P = sp.triu(sp.block_diag(blocks, format="csc"), format="csc")
         self.solver = osqp_setup(P, self.q, A, self.l, self.u, eps=eps, max_iter=max_iter, check_termination=5)
 
-    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
+    def solve(self, q_v: Array, box_lo: Array, box_hi: Array, linear_lo: Array, linear_hi: Array, safe_coef: Array,
+              safe_lower: Array, v_warm: Array | None, max_iter: int | None = None) -> QpResult:  # fmt: skip
         """Write the values (the pattern never changes) and solve from ``v_warm``."""
         nv, rs = self.nv, self.row_safe
         if max_iter is not None and max_iter != self.max_iter:
@@ -174,7 +178,8 @@ class DaqpQp:
         self.reduced = self._model(A)
         self._reduced_rows = self._safe_rows + slots
 
-    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_coef, safe_lower, v_warm, max_iter=None):
+    def solve(self, q_v: Array, box_lo: Array, box_hi: Array, linear_lo: Array, linear_hi: Array, safe_coef: Array,
+              safe_lower: Array, v_warm: Array | None, max_iter: int | None = None) -> QpResult:  # fmt: skip
         """Write the values and solve: ``x`` = V, then with ``slack_weight`` the slacks of the safety and linear
         rows."""
         if max_iter is not None and max_iter != self.max_iter:
@@ -217,7 +222,8 @@ class DaqpQp:
         return self._with_slacks(x, status, iterations + it, Lv, linear_lo, linear_hi, self.full.A[len(self.linear) :],
                                  safe_lower)  # fmt: skip
 
-    def _with_slacks(self, x, status, iterations, Lv, linear_lo, linear_hi, A_safe, safe_lower) -> QpResult:
+    def _with_slacks(self, x: Array, status: str, iterations: int, Lv: Array, linear_lo: Array, linear_hi: Array,
+                     A_safe: Array, safe_lower: Array) -> QpResult:  # fmt: skip
         if not self.soft:
             return QpResult(x, status, iterations)
         s_safe = np.maximum(safe_lower - A_safe @ x, 0.0)
@@ -252,10 +258,11 @@ class _DaqpModel:
         self.settings(primal_tol=eps, iter_limit=max_iter)
         self._cold = False  # the next solve starts from an empty working set
 
-    def settings(self, **values) -> None:
+    def settings(self, **values: float) -> None:
         self.model.settings = values
 
-    def solve(self, q_v, box_lo, box_hi, linear_lo, linear_hi, safe_lower, *, update_A: bool):
+    def solve(self, q_v: Array, box_lo: Array, box_hi: Array, linear_lo: Array, linear_hi: Array, safe_lower: Array,
+              *, update_A: bool) -> tuple[Array, str, int]:  # fmt: skip
         """Solve with these values: ``(x, status, iterations)``."""
         nv, n_lin = self.nv, len(linear_lo)
         self.f[:nv] = q_v
