@@ -13,7 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
-TIMING = ("step_time_ms", "solve_time_ms", "setup_time_s", "wall_time_s", "real_time_factor")
+from vtol_mj.sim.metrics import is_timing
 
 
 def sweep(scenario: str, seeds: str, duration: float, workers: int, out: Path) -> tuple[float, list[dict]]:
@@ -40,7 +40,7 @@ def sweep(scenario: str, seeds: str, duration: float, workers: int, out: Path) -
     if done.returncode not in (0, 1):  # 1: the sweep ran, some runs did not reach the goal
         sys.exit((done.stderr.strip().splitlines() or [f"vtol-mj sweep exited {done.returncode}"])[-1])
     rows = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
-    rows = sorted(({k: v for k, v in r.items() if not k.startswith(TIMING)} for r in rows), key=lambda r: r["task"])
+    rows = sorted(({k: v for k, v in r.items() if not is_timing(k)} for r in rows), key=lambda r: r["task"])
     return wall, rows
 
 

@@ -8,10 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from vtol_mj.sim.metrics import is_timing
+
 PAPER = Path(__file__).resolve().parents[1] / "scenarios" / "paper.toml"
-#: Summary keys that measure the machine (wall time), not the run.
-TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms", "deadline_misses",
-          "time_budget_cuts")  # fmt: skip
 
 
 def _summary(tmp_path: Path, name: str, **env: str) -> dict:
@@ -39,7 +38,7 @@ def _summary(tmp_path: Path, name: str, **env: str) -> dict:
     p = subprocess.run(cmd, capture_output=True, text=True, env={**base, **env, "MPLBACKEND": "Agg"}, timeout=600)
     assert p.returncode in (0, 1), p.stderr
     s = json.loads(p.stdout)
-    return {k: v for k, v in s.items() if k not in TIMING}
+    return {k: v for k, v in s.items() if not is_timing(k)}
 
 
 def test_every_loaded_blas_is_held_at_one_thread():

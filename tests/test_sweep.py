@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from scipy.stats import binomtest
 
+from vtol_mj.sim.metrics import TIMING_FIELDS, Outcome, Summary, is_timing
 from vtol_mj.sim.scenario import ScenarioError, load_scenario
 from vtol_mj.studies import sweep
 
@@ -108,13 +109,32 @@ def test_aggregate_counts_and_the_exact_upper_bound():
     assert second["failure_rate_upper95"] == pytest.approx(binomtest(2, 4).proportion_ci(method="exact").high)
 
 
+def test_verdicts_are_the_outcomes_and_invalid():
+    assert {v.value for v in sweep.Verdict} == {o.value for o in Outcome} | {"invalid"}
+    assert sweep.Verdict.of({"outcome": "collided"}) is sweep.Verdict.COLLIDED
+    with pytest.raises(ValueError):
+        sweep.Verdict.of({"outcome": "crashed"})
+
+
+def test_timing_fields_are_summary_fields_and_name_their_flattened_keys():
+    assert set(TIMING_FIELDS) <= set(Summary.__dataclass_fields__)
+    assert is_timing("step_time_ms.p95") and is_timing("deadline_misses") and not is_timing("contacts")
+
+
+def test_a_journal_line_without_a_verdict_is_not_a_row(tmp_path):
+    journal = tmp_path / "runs.jsonl"
+    rows = [{"task": "a", "outcome": "reached"}, {"task": "b", "outcome": "crashed"}, {"task": "c"}]
+    journal.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert sweep.Journal.read(journal) == rows[:1]  # the others run again
+
+
 def _rows(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
 
 
 def _untimed(row):
-    return {k: v for k, v in row.items() if not k.startswith(sweep.TIMING_FIELDS)}
+    return {k: v for k, v in row.items() if not is_timing(k)}
 
 
 @pytest.mark.slow

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import os
 import signal
 import sys
@@ -274,6 +273,7 @@ def _cmd_run(args) -> int:
 def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
     """The run proper of ``vtol-mj run``, into the claimed folder's staging copy."""
     from .io.writer import McapRecorder
+    from .sim.metrics import Outcome
     from .sim.scenario import ScenarioError
 
     out = folder.path
@@ -307,22 +307,22 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
         recorder.close()
         folder.discard()
         raise
-    summary = result.summary.as_dict()
+    summary = result.summary
     try:
-        _write_json(staging / "summary.json", summary)
+        _write_json(staging / "summary.json", summary.as_dict())
     except OSError as err:
         print(f"vtol-mj: {out / 'summary.json'} not written: {err.strerror or err}", file=sys.stderr)
     folder.commit()
     if recorder.error:
         print(f"vtol-mj: warning: the logs in {out} are incomplete: {recorder.error}", file=sys.stderr)
     if args.json:
-        print(_json(summary))
+        print(_json(summary.as_dict()))
     else:
-        _print_summary(summary, out)
-    if summary["controller_errors"]:
+        _print_summary(summary.as_dict(), out)
+    if summary.controller_errors:
         log = f"; its traceback is in {out / 'run.mcap'}" if (out / "run.mcap").exists() else ""
-        print(f"vtol-mj: {summary['reason']}{log}", file=sys.stderr)
-    return 0 if summary["outcome"] == "reached" and not recorder.error else 1
+        print(f"vtol-mj: {summary.reason}{log}", file=sys.stderr)
+    return 0 if summary.outcome is Outcome.REACHED and not recorder.error else 1
 
 
 def _cmd_replay(args) -> int:
@@ -516,6 +516,7 @@ def _cmd_sweep(args) -> int:
 
     from .sim.scenario import ScenarioError, load_scenario, scenario_path
     from .studies import sweep
+    from .studies.sweep_run import SweepRefused, run_sweep
 
     try:
         base = load_scenario(args.scenario)
@@ -531,75 +532,29 @@ def _cmd_sweep(args) -> int:
     if args.resume and not args.out:
         print("vtol-mj: --resume: needs --out DIR (the sweep to continue)", file=sys.stderr)
         return 2
-    from .io.outdir import SWEEP, Folder, OutDirError
-
-    folder = Folder(args.out or _default_out(f"sweep-{base.name}"), SWEEP, replace=True, scenario_dir=base.source_dir)
-    try:
-        out = folder.claim()  # locked until the sweep ends: a concurrent sweep or resume into it fails here
-    except OutDirError as err:
-        print(f"vtol-mj: --out: {err}", file=sys.stderr)
-        return 2
-    runs_path, journal_path, def_path = out / "runs.csv", out / "runs.jsonl", out / "sweep.json"
-
-    def refuse(message: str) -> int:
-        folder.release(remove=True)
-        print(f"vtol-mj: {message}", file=sys.stderr)
-        return 2
-
-    if args.resume:
-        if not def_path.exists():
-            return refuse(f"--resume: {def_path} not found (not a sweep folder)")
-        try:
-            old = json.loads(def_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            return refuse(f"--resume: {def_path}: not a sweep definition ({getattr(err, 'strerror', None) or err})")
-        if not isinstance(old, dict):
-            return refuse(f"--resume: {def_path}: not a sweep definition")
-        if why := sweep.difference(old, definition):
-            return refuse(f"--resume: {out}: {why}")
-    elif journal_path.exists():
-        return refuse(f"--out: {out} already holds a sweep (use --resume to continue it)")
-    try:
-        _write_json(def_path, definition)
-    except OSError as err:
-        return refuse(f"--out: cannot write into {out}: {err.strerror}")
-    wanted = {sweep.task_id(c, s) for c in configs for s in seeds}
-    rows = [r for r in sweep.Journal.read(journal_path) if r.get("task") in wanted]
-    finished = {r["task"] for r in rows}
-    tasks = [(c, s) for c in configs for s in seeds if sweep.task_id(c, s) not in finished]
-    total = len(wanted)
     stop = _StopOnSignal()
-    runs = sweep.Journal(journal_path)
-    workers = args.workers or os.cpu_count() or 1
-    with tqdm(
-        total=total, initial=total - len(tasks), unit="run", desc=f"sweep {base.name}", file=sys.stderr, disable=None
-    ) as bar:
+    bars: list[tqdm] = []
 
-        def on_row(row):
-            runs.append(row)
-            rows.append(row)
-            bar.update(1)
+    def progress(done: int, total: int) -> None:  # the bar starts once the journal tells what is done
+        if not bars:
+            bars.append(tqdm(total=total, initial=done, unit="run", desc=f"sweep {base.name}", file=sys.stderr,
+                             disable=None))  # fmt: skip
+        bars[0].update(done - bars[0].n)
 
-        try:
-            complete = sweep.execute(
-                tasks,
-                base,
-                workers=workers,
-                dask=args.dask,
-                log_dir=str(out / "logs") if args.keep_logs else None,
-                on_row=on_row,
-                stop=lambda: stop.signal is not None,
-            )
-        except OSError as err:
-            print(f"vtol-mj: --dask: cannot reach {args.dask}: {err}", file=sys.stderr)
-            complete = False
-        finally:
-            runs.close()
-    order = {sweep.task_id(c, s): i for i, (c, s) in enumerate((c, s) for c in configs for s in seeds)}
-    rows.sort(key=lambda r: order[r["task"]])
-    sweep.write_table(runs_path, rows)
-    table = sweep.aggregate(rows, configs)
-    sweep.write_aggregate(out, table)
+    try:
+        result = run_sweep(base, configs, seeds, definition, out=Path(args.out or _default_out(f"sweep-{base.name}")),
+                           resume=args.resume, workers=args.workers or os.cpu_count() or 1, dask=args.dask,
+                           keep_logs=args.keep_logs, stop=lambda: stop.signal is not None,
+                           progress=progress)  # fmt: skip
+    except SweepRefused as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    finally:
+        for bar in bars:
+            bar.close()
+    if result.error:
+        print(f"vtol-mj: {result.error}", file=sys.stderr)
+    out, rows, table, total = result.out, result.rows, result.table, result.total
     for a in table:
         label = ", ".join(f"{k}={a[k]}" for k in grid) or "base"
         if not a["runs"]:
@@ -613,20 +568,19 @@ def _cmd_sweep(args) -> int:
             f"{_fmt(a['min_center_clearance.min'], ' m')} "
             f"(5% {_fmt(a['min_center_clearance.q05'], ' m')})"
         )
-    print(f"wrote {runs_path} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
-    folder.release(remove=False)
-    lost = [r for r in rows if r["outcome"] != "invalid" and not sweep.measured(r)]
+    print(f"wrote {out / 'runs.csv'} ({len(rows)} of {total} runs), {out / 'aggregate.csv'}, {out / 'aggregate.json'}")
+    lost = result.lost
     if lost:
         which = "task lost its worker process" if len(lost) == 1 else "tasks lost their worker processes"
         print(f"vtol-mj: sweep: {len(lost)} {which}, recorded as aborted (failed, not in the collision rate): "
               f"{'; '.join(sorted({r['reason'] for r in lost}))}", file=sys.stderr)  # fmt: skip
-    if not complete:
+    if not result.complete:
         print(
             f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
             file=sys.stderr,
         )
         return 1
-    invalid = [a for a in table if a["invalid"]]
+    invalid = result.invalid
     if invalid:
         labels = "; ".join(", ".join(f"{k}={a[k]}" for k in grid) or "base" for a in invalid)
         print(f"vtol-mj: sweep: {len(invalid)} configurations could not fly (invalid, not counted): {labels}",

@@ -37,6 +37,24 @@ class Outcome(StrEnum):
     TIMEOUT = "timeout"
 
 
+#: The fields of :class:`Summary` that measure the machine, not the run: two runs of one scenario differ in these
+#: only. A flattened row's keys begin with them (``step_time_ms.p95``): :func:`is_timing`.
+TIMING_FIELDS = (
+    "setup_time_s",
+    "wall_time_s",
+    "real_time_factor",
+    "step_time_ms",
+    "solve_time_ms",
+    "deadline_misses",
+    "time_budget_cuts",
+)
+
+
+def is_timing(key: str) -> bool:
+    """Whether a summary's key, or a flattened row's (``step_time_ms.p95``), is one of :data:`TIMING_FIELDS`."""
+    return key.partition(".")[0] in TIMING_FIELDS
+
+
 @dataclass(frozen=True)
 class TimeStats:
     """Median, 95th and 99th percentile and maximum of a per-sample time [ms] (None: no sample)."""

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..sim.scenario import Scenario
 from . import sweep
+from .sweep import Verdict
 
 #: Seeds of a full campaign, and of a ``--quick`` one.
 DEFAULT_SEEDS, QUICK_SEEDS = 1000, 100
@@ -56,8 +57,8 @@ def summarize(rows: list[dict[str, Any]], wall_time: float, config: dict[str, An
     agg.update(
         {
             "seeds": [int(rows[0]["seed"]), int(rows[-1]["seed"]) + 1],
-            "collided_seeds": [int(r["seed"]) for r in ran if r["outcome"] == "collided" or r["contacts"]],
-            "aborted_seeds": [int(r["seed"]) for r in rows if r["outcome"] == "aborted"],
+            "collided_seeds": [int(r["seed"]) for r in ran if Verdict.of(r) is Verdict.COLLIDED or r["contacts"]],
+            "aborted_seeds": [int(r["seed"]) for r in rows if Verdict.of(r) is Verdict.ABORTED],
             "worst_seed": int(worst["seed"]),
             "final_position_error.median": float(np.median(final)),
             "final_position_error.q95": float(np.quantile(final, 0.95)),
@@ -85,7 +86,7 @@ def figures(rows: list[dict[str, Any]], worst, scenario: Scenario, out: Path, la
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ran = [r for r in rows if r["outcome"] != "invalid"]
+    ran = [r for r in rows if Verdict.of(r) is not Verdict.INVALID]
     clearance = np.array([_clearance(r) for r in ran])
     finite = clearance[np.isfinite(clearance)]
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -93,7 +94,7 @@ def figures(rows: list[dict[str, Any]], worst, scenario: Scenario, out: Path, la
     ax.axvline(0.0, color="k", lw=1)
     ax.set_xlabel("minimum geometric clearance of a run [m] (MuJoCo, every physics step)")
     ax.set_ylabel("runs")
-    aborted = sum(r["outcome"] == "aborted" for r in ran)
+    aborted = sum(Verdict.of(r) is Verdict.ABORTED for r in ran)
     ax.set_title(f"{label}: {len(clearance)} seeds, {int(np.sum(finite < 0))} below 0, {aborted} aborted", fontsize=9)
     fig.tight_layout()
     paths = [out / "campaign_clearance.png"]

@@ -8,8 +8,9 @@ missing tasks; ``runs.csv`` is written from the journal when the sweep ends or s
 ``aggregate.csv`` / ``aggregate.json`` hold one row per configuration: run count, collision
 rate with its exact (Clopper-Pearson) 95 % upper bound, success rate, clearance quantiles and
 step-time percentiles. A task's row depends only on its scenario and seed, never on the
-executor or on the other tasks (timing fields aside); a task whose worker process died is a row
-``aborted`` with the reason, nothing measured. ``sweep.json`` holds the sweep's identity
+executor or on the other tasks (:data:`~vtol_mj.sim.metrics.TIMING_FIELDS` aside); a row's
+``outcome`` is its :class:`Verdict` (a task whose scenario could not be flown is ``invalid``); a task whose
+worker process died is a row ``aborted`` with the reason, nothing measured. ``sweep.json`` holds the sweep's identity
 (:func:`identity`: the grid, the seeds and a hash of every file its scenario reads), which
 ``--resume`` compares before it adds a row.
 """
@@ -24,6 +25,8 @@ import math
 import os
 import stat
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree
@@ -32,19 +35,32 @@ import numpy as np
 
 from .. import __version__
 from ..io.channels import strict_json
+from ..sim.metrics import Outcome, Summary
 from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_field
 from . import executor
 
-#: Fields (prefixes) that measure the machine, not the run: excluded when rows are compared.
-TIMING_FIELDS = (
-    "setup_time_s",
-    "wall_time_s",
-    "real_time_factor",
-    "step_time_ms.",
-    "solve_time_ms.",
-    "deadline_misses",
-    "time_budget_cuts",
-)
+
+class Verdict(StrEnum):
+    """A row's ``outcome``: its run's :class:`~vtol_mj.sim.metrics.Outcome`, or ``invalid`` (the task's scenario
+    could not be flown: no run, nothing measured). The values are the strings ``runs.jsonl`` and ``runs.csv`` hold."""
+
+    CONTROLLER_ERROR = Outcome.CONTROLLER_ERROR
+    ABORTED = Outcome.ABORTED
+    COLLIDED = Outcome.COLLIDED
+    REACHED = Outcome.REACHED
+    TIMEOUT = Outcome.TIMEOUT
+    INVALID = "invalid"
+
+    @classmethod
+    def of(cls, row: dict[str, Any]) -> Verdict:
+        """The verdict of a row (a ``ValueError`` if its ``outcome`` is none)."""
+        return cls(row["outcome"])
+
+
+#: The strings a row's ``outcome`` may hold.
+VERDICTS = frozenset(v.value for v in Verdict)
+#: The verdicts of a failed run (and any run with a contact: :func:`aggregate`).
+FAILED = frozenset({Verdict.COLLIDED, Verdict.ABORTED, Verdict.CONTROLLER_ERROR})
 #: The field ``--seeds`` sets in every run (a grid may not set it too).
 SEED_FIELD = "noise.seed"
 #: Columns of runs.csv before the summary's.
@@ -190,12 +206,36 @@ def _ids(config: dict[str, Any], seed: int) -> dict[str, Any]:
 
 def lost_row(config: dict[str, Any], seed: int, reason: str) -> dict[str, Any]:
     """The row of a task whose worker process died: ``aborted`` with the reason, nothing measured."""
-    return {**_ids(config, seed), "seed": seed, "outcome": "aborted", "reason": reason}
+    return {**_ids(config, seed), "seed": seed, "outcome": Verdict.ABORTED.value, "reason": reason}
 
 
 def measured(row: dict[str, Any]) -> bool:
     """Whether a row's contacts were measured (a run that ran: not ``invalid``, its worker alive to the end)."""
-    return row["outcome"] == "collided" or math.isfinite(_float(row.get("contacts")))
+    return Verdict.of(row) is Verdict.COLLIDED or math.isfinite(_float(row.get("contacts")))
+
+
+def lost(row: dict[str, Any]) -> bool:
+    """Whether a row is a lost run: one that ran (not ``invalid``) but whose worker died before it was measured."""
+    return Verdict.of(row) is not Verdict.INVALID and not measured(row)
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """What a worker sends back for one task: its run's summary, or (``summary`` None) why the task's scenario
+    could not be flown."""
+
+    config: dict[str, Any]
+    seed: int
+    summary: Summary | None
+    reason: str | None = None
+
+    def row(self) -> dict[str, Any]:
+        """The task's row as ``runs.jsonl`` and ``runs.csv`` hold it: its ids, then the summary flattened (an
+        invalid task: its verdict and the reason)."""
+        ids = _ids(self.config, self.seed)
+        if self.summary is None:
+            return {**ids, "outcome": Verdict.INVALID.value, "reason": self.reason}
+        return {**ids, **flatten(self.summary.as_dict())}
 
 
 # -- the sweep's identity ------------------------------------------------------------------------
@@ -329,8 +369,8 @@ def run_task(
     config: dict[str, Any],
     seed: int,
     log_dir: str | None = None,
-) -> dict[str, Any]:
-    """One task in a worker: the run's summary, flattened, with its task and config ids.
+) -> TaskResult:
+    """One task in a worker: its run's summary, or why its scenario could not be flown.
 
     Takes plain data (picklable for any executor). ``log_dir``: also record ``run.mcap`` there.
     """
@@ -339,7 +379,6 @@ def run_task(
 
     base = from_dict(base_data, origin="sweep", source_text=source_text, source_dir=source_dir)
     sc = scenario_for(base, config, seed)
-    row = _ids(config, seed)
     recorder = None
     if log_dir is not None:
         path = Path(log_dir) / task_id(config, seed)
@@ -350,9 +389,8 @@ def run_task(
     except ScenarioError as err:  # found only once the scene is built (the airframe inside an obstacle)
         if recorder is not None:
             recorder.close()
-        return {**row, "outcome": "invalid", "reason": str(err)}
-    row.update(flatten(summary.as_dict()))
-    return row
+        return TaskResult(config, seed, None, str(err))
+    return TaskResult(config, seed, summary)
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -379,16 +417,17 @@ class Journal:
 
     @staticmethod
     def read(path: Path) -> list[dict[str, Any]]:
-        """The journal's rows, one per task (the first row of a task id; a later one is a duplicate)."""
+        """The journal's rows, one per task (the first row of a task id; a later one is a duplicate). A line that
+        is not a row (cut by a kill, or without a :class:`Verdict`) is skipped: that task runs again."""
         if not path.exists():
             return []
         rows: dict[str, dict[str, Any]] = {}
         for line in path.read_text().splitlines():
             try:
                 row = json.loads(line)
-            except json.JSONDecodeError:  # a line cut by a kill: that task runs again
+            except json.JSONDecodeError:  # a line cut by a kill
                 continue
-            if isinstance(row, dict) and "task" in row:
+            if isinstance(row, dict) and "task" in row and row.get("outcome") in VERDICTS:
                 rows.setdefault(row["task"], row)
         return list(rows.values())
 
@@ -440,7 +479,7 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
     for config in configs:
         cid = config_id(config)
         every = [r for r in rows if r["config"] == cid]
-        mine = [r for r in every if r["outcome"] != "invalid"]
+        mine = [r for r in every if Verdict.of(r) is not Verdict.INVALID]
         if not every:
             continue
         if not mine:
@@ -448,13 +487,13 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
             continue
         n = len(mine)
         m = sum(measured(r) for r in mine)
-        collided = sum(r["outcome"] == "collided" or _float(r.get("contacts")) > 0 for r in mine)
-        aborted = sum(r["outcome"] == "aborted" for r in mine)
-        errors = sum(r["outcome"] == "controller_error" for r in mine)
-        failed = sum(
-            r["outcome"] in ("collided", "aborted", "controller_error") or _float(r.get("contacts")) > 0 for r in mine
-        )
-        reached = sum(r["outcome"] == "reached" for r in mine)
+        verdicts = [Verdict.of(r) for r in mine]
+        contact = [_float(r.get("contacts")) > 0 for r in mine]
+        collided = sum(v is Verdict.COLLIDED or c for v, c in zip(verdicts, contact))
+        aborted = verdicts.count(Verdict.ABORTED)
+        errors = verdicts.count(Verdict.CONTROLLER_ERROR)
+        failed = sum(v in FAILED or c for v, c in zip(verdicts, contact))
+        reached = verdicts.count(Verdict.REACHED)
 
         def upper95(k: int, n: int = n) -> float:
             return float(binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact").high)
@@ -491,10 +530,20 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
 
 def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
     """``aggregate.json`` and ``aggregate.csv`` (written to temporary names, then renamed)."""
-    tmp = out / ".aggregate.json.tmp"
-    tmp.write_text(strict_json(table, indent=2) + "\n")
-    tmp.replace(out / "aggregate.json")
+    write_json(out / "aggregate.json", table)
     write_table(out / "aggregate.csv", table)
+
+
+def write_json(path: Path, data: Any) -> None:
+    """``data`` as indented strict JSON, written to ``.NAME.tmp`` and renamed to ``path`` (the temporary removed
+    if the write fails)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(strict_json(data, indent=2) + "\n")
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def execute(
@@ -507,14 +556,16 @@ def execute(
     on_row: Callable[[dict[str, Any]], None],
     stop: Callable[[], bool] = lambda: False,
 ) -> bool:
-    """Run the tasks on :func:`~vtol_mj.studies.executor.execute`; ``on_row`` gets each row as it
-    finishes (in completion order; a task whose worker process died: its :func:`lost_row`). Returns
-    False if ``stop()`` turned true (finished rows kept)."""
+    """Run the tasks on :func:`~vtol_mj.studies.executor.execute`; ``on_row`` gets each task's row
+    (:meth:`TaskResult.row`) as it finishes (in completion order; a task whose worker process died: its
+    :func:`lost_row`). Returns False if ``stop()`` turned true (finished rows kept)."""
     base_data, text = base.model_dump(mode="json"), base.source_text
     args = [(base_data, text, base.source_dir, config, seed, log_dir) for config, seed in tasks]
 
-    def lost(i: int, reason: str) -> None:
+    def died(i: int, reason: str) -> None:
         on_row(lost_row(*tasks[i], reason))
 
-    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=lambda _, row: on_row(row),
-                            on_lost=lost, stop=stop)  # fmt: skip
+    def done(_: int, result: TaskResult) -> None:
+        on_row(result.row())
+
+    return executor.execute(run_task, args, workers=workers, dask=dask, on_result=done, on_lost=died, stop=stop)
