@@ -67,6 +67,21 @@ def test_acceptance_claims(osqp_report):
         assert margins == sorted(margins, reverse=True), (N, margins)  # smaller gamma, no smaller margin
 
 
+def test_variants_keep_their_names_and_are_found_by_value():
+    from vtol_mj.studies.report import variant as v
+
+    names = [x.name for x in v.variants()]
+    assert names == [
+        *(f"cbf-N10-g{g}" for g in (0.05, 0.1, 0.3)), "ed-N10", *(f"cbf-N20-g{g}" for g in (0.05, 0.1, 0.3)), "ed-N20",
+        *(f"cbf-N20-g0.1-noise-s{s}" for s in (0, 1, 2)), "cbf-N20-g0.1-terminal10",
+    ]  # fmt: skip
+    by = {x: x for x in v.variants()}
+    assert by[v.cbf(20, 0.1)].figures == ("a", "b", "d", "e") and by[v.ed(10)].figures == ("b",)
+    assert v.NOISY[0].overrides == {"safety": "cbf", "horizon": 20, "gamma": 0.1, "noise_var": 0.05, "seed": 0}
+    assert v.TERMINAL.overrides == {"safety": "cbf", "horizon": 20, "gamma": 0.1, "terminal_horizon": 10}
+    assert v.SOLVERS == tuple(v.Backend) == ("osqp", "ipopt")
+
+
 def test_bad_arguments_exit_2(tmp_path):
     for args in (["--solvers", "cplex"], ["--workers", "0"], ["--scenario", str(tmp_path / "missing.toml")]):
         r = subprocess.run(

@@ -403,11 +403,12 @@ def _cmd_report(args) -> int:
     from .sim.scenario import ScenarioError, load_scenario
     from .studies import campaign, report
 
-    solvers = tuple(s.strip() for s in args.solvers.split(",") if s.strip())
-    bad = [s for s in solvers if s not in report.SOLVERS]
-    if bad or not solvers:
+    names = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    bad = [s for s in names if s not in report.SOLVERS]
+    if bad or not names:
         print(f"vtol-mj: --solvers: {','.join(bad) or '(empty)'} not in {','.join(report.SOLVERS)}", file=sys.stderr)
         return 2
+    solvers = tuple(report.Backend(s) for s in names)
     if args.workers is not None and args.workers < 1:
         print("vtol-mj: --workers: must be >= 1", file=sys.stderr)
         return 2
@@ -447,12 +448,12 @@ def _cmd_report(args) -> int:
         return 1
     finally:
         folder.release(remove=True)  # the lock, and the folders it created while nothing was written there
-    for solver, claims in rep["claims"].items():
+    for solver, claims in rep.claims.items():
         for c in claims:
-            print(f"[{solver}] {'yes' if c['reproduced'] else 'NO '}  {c['claim']}")
-    if rep["backends_agree"]:
-        a = rep["backends_agree"]
-        print(f"backends agree within {a['tolerance']} m: {'yes' if a['ok'] else 'NO'} (max gap {a['max_gap']:.4f} m)")
+            print(f"[{solver}] {'yes' if c.reproduced else 'NO '}  {c.claim}")
+    if rep.agreement:
+        a = rep.agreement
+        print(f"backends agree within {a.tolerance} m: {'yes' if a.ok else 'NO'} (max gap {a.max_gap:.4f} m)")
     print(f"wrote {out}/REPORT.md, report.json, fig1a..e.png, campaign_clearance.png and campaign_worst.png")
     return 0
 
