@@ -79,7 +79,7 @@ def test_variants_keep_their_names_and_are_found_by_value():
     assert by[v.cbf(20, 0.1)].figures == ("a", "b", "d", "e") and by[v.ed(10)].figures == ("b",)
     assert v.NOISY[0].overrides == {"safety": "cbf", "horizon": 20, "gamma": 0.1, "noise_var": 0.05, "seed": 0}
     assert v.TERMINAL.overrides == {"safety": "cbf", "horizon": 20, "gamma": 0.1, "terminal_horizon": 10}
-    assert v.SOLVERS == tuple(v.Backend) == ("osqp", "ipopt")
+    assert v.SOLVERS == v.METHODS == ("rti", "qcqp")
 
 
 def test_bad_arguments_exit_2(tmp_path):

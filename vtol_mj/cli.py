@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from . import __version__
-from .control.options import NLP_SOLVERS, QP_SOLVERS, Method
+from .control.options import NLP_SOLVERS, QP_SOLVERS, Method, method_name
 
 
 class _Parser(argparse.ArgumentParser):
@@ -407,12 +407,12 @@ def _cmd_report(args) -> int:
     from .sim.scenario import ScenarioError, load_scenario
     from .studies import campaign, report
 
-    names = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    names = [method_name(s.strip()) for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in names if s not in report.SOLVERS]
     if bad or not names:
         print(f"vtol-mj: --solvers: {','.join(bad) or '(empty)'} not in {','.join(report.SOLVERS)}", file=sys.stderr)
         return 2
-    solvers = tuple(report.Backend(s) for s in names)
+    solvers = tuple(Method(s) for s in names)
     if args.workers is not None and args.workers < 1:
         print("vtol-mj: --workers: must be >= 1", file=sys.stderr)
         return 2

@@ -14,14 +14,15 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ...control.options import Method
 from ...io.channels import strict_json
 from .. import campaign
 from . import claims, figures, markdown
 from .claims import Agreement, Claim
 from .runs import Run, run_campaign, run_set
-from .variant import NOISE_VARIANCE, SOLVERS, Backend, Variant, variants
+from .variant import METHODS, NOISE_VARIANCE, SOLVERS, Variant, variants
 
-__all__ = ["SOLVERS", "Backend", "Report", "Run", "Variant", "run_campaign", "run_set", "variants", "write"]
+__all__ = ["METHODS", "SOLVERS", "Report", "Run", "Variant", "run_campaign", "run_set", "variants", "write"]
 
 
 @dataclass(frozen=True)
@@ -30,9 +31,9 @@ class Report:
     the noise campaign's summary (None if it did not run)."""
 
     scenario: str
-    solvers: tuple[Backend, ...]
+    solvers: tuple[Method, ...]
     runs: list[Run]
-    claims: dict[Backend, list[Claim]]
+    claims: dict[Method, list[Claim]]
     agreement: Agreement | None
     noise_campaign: dict[str, Any] | None
 
@@ -48,7 +49,7 @@ class Report:
         }
 
 
-def write(runs: list[Run], scenario, inflation: float, out: Path, solvers: tuple[Backend, ...] = tuple(Backend),
+def write(runs: list[Run], scenario, inflation: float, out: Path, solvers: tuple[Method, ...] = METHODS,
           noise_campaign: tuple[dict[str, Any], list[dict[str, Any]]] | None = None) -> Report:  # fmt: skip
     """Figures, report.json and REPORT.md from the runs (and the noise campaign's summary and rows)."""
     from ...sim.runner import run

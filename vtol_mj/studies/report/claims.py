@@ -7,9 +7,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from ...control.options import Method
 from .. import campaign
 from .runs import Run, by_variant
-from .variant import GAMMAS, HORIZONS, NOISE_VARIANCE, NOISY, NOMINAL, TERMINAL, Backend, Variant, cbf, ed
+from .variant import GAMMAS, HORIZONS, NOISE_VARIANCE, NOISY, NOMINAL, TERMINAL, Variant, cbf, ed
 
 #: Largest allowed gap between the backends' minimum centre clearances [m].
 BACKEND_TOLERANCE = 0.02
@@ -47,7 +48,7 @@ def _robustness_claim(c: dict[str, Any]) -> Claim:
     return Claim(claim, bool(c["robust"]), evidence, why)
 
 
-def check(runs: list[Run], solver: Backend, noise: dict[str, Any] | None = None) -> list[Claim]:
+def check(runs: list[Run], solver: Method, noise: dict[str, Any] | None = None) -> list[Claim]:
     """Each claim of the paper, checked on one backend's runs; the noise claim from the ``noise`` campaign's
     summary when it ran on this backend."""
     by = {r.variant: r for r in runs if r.solver == solver}
@@ -197,7 +198,7 @@ class Agreement:
     """How far apart the two backends' minimum centre clearances are, per variant run on both (``gaps`` [m]),
     and over the ``regular`` ones: noise-free, no contact and slack at no more than 20 samples on either."""
 
-    solvers: tuple[Backend, ...]
+    solvers: tuple[Method, ...]
     gaps: dict[Variant, float]
     regular: list[Variant]
     tolerance: float = BACKEND_TOLERANCE
@@ -231,7 +232,7 @@ class Agreement:
         }
 
 
-def agreement(runs: list[Run], solvers: tuple[Backend, ...]) -> Agreement | None:
+def agreement(runs: list[Run], solvers: tuple[Method, ...]) -> Agreement | None:
     """Whether the first two backends agree (None with one backend)."""
     if len(solvers) < 2:
         return None

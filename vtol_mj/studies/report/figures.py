@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from ...control.options import Method
 from .runs import Run
-from .variant import NOISE_VARIANCE, NOISY, NOMINAL, Backend, cbf, ed
+from .variant import NOISE_VARIANCE, NOISY, NOMINAL, cbf, ed
 
 
 def _obstacles(ax, scenario, inflation: float | None) -> None:
@@ -18,9 +19,7 @@ def _obstacles(ax, scenario, inflation: float | None) -> None:
         ax.add_patch(mpatches.Circle(c[:2], r, color="tab:red", alpha=0.35, lw=0, label="obstacle"))
         if inflation:
             ax.add_patch(
-                mpatches.Circle(
-                    c[:2], r + inflation, fill=False, ls=":", color="tab:red", label="obstacle + vehicle radius"
-                )
+                mpatches.Circle(c[:2], r + inflation, fill=False, ls=":", color="tab:red", label="obstacle + inflation")
             )
 
 
@@ -50,7 +49,7 @@ def _dedup_legend(ax: Any, **kw: Any) -> None:
     ax.legend(seen.values(), seen.keys(), **kw)
 
 
-def draw(runs: list[Run], scenario, inflation: float, out: Path, solver: Backend = Backend.RTI) -> list[Path]:
+def draw(runs: list[Run], scenario, inflation: float, out: Path, solver: Method = Method.RTI) -> list[Path]:
     """Write fig1a.png .. fig1e.png (matplotlib, Agg) from the runs of one backend."""
     import matplotlib
 
@@ -139,7 +138,7 @@ def draw(runs: list[Run], scenario, inflation: float, out: Path, solver: Backend
             label=f"MPC-{r.summary.safety.upper()}, N = 20 (min {r.summary.min_center_clearance:.3f} m)",
         )
     ax.axhline(0.0, color="tab:red", lw=1, label="obstacle surface")
-    ax.axhline(inflation, color="tab:red", lw=1, ls=":", label="vehicle bounding radius")
+    ax.axhline(inflation, color="tab:red", lw=1, ls=":", label="inflation (bounding radius, noise margin)")
     _time_axes(ax, "centre clearance |p - c| - r [m]", "(e) distance to the obstacle, MPC-CBF vs MPC-ED")
     save(fig, "fig1e.png")
     return paths

@@ -12,13 +12,15 @@ if TYPE_CHECKING:
 
 def text(report: Report, inflation: float) -> str:
     """``REPORT.md``: the claims per backend (and where physics disagrees), the noise campaign, whether the
-    backends agree, and a table of the runs (``inflation``: the bounding radius added to the obstacles [m])."""
+    backends agree, and a table of the runs (``inflation``: what the
+    obstacles are grown by [m], the vehicle's bounding radius plus the noise margin)."""
     solvers = report.solvers
     lines = [
         f"# MPC-CBF-DFL in MuJoCo: the paper's Fig. 1 claims, checked ({report.scenario})",
         "",
         "Each run flies the base scenario in MuJoCo (RK4, 2 ms) with the DFL law at the physics rate; "
-        f"obstacles are constrained with the vehicle's bounding radius ({inflation:.2f} m) added. "
+        f"the obstacles it constrains are grown by {inflation:.2f} m (the vehicle's bounding radius, plus "
+        "controller.noise_margin times the position noise's sigma). "
         "Clearances are measured at every physics step against the real radius. "
         f"Deviation onset: first time the vehicle is {DEVIATION} m from the straight start-goal line.",
         "",
@@ -74,8 +76,8 @@ def text(report: Report, inflation: float) -> str:
                 "sequence at different states, and the clearances are different draws of one "
                 "distribution (compare their spread across seeds in the table). Where the constraints "
                 "cannot be met (slack at tens of samples, or contact) both backends relax them the same "
-                "way (hard first, then slack under slack_penalty/2 |s|^2), but OSQP relaxes its "
-                "linearized rows and IPOPT the exact ones, and after a contact MuJoCo's contact forces "
+                "way (hard first, then slack under slack_penalty/2 |s|^2), but the fast path relaxes "
+                "its linearized rows and the exact QCQP the exact ones, and after a contact MuJoCo's contact forces "
                 "amplify any difference.",
                 "",
             ]

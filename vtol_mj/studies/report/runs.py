@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from ...control.options import Method
 from ...sim.metrics import Summary
 from .. import campaign, executor
-from .variant import NOISE_VARIANCE, Backend, Variant, variants
+from .variant import METHODS, NOISE_VARIANCE, Variant, variants
 
 #: Distance from the straight start-goal line that counts as "deviating" [m].
 DEVIATION = 0.1
@@ -27,7 +28,7 @@ class Run:
     over the last 5 s), and the decimated series the figures draw (time, position, centre clearance)."""
 
     variant: Variant
-    solver: Backend
+    solver: Method
     summary: Summary
     deviation_onset_s: float | None
     max_deviation: float | None
@@ -71,9 +72,9 @@ class Run:
         }
 
 
-def by_variant(runs: list[Run]) -> dict[Variant, dict[Backend, Run]]:
+def by_variant(runs: list[Run]) -> dict[Variant, dict[Method, Run]]:
     """The runs by variant (in run order), then by backend."""
-    by: dict[Variant, dict[Backend, Run]] = {}
+    by: dict[Variant, dict[Method, Run]] = {}
     for r in runs:
         by.setdefault(r.variant, {})[r.solver] = r
     return by
@@ -86,7 +87,7 @@ def _line_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p - (a + s[:, None] * ab), axis=1)
 
 
-def fly(scenario, variant: Variant, solver: Backend) -> Run:
+def fly(scenario, variant: Variant, solver: Method) -> Run:
     """Worker: one variant on one backend."""
     from ...sim.runner import run
     from ...sim.scenario import with_overrides
@@ -115,7 +116,7 @@ def fly(scenario, variant: Variant, solver: Backend) -> Run:
     )
 
 
-def run_set(scenario, *, solvers: tuple[Backend, ...] = tuple(Backend), workers: int | None = None,
+def run_set(scenario, *, solvers: tuple[Method, ...] = METHODS, workers: int | None = None,
             progress: Callable[[], Any] | None = None) -> list[Run]:  # fmt: skip
     """Every variant on every backend, ``workers`` processes at a time (default: all cores)."""
     jobs = [(scenario, v, solver) for v in variants() for solver in solvers]
@@ -136,10 +137,10 @@ def run_campaign(scenario, seeds: int, *, workers: int | None = None,
     ``CAMPAIGN_FIRST_SEED`` onwards (disjoint from the figure's noise seeds); its summary and rows."""
     from ...sim.scenario import with_overrides
 
-    base = with_overrides(scenario, solver=Backend.RTI.value, noise_var=NOISE_VARIANCE)
+    base = with_overrides(scenario, solver=Method.RTI.value, noise_var=NOISE_VARIANCE)
     seed_range = range(CAMPAIGN_FIRST_SEED, CAMPAIGN_FIRST_SEED + seeds)
     rows, wall = campaign.run(base, seed_range, workers=workers or os.cpu_count() or 1,
                               on_row=(lambda _: progress()) if progress else None)  # fmt: skip
     summary = campaign.summarize(rows, wall)
-    summary.update({"solver": Backend.RTI.value, "noise_variance": NOISE_VARIANCE})
+    summary.update({"solver": Method.RTI.value, "noise_variance": NOISE_VARIANCE})
     return summary, rows

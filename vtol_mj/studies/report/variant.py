@@ -1,21 +1,17 @@
-"""What the report flies: the MPC backends it compares and the variants of the base scenario (Fig. 1's set)."""
+"""What the report flies: the MPC methods it compares and the variants of the base scenario (Fig. 1's set)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from enum import StrEnum
 from typing import Any, Literal
 
+from ...control.options import Method
 
-class Backend(StrEnum):
-    """The MPC backends the report compares, as ``controller.solver`` names them."""
-
-    RTI = "osqp"  # the fast path: a real-time iteration of QPs (the figures' and the noise campaign's)
-    QCQP = "ipopt"  # the exact QCQP
-
-
-#: ``--solvers``' choices, in the report's order.
-SOLVERS = tuple(b.value for b in Backend)
+#: The methods the report compares (``controller.solver``), in its order: the fast path (the figures' and the noise
+#: campaign's) and the exact QCQP.
+METHODS = (Method.RTI, Method.QCQP)
+#: ``--solvers``' choices.
+SOLVERS = tuple(m.value for m in METHODS)
 #: Feedback noise of the noisy variants and of the noise campaign.
 NOISE_VARIANCE = 0.05
 #: Seeds of the noisy runs in the figures (c), (d).
