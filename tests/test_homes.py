@@ -158,7 +158,7 @@ def test_report_draws_the_inflation_the_runs_constrain(tmp_path, monkeypatch):
     monkeypatch.setattr(report, "run_set", lambda *a, **k: [])
     monkeypatch.setattr(report, "run_campaign", lambda *a, **k: ({}, []))
     monkeypatch.setattr(report, "write", lambda r, sc, inflation, *a, **k: drawn.append(inflation) or
-                        {"claims": {}, "backends_agree": None})  # fmt: skip
+                        report.Report(sc.name, (), [], {}, None, None))  # fmt: skip
     assert cli.main(["report", "--quick", "--scenario", str(path), "--out", str(tmp_path / "out")]) == 0
     radius = scene_for(load_scenario(path)).bounding_radius
     assert drawn == [pytest.approx(radius + 2.0 * math.sqrt(0.01), rel=1e-12)]

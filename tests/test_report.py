@@ -39,25 +39,25 @@ def _report(tmp_path, solvers):
 
 
 @pytest.fixture(scope="module")
-def osqp_report(tmp_path_factory):
-    return _report(tmp_path_factory.mktemp("osqp"), "osqp")
+def rti_report(tmp_path_factory):
+    return _report(tmp_path_factory.mktemp("rti"), "rti")
 
 
-def test_outputs(osqp_report):
-    out, rep = osqp_report
+def test_outputs(rti_report):
+    out, rep = rti_report
     for name in ("fig1a.png", "fig1b.png", "fig1c.png", "fig1d.png", "fig1e.png", "REPORT.md"):
         assert (out / name).stat().st_size > 1000, name
     for entry in rep["entries"]:
         assert KEYS <= set(entry)
         assert set(entry["solve_time_ms"]) == {"median", "p95", "p99", "max"}
     md = (out / "REPORT.md").read_text()
-    for claim in rep["claims"]["osqp"]:
+    for claim in rep["claims"]["rti"]:
         assert claim["claim"] in md
         assert claim["reproduced"] or claim["why_not"], claim  # a miss is always explained
 
 
-def test_acceptance_claims(osqp_report):
-    _, rep = osqp_report
+def test_acceptance_claims(rti_report):
+    _, rep = rti_report
     by = {e["variant"]: e for e in rep["entries"]}
     cbf, ed = by["cbf-N20-g0.1"], by["ed-N20"]
     assert cbf["deviation_onset_s"] < ed["deviation_onset_s"]
@@ -96,8 +96,8 @@ def test_bad_arguments_exit_2(tmp_path):
 
 @pytest.mark.slow
 def test_both_backends_agree_where_the_constraints_can_be_met(tmp_path):
-    _, rep = _report(tmp_path, "osqp,ipopt")
+    _, rep = _report(tmp_path, "rti,qcqp")
     agree = rep["backends_agree"]
     assert agree["ok_regular"] and len(agree["regular"]) >= 6, agree
     by = {(e["variant"], e["solver"]): e for e in rep["entries"]}
-    assert by[("cbf-N20-g0.1", "ipopt")]["outcome"] == "reached"
+    assert by[("cbf-N20-g0.1", "qcqp")]["outcome"] == "reached"
