@@ -465,32 +465,38 @@ def _cmd_bench(args) -> int:
     from tqdm import tqdm
 
     from .sim.scenario import ScenarioError, load_scenario, with_overrides
-    from .studies import bench
+    from .studies import bench, timing
 
     try:
         scenario = load_scenario(args.scenario)
         extra = tuple(m.strip() for m in (args.controllers or "").split(",") if m.strip())
         for name in extra:
             with_overrides(scenario, origin="--controllers", solver=name)
-    except ScenarioError as err:
+        if args.repeat is not None and args.repeat < 1:
+            raise ScenarioError("--repeat: must be >= 1")
+        if args.pin is not None:
+            timing.pin(args.pin)
+    except (ScenarioError, ValueError) as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
-    rows = bench.rows_to_run(args.quick, extra)
+    repeat = timing.REPEAT[args.quick] if args.repeat is None else args.repeat
+    jobs = bench.schedule(bench.rows_to_run(args.quick, extra), repeat)
     with (
         tempfile.TemporaryDirectory() as tmp,
-        tqdm(total=len(rows) + 1, unit="run", desc="bench", file=sys.stderr, disable=None, leave=False) as bar,
+        tqdm(total=len(jobs), unit="run", desc="bench", file=sys.stderr, disable=None, leave=False) as bar,
     ):
 
         def progress(label: str) -> None:
             bar.update(1)
             bar.set_postfix_str(label)
 
-        result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, extra=extra, progress=progress)
+        result = bench.bench(scenario, quick=args.quick, recording_dir=tmp, extra=extra, repeat=repeat,
+                             pinned=args.pin, progress=progress)  # fmt: skip
     print(_json(result) if args.json else bench.table(result))
-    missed = [f"{r['method']} N={r['horizon'] or '-'} obstacles={r['obstacles']} ({r['deadline_misses']})"
-              for r in result["rows"] if r["deadline_misses"]]  # fmt: skip
+    missed = [f"{bench.describe(r)} ({r['deadline_misses']})" for r in result["rows"] if r["deadline_misses"]]
     if args.check and missed:
-        print(f"vtol-mj: bench: {len(missed)} rows missed the sample period: {', '.join(missed)}", file=sys.stderr)
+        print(f"vtol-mj: bench: {len(missed)} rows missed the sample period in {repeat} repetitions: "
+              f"{', '.join(missed)}", file=sys.stderr)  # fmt: skip
         return 1
     return 0
 
@@ -703,6 +709,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--quick",
         action="store_true",
         help="a subset (rti/qcqp/nmpc/cbf-qp at N = 20 with 1 obstacle, rti at N = 40 and with 16 obstacles)",
+    )
+    from .studies.timing import REPEAT
+
+    b.add_argument(
+        "--repeat",
+        type=int,
+        metavar="K",
+        help="timed repetitions of every row, interleaved, after one untimed warm-up run of each "
+        f"(default: {REPEAT[True]} with --quick, else {REPEAT[False]})",
+    )
+    b.add_argument(
+        "--pin",
+        type=int,
+        metavar="CPU",
+        help="run on this CPU only (the log writer of the recorded run too); the CPUs the kernel allows are printed",
     )
     b.add_argument("--json", action="store_true", help="print the rows, ratios and machine as JSON")
     b.add_argument("--check", action="store_true", help="exit 1 (one line on stderr) if any row misses a deadline")

@@ -27,8 +27,8 @@ class CheckedMpc:
     iterations proves nothing), the plan is returned as failed (``ok`` false) for the fallback chain to
     replace. With ``exact_fallback`` (off by default) the sample is solved again instead by
     :class:`~vtol_mj.control.qcqp.QcqpMpc`, primal-warm-started from the same shifted plan, and its plan
-    (marked :attr:`Fallback.EXACT`) is used and becomes both solvers' warm start (``solve_time`` covers both
-    solves).
+    (marked :attr:`Fallback.EXACT`) is used and becomes both solvers' warm start. A plan's ``solve_time`` covers
+    the check (and both solves); its ``qp_time`` is the real-time iteration's QPs.
     """
 
     def __init__(self, problem: MpcProblem, options: FastPath | None = None, **rti_options: Any):
@@ -57,12 +57,14 @@ class CheckedMpc:
             meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
             or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)
         ):
+            plan.solve_time = time.perf_counter() - t0  # the check included
             return plan
         if self.exact is None:  # rejected: the fallback chain replaces it
-            return dataclasses.replace(plan, ok=False, status=f"{plan.status}; failed the exact check")
+            return dataclasses.replace(plan, ok=False, status=f"{plan.status}; failed the exact check",
+                                       solve_time=time.perf_counter() - t0)  # fmt: skip
         self.exact.warm_start(shifted_from)
         exact = self.exact.solve(z0, z_ref, goal)
         exact.fallback, exact.solve_time = Fallback.EXACT, time.perf_counter() - t0
-        exact.qp_iterations += plan.qp_iterations
+        exact.qp_iterations, exact.qp_time = exact.qp_iterations + plan.qp_iterations, plan.qp_time
         self.fast.previous = exact
         return exact

@@ -183,6 +183,7 @@ class FallbackChain:
             plan.solve_time,
             plan.ok,
             z=z,
+            qp_time=plan.qp_time,
             fallback=kind,
             rejected=rejected,
             error=plan.error,

@@ -24,7 +24,7 @@ from ..model.safety import TieBreak, barrier, constraint_margin, linearize_barri
 from ..model.state import N_V, N_Z, Z_POSITION
 from .options import TIME_BUDGET, FastPath
 from .qp import QP_CLASSES
-from .solvers import QP_SOLVED
+from .solvers import QP_SOLVED, QpResult
 
 P = list(Z_POSITION)
 #: The status of a plan whose relaxation (no safety rows) met the exact constraints.
@@ -126,6 +126,8 @@ class RtiMpc:
         self.previous: Plan | None = None
         #: The last solve's final hard QP was proven infeasible by the QP library (its slack is the problem's own).
         self.certified_infeasible = False
+        #: [s] the last solve spent in its QP objects' ``solve`` (their data updates and the library's solve).
+        self.qp_time = 0.0
 
     def predict(self, z0: np.ndarray, v: np.ndarray) -> np.ndarray:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4)."""
@@ -207,6 +209,7 @@ class RtiMpc:
                  np.concatenate([self._hi_b - zb, ref.t_hi - zt]))  # fmt: skip
         status, qp_iters, it, v, slack, cut = "unsolved", 0, 0, None, np.zeros((N, self.o)), False
         self.certified_infeasible = False
+        self.qp_time = 0.0
         terminal_slack = 0.0
         v_bar: np.ndarray | None = None  # the shifted plan: computed when needed (DAQP warm-starts without it)
         if self.free is not None:
@@ -215,7 +218,7 @@ class RtiMpc:
             # it is the fixed point the iteration below would reach, and no linearization is needed.
             if self._primal_warm:
                 v_bar = self._shifted(z_ref)
-            res = self.free.solve(*fixed, self._none, self._none, None if v_bar is None else v_bar.ravel())
+            res = self._qp(self.free, *fixed, self._none, self._none, None if v_bar is None else v_bar.ravel())
             qp_iters = res.iterations
             if res.status == "solved":
                 v = res.x.reshape(N, m)
@@ -226,7 +229,8 @@ class RtiMpc:
                     _, violation = exact_violation(pr, z, margin)
                     if meets_constraints(pr, z, margin, self.verify_tol):
                         elapsed = time.perf_counter() - t0
-                        plan = Plan(v, slack, margin, violation, INACTIVE, 0, int(qp_iters), elapsed, True, z=z)
+                        plan = Plan(v, slack, margin, violation, INACTIVE, 0, int(qp_iters), elapsed, True, z=z,
+                                    qp_time=self.qp_time)  # fmt: skip
                         return self._keep(plan)
             v = None
         if v_bar is None:
@@ -243,13 +247,13 @@ class RtiMpc:
             if left < 1:  # the sample's QP budget is spent
                 break
             v_warm = v_bar.ravel() if v is None else v.ravel()
-            res = self.hard.solve(*fixed, coef, lower, v_warm, left)
+            res = self._qp(self.hard, *fixed, coef, lower, v_warm, left)
             qp_iters += res.iterations
             status = res.status
             softened = False
             self.certified_infeasible = status == "primal infeasible"
             if status not in QP_SOLVED and qp_iters < self.qp_budget:
-                res = self.soft.solve(*fixed, coef, lower, v_warm, min(self.max_qp_iter, self.qp_budget - qp_iters))
+                res = self._qp(self.soft, *fixed, coef, lower, v_warm, min(self.max_qp_iter, self.qp_budget - qp_iters))
                 qp_iters += res.iterations
                 status = res.status
                 softened = True
@@ -273,8 +277,15 @@ class RtiMpc:
         margin, violation = exact_violation(pr, z)
         elapsed = time.perf_counter() - t0
         plan = Plan(v, slack, margin, violation, status, it, int(qp_iters), elapsed, ok, z=z,
-                    terminal_slack=terminal_slack, budget_cut=cut)  # fmt: skip
+                    terminal_slack=terminal_slack, budget_cut=cut, qp_time=self.qp_time)  # fmt: skip
         return self._keep(plan)
+
+    def _qp(self, qp, *args) -> QpResult:
+        """``qp.solve(*args)``, its wall time added to :attr:`qp_time`."""
+        t = time.perf_counter()
+        res = qp.solve(*args)
+        self.qp_time += time.perf_counter() - t
+        return res
 
     def _keep(self, plan: Plan) -> Plan:
         self.previous = plan

@@ -106,7 +106,15 @@ CONTROL_SCHEMA = {
         "iterations": {"type": "integer"},
         "qp_iterations": {"type": "integer"},
         "solve_time": {"type": "number", "description": "[s]"},
+        "qp_time": {
+            "type": ["number", "null"],
+            "description": "[s] of solve_time in QP solves (the fast path's; null where not measured)",
+        },
         "step_time": {"type": "number", "description": "[s]"},
+        "physics_time": {
+            "type": ["number", "null"],
+            "description": "[s] of the sample's physics steps, the DFL law excluded (null: a log before it)",
+        },
         "physics_ctrl": {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
         "physics_contacts": {"type": "array", "items": {"type": "integer"}},
     },
@@ -192,7 +200,9 @@ FLOATS = (
     ("violation", 1),
     ("prediction_error", 1),
     ("solve_time", 1),
+    ("qp_time", 1),
     ("step_time", 1),
+    ("physics_time", 1),
 )
 
 

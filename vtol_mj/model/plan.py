@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,8 @@ class Plan:
         Outer (SCP / NLP) and inner (QP) iterations.
     solve_time : float
         [s].
+    qp_time : float
+        [s] of ``solve_time`` spent in the QP solves (the fast path's; NaN where not measured).
     z : ndarray (N+1, 14)
         Predicted chain states from the measured ``z_0`` (the cascade; empty for a direct controller).
     x : ndarray (N+1, 12)
@@ -67,6 +70,7 @@ class Plan:
     terminal_slack: float = 0.0
     softened: bool = False
     budget_cut: bool = False
+    qp_time: float = math.nan
     fallback: str = ""
     rejected: str = ""
     error: str = ""

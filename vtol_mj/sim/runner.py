@@ -218,7 +218,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.rejected[k], tr.error[k], tr.traceback[k] = plan.rejected, plan.error, plan.traceback
             tr.terminal_cbf[k] = controller.terminal_cbf(plan)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
-            tr.solve_time[k], tr.plan_position[k] = plan.solve_time, plan.positions
+            tr.solve_time[k], tr.qp_time[k], tr.plan_position[k] = plan.solve_time, plan.qp_time, plan.positions
             i0 = i
             if plan.error and controller.output == "u":  # no fallback flies for it: the run stops here
                 recorder.sample(tr, k, slice(i, i))
@@ -229,7 +229,9 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
                 np.asarray(dist.wind_force)
                 + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
             )
+            t_sub = time.perf_counter()
             done, dfl_time, singular = substeps(i0, sub, h)
+            tr.physics_time[k] = time.perf_counter() - t_sub - dfl_time
             i += done
             tr.u[k] = setup.vehicle.wrench(tr.ctrl[i0])
             tr.step_time[k] = mpc_time + dfl_time

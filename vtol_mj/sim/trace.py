@@ -32,8 +32,10 @@ class Trace:
     :data:`REJECTIONS`), ``error`` (n: "" or what a user's controller raised or returned instead of its
     output, one line), ``traceback`` (n: that error's traceback where it is first seen, else ""), ``terminal_cbf``
     (n: Theorem 1's terminal CBF condition held at the plan's terminal state), ``status``, ``iterations``,
-    ``qp_iterations``, ``solve_time`` and ``step_time`` [s], ``plan_position`` (n, N+1, 3): the
-    MPC's predicted path.
+    ``qp_iterations``, ``solve_time``, ``qp_time`` (the part of ``solve_time`` in QP solves; NaN where not
+    measured), ``step_time`` (the controller's compute: reading the state, its solve, the DFL law) and
+    ``physics_time`` (the sample's physics steps, the DFL law excluded) [s], ``plan_position`` (n, N+1, 3):
+    the MPC's predicted path.
     Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the vehicle
     body frame's origin and quaternion w x y z, the free joint's ``qpos``; :attr:`com_position` is the
     centre of mass's), ``ctrl`` (m, n_actuators: the controls written, before
@@ -64,7 +66,9 @@ class Trace:
     iterations: np.ndarray
     qp_iterations: np.ndarray
     solve_time: np.ndarray
+    qp_time: np.ndarray
     step_time: np.ndarray
+    physics_time: np.ndarray
     plan_position: np.ndarray
     t_physics: np.ndarray
     pose: np.ndarray
@@ -104,7 +108,9 @@ class Trace:
             iterations=np.zeros(n, int),
             qp_iterations=np.zeros(n, int),
             solve_time=f(n),
+            qp_time=f(n),
             step_time=f(n),
+            physics_time=f(n),
             plan_position=f(n, horizon + 1, 3),
             t_physics=f(m),
             pose=f(m, 7),
