@@ -350,7 +350,7 @@ def bench(
     for job in schedule(rows, repeat, warmup > 0):
         warm = job.repetition == timing.WARMUP
         out = measure(base, job.row, recording_dir=recording_dir if job.recording else None,
-                      duration=warmup if warm else None)  # fmt: skip
+                      duration=min(warmup, base.duration) if warm else None)  # fmt: skip
         if not warm:
             runs.setdefault((job.row, job.recording), []).append(out)
         if progress is not None:
@@ -415,16 +415,17 @@ def table(result: dict[str, Any]) -> str:
     moved = [f"{describe(r)} ({', '.join(r['differs'])})" for r in result["rows"] if not r["repeatable"]]
     if not rec["repeatable"]:
         moved.append(f"the recorded run ({rec['row']})")
-    lines.append(
-        f"repeatable: NOT: {'; '.join(moved)} differed between repetitions"
-        if moved
-        else f"repeatable: every row's outcome, path, clearance, fallbacks and slack steps were the same in all {k} "
-        "repetitions (and the recorded run's as its row's)"
-    )
+    if moved:
+        lines.append(f"repeatable: NOT: {'; '.join(moved)} differed between repetitions")
+    elif k > 1:
+        lines.append(f"repeatable: every row's outcome, path, clearance, fallbacks and slack steps were the same in "
+                     f"all {k} repetitions (and the recorded run's as its row's)")  # fmt: skip
+    else:
+        lines.append("repeatable: not checked (one repetition); the recorded run flew as its row did")
     m = result["machine"]
     pin = "not pinned" if result["pinned"] is None else f"pinned to CPU {result['pinned']}"
     lines += [
-        f"timing: {k} interleaved repetitions after a {result['warmup_s']:g} s warm-up run of each row; each figure "
+        f"timing: {k} interleaved repetition(s) after a {result['warmup_s']:g} s warm-up run of each row; each figure "
         "the median across repetitions, ± its largest relative distance from any repetition; ratios taken within a "
         "repetition",
         f"machine: {m['cpu']}, {m['cores']} cores, {pin} (allowed CPUs: {_cpus(m['affinity'])}); load average "
