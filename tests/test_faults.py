@@ -194,7 +194,7 @@ def test_ctrl_c_during_the_setup_writes_nothing(tmp_path):
     time.sleep(0.5)  # the setup (IPOPT's N = 200 problem) takes seconds
     p.send_signal(signal.SIGINT)
     _, stderr = p.communicate(timeout=120)
-    assert p.returncode == 130 and "during the setup" in _one_line(stderr)
+    assert p.returncode == 130 and "during the setup" in _one_line(stderr), stderr
     assert list(tmp_path.iterdir()) == []
 
 
