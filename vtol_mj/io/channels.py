@@ -202,9 +202,13 @@ FIELDS = (("ok", bool), ("used_slack", bool), ("terminal_cbf", bool), ("status",
           ("budget_cut", bool))  # fmt: skip
 
 
-def unpack(packed: tuple, o: int) -> dict[str, Any]:
-    """The record of one sample from :meth:`McapRecorder.sample`'s packed form."""
-    floats, physics, plan, (k, *fields) = packed
+def unpack(packed: tuple, o: int, nu: int) -> dict[str, Any]:
+    """The record of one sample from :meth:`McapRecorder.sample`'s packed form (``o`` obstacles, ``nu`` actuators):
+    the float64 bytes of the :data:`FLOATS`, of the physics steps' rows (time, pose, controls, contacts) and of the
+    plan's positions, then the sample index and the :data:`FIELDS`."""
+    floats, physics, plan = (np.frombuffer(b, dtype=np.float64) for b in packed[:3])
+    physics, plan = physics.reshape(-1, 1 + 7 + nu + 1), plan.reshape(-1, 3)
+    k, *fields = packed[3]
     rec: dict[str, Any] = {"k": k}
     at = 0
     for name, width in FLOATS:

@@ -10,6 +10,7 @@ runs on a finished MCAP, so an old log gives the same recording.
 from __future__ import annotations
 
 import fcntl
+import importlib
 import json
 import os
 import pickle
@@ -143,16 +144,31 @@ class _McapFile:
         self._file.close()
 
 
+def _preload(rrd: bool) -> None:
+    """Import what the writer needs before the run's first record comes, so that its imports overlap the run
+    process's own (MuJoCo, CasADi) instead of the closed loop: the MCAP and Foxglove modules, and for the ``.rrd``
+    Rerun (about a second) and SciPy's rotations (:func:`~vtol_mj.io.rerun.rotation_matrix`). An import that
+    fails is left to fail where the module is used (and reported there)."""
+    modules = ["foxglove_schemas_protobuf.PoseInFrame_pb2", "foxglove_schemas_protobuf.SceneUpdate_pb2", "mcap.writer",
+               "mcap_protobuf.schema", *(["rerun", "scipy.spatial.transform"] if rrd else [])]  # fmt: skip
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except Exception:
+            pass
+
+
 def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
     """Writer process: the MCAP from the stream on stdin, and the .rrd from the same records.
 
     Messages are pickled ``(kind, payload)`` pairs: ``begin``, ``sample`` ..., ``end``. The
-    recording is opened at ``begin`` (Rerun's import and first calls run while the run does)
+    recording is opened at ``begin`` (its modules imported at the writer's start, :func:`_preload`)
     and finished from the collected samples at the end. The outcome (an error string or None)
     is pickled to stdout when both files are done.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when to stop; we always finalize
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _preload(rrd_path is not None)
     stream = sys.stdin.buffer
     f: _McapFile | None = None
     rrd: RrdFile | None = None
@@ -178,7 +194,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
                     except Exception as err:
                         rrd_error = f"rerun recording: {type(err).__name__}: {err}"
             elif kind == "sample":
-                payload = unpack(payload, len(begin["event"]["obstacle_radii"]))
+                payload = unpack(payload, len(begin["event"]["obstacle_radii"]), len(begin["event"]["ctrl_range"]))
                 t_phys.append(payload["physics_t"])
                 poses.append(payload["physics_pose"])
                 plans.append(payload["plan"])
@@ -261,6 +277,7 @@ class McapRecorder(Recorder):
                 pass
         os.set_blocking(self._fd, False)
         self._backlog = bytearray()
+        self._packing: tuple | None = None
 
     def _push(self) -> None:
         """Write as much of the backlog as the pipe takes now."""
@@ -311,12 +328,27 @@ class McapRecorder(Recorder):
         }
         self._send("begin", {"metadata": meta, "event": plain(event)})
 
+    def _layout(self, trace: Trace) -> tuple:
+        """The trace's arrays in packing order (:data:`~vtol_mj.io.channels.FLOATS`, the physics columns,
+        :data:`~vtol_mj.io.channels.FIELDS`) with the buffers a sample is packed into (set up once per trace)."""
+        if self._packing is None or self._packing[0] is not trace:
+            arrays = [getattr(trace, name) for name, _ in FLOATS]
+            bounds = np.cumsum([0] + [int(np.prod(a.shape[1:])) for a in arrays])
+            floats = [(a, bounds[i], bounds[i + 1]) for i, a in enumerate(arrays)]
+            physics = [trace.t_physics[:, None], trace.pose, trace.ctrl, trace.contacts[:, None]]
+            fields = [(getattr(trace, name), kind) for name, kind in FIELDS]
+            self._packing = (trace, floats, np.empty(bounds[-1]), physics, fields)
+        return self._packing
+
     def sample(self, trace: Trace, k: int, steps: slice) -> None:
-        # Packed into three arrays and a tuple: pickling a few arrays costs far less than twenty.
-        floats = np.concatenate([np.atleast_1d(getattr(trace, name)[k]) for name, _ in FLOATS])
-        physics = np.column_stack([trace.t_physics[steps], trace.pose[steps], trace.ctrl[steps], trace.contacts[steps]])
-        flags = (k, *(kind(getattr(trace, name)[k]) for name, kind in FIELDS))
-        self._send("sample", (floats, physics, trace.plan_position[k], flags))
+        # Packed into three blocks of float64 bytes and a tuple (:func:`~vtol_mj.io.channels.unpack`): pickling
+        # bytes costs a fraction of pickling arrays, and a few of them far less than twenty.
+        _, floats, buffer, physics, fields = self._layout(trace)
+        for a, start, stop in floats:
+            buffer[start:stop] = a[k]
+        columns = np.concatenate([a[steps] for a in physics], axis=1, dtype=float)
+        flags = (k, *(kind(a[k]) for a, kind in fields))
+        self._send("sample", (buffer.tobytes(), columns.tobytes(), trace.plan_position[k].tobytes(), flags))
 
     def end(self, summary: Summary) -> None:
         self._send(
