@@ -56,19 +56,29 @@ def kalman_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray, ro
     return z + K @ (y - z[rows]), I_KS @ P @ I_KS.T + K @ R @ K.T
 
 
-def unscented(f, x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and covariance of ``f(x + n)`` for independent noise ``n`` of standard deviations ``sigma``
-    on the entries ``noisy`` of ``x``: the symmetric unscented transform, points
-    ``x +- sqrt(n) sigma_j e_j``, weights ``1 / 2n`` (the mean exact for a quadratic ``f``)."""
+def sigma_points(x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """The symmetric unscented transform's ``2 n`` points ``x +- sqrt(n) sigma_j e_j`` (rows) for the ``n``
+    entries ``noisy`` of ``x``."""
     n = len(noisy)
     points = np.repeat(x[None, :], 2 * n, axis=0)
     spread = np.sqrt(n) * sigma
     points[np.arange(n), noisy] += spread
     points[n + np.arange(n), noisy] -= spread
-    y = np.array([f(p) for p in points])
+    return points
+
+
+def moments(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of the values ``y`` (2n, k) of :func:`sigma_points`, weights ``1 / 2n``."""
     mean = y.mean(axis=0)
     d = y - mean
-    return mean, d.T @ d / (2 * n)
+    return mean, d.T @ d / len(y)
+
+
+def unscented(f, x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and covariance of ``f(x + n)`` for independent noise ``n`` of standard deviations ``sigma``
+    on the entries ``noisy`` of ``x``: the symmetric unscented transform, points
+    ``x +- sqrt(n) sigma_j e_j``, weights ``1 / 2n`` (the mean exact for a quadratic ``f``)."""
+    return moments(np.array([f(p) for p in sigma_points(x, noisy, sigma)]))
 
 
 class ChainKalman:
@@ -84,7 +94,7 @@ class ChainKalman:
     def covariance(self, xbar: np.ndarray) -> np.ndarray:
         """Covariance (14, 14) of ``Phi`` at the measured ``xbar`` under the feedback noise, plus the
         :data:`RESOLUTION` floor."""
-        _, R = unscented(self.dfl.Phi, xbar, XBAR_OF_X, self._sigma_x)
+        _, R = moments(self.dfl.Phi_points(sigma_points(xbar, XBAR_OF_X, self._sigma_x)))  # unscented(Phi, ...)
         return R + RESOLUTION**2 * np.eye(len(R))
 
     def estimate(self, xbar_measured: np.ndarray, v_held: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ Nothing is copied from the printed matrices, which contain typos.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -138,6 +139,7 @@ class DFL:
         self.held_fn = ca.Function("dfl_held", [xbar, v, h], [ubar_mid])
         self._held = compile_function(self.held_fn)
         self._phi_c = compile_function(self._phi)
+        self._phi_maps: dict[int, Callable[..., np.ndarray]] = {}  # Phi mapped over m points, by m (Phi_points)
         self._regularity = compile_function(ca.Function("dfl_regularity", [xbar], [regularity(xbar, self.min_thrust)]))
         # The physics-rate law in one function: read the centre of mass from the pose, guard, held law,
         # thrust integrator, allocation to the actuators.
@@ -161,6 +163,14 @@ class DFL:
     def Phi(self, xbar: np.ndarray) -> np.ndarray:
         """Linearizing coordinates ``z = Phi(xbar)`` (eq. 26-1), shape (14,); generated C."""
         return self._phi_c(xbar).copy()
+
+    def Phi_points(self, points: np.ndarray) -> np.ndarray:
+        """``Phi`` of each row of ``points`` (m, 14) -> (m, 14): one call of the generated C of ``Phi`` mapped over
+        the m points (the same numbers as :meth:`Phi` point by point, without m calls from Python)."""
+        m = len(points)
+        if m not in self._phi_maps:
+            self._phi_maps[m] = compile_function(self._phi.map(m))
+        return self._phi_maps[m](np.ascontiguousarray(points).ravel()).reshape(m, -1).copy()
 
     def decoupling(self, xbar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``Abar(xbar)`` (4, 4) and ``b(xbar) = L_f^r h`` (4,)."""
