@@ -13,7 +13,7 @@ from ..model.plan import Plan
 from ..model.problem import MpcProblem, meets_constraints
 from .options import Fallback, FastPath
 from .qcqp import QcqpMpc
-from .rti import RtiMpc
+from .rti import INACTIVE, RtiMpc
 
 
 class CheckedMpc:
@@ -54,7 +54,8 @@ class CheckedMpc:
         shifted_from = self.fast.previous
         plan = self.fast.solve(z0, z_ref, goal)
         if plan.ok and (
-            meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
+            plan.status == INACTIVE  # the relaxation's plan: the real-time iteration made this same check
+            or meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
             or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)
         ):
             return plan

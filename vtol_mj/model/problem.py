@@ -31,6 +31,8 @@ from .state import N_V, N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION
 #: Tolerance of :func:`meets_constraints`: 1e-4 m on the scaled safety rows, 1e-4 relative on the
 #: bounds (ten times the fast path's QP tolerance, eps = 1e-6).
 VERIFY_TOL = 1e-4
+#: The position coordinates of ``z`` (x, y, z), as an index.
+POSITION = list(Z_POSITION)
 
 
 def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -116,7 +118,7 @@ class MpcProblem:
         """``max(1, |z_lo|)``, ``max(1, |z_hi|)``: the scale of a bound's relative tolerance."""
         return np.maximum(1.0, np.abs(self.z_lo)), np.maximum(1.0, np.abs(self.z_hi))
 
-    @property
+    @cached_property
     def A_K(self) -> np.ndarray:
         """Closed loop of the terminal law ``v = -K (z - z_ref)``: ``A_d - B_d K``."""
         return self.A - self.B @ self.K
@@ -150,8 +152,8 @@ def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.nda
 
 def terminal_cbf_holds(problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray) -> bool:
     """Theorem 1's terminal condition ``H(A_K-step of z_N) >= (1 - gamma) H(z_N)`` for every obstacle."""
-    z_next = problem.A_K @ (z_N - z_ref) + z_ref
-    path = np.vstack([z_N, z_next])[:, list(Z_POSITION)]
+    path = np.empty((2, 3))
+    path[0], path[1] = z_N[POSITION], (problem.A_K @ (z_N - z_ref) + z_ref)[POSITION]
     return bool(np.all(constraint_margin(path, problem.spheres, "cbf", problem.gamma) >= -1e-9))
 
 
@@ -263,7 +265,7 @@ def exact_violation(problem: MpcProblem, z: np.ndarray, margin: np.ndarray | Non
     """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds
     (``margin``, if given, is the plan's :func:`~vtol_mj.model.safety.constraint_margin`)."""
     if margin is None:
-        margin = constraint_margin(z[:, list(Z_POSITION)], problem.spheres, problem.safety, problem.gamma)
+        margin = constraint_margin(z[:, POSITION], problem.spheres, problem.safety, problem.gamma)
     bounded = z[1:, problem.bounded_index]
     worst = max(0.0, -float(margin.min(initial=0.0)), float((problem.z_lo - bounded).max()),
                 float((bounded - problem.z_hi).max()))  # fmt: skip

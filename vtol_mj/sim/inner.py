@@ -135,18 +135,22 @@ class CompiledSubsteps:
             ctypes.c_int(int(m.jnt_dofadr[free])),
             ctypes.c_int(int(m.nu)),
         )
-        for name, a, dtype in (
+        outputs = (
             ("t_physics", trace.t_physics, np.float64),
             ("pose", trace.pose, np.float64),
+            ("velocity", velocity, np.float64),
             ("ctrl", trace.ctrl, np.float64),
             ("contacts", trace.contacts, np.int64),
-            ("velocity", velocity, np.float64),
-        ):
+        )
+        for name, a, dtype in outputs:
             if a.dtype != dtype or not a.flags.c_contiguous:
                 raise TypeError(f"{name} must be C-contiguous {np.dtype(dtype).name}")
+        # Addresses taken once (the arrays live as long as the trace): a step's rows are at base + i0 * stride.
+        self._outputs = [(a.ctypes.data, a.strides[0]) for _, a, _ in outputs]
+        self._buffers = (_ptr(self._kind), _ptr(self._w), _ptr(self._iw))
 
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
-        c, tr = self.controller, self.trace
+        c = self.controller
         self._law.value = 0.0
         done = self._fn(
             *self._fixed,
@@ -154,14 +158,8 @@ class CompiledSubsteps:
             ctypes.c_double(h),
             _ptr(c.v),
             _ptr(c.xbar),
-            _ptr(self._kind),
-            _ptr(self._w),
-            _ptr(self._iw),
-            _ptr(tr.t_physics, i0),
-            _ptr(tr.pose, i0),
-            _ptr(self.velocity, i0),
-            _ptr(tr.ctrl, i0),
-            _ptr(tr.contacts, i0),
+            *self._buffers,
+            *(ctypes.c_void_p(base + i0 * stride) for base, stride in self._outputs),
             ctypes.byref(self._law),
         )
         if done < 0:

@@ -39,6 +39,10 @@ class Plant:
         self._qpos = self.d.qpos[qa : qa + 7]  # views: stay valid for the MjData's lifetime
         self._qvel = self.d.qvel[va : va + 6]
         self._ctrl = self.d.ctrl
+        self._warnings = self.d.warning.number  # each warning's count (mjNWARNING,), a view
+        self._applied: bytes | None = None  # the force apply_force wrote last, its bits
+        self._free_qpos = int(qa)
+        self._vehicle_geoms = [int(g) for g in scene.vehicle_geoms]
         self._vehicle = set(int(g) for g in scene.vehicle_geoms)
         self._obstacle_index = {int(g): i for i, g in enumerate(scene.obstacle_geoms)}
         self._centers = scene.spheres.centers
@@ -56,6 +60,7 @@ class Plant:
         """Rest with the centre of mass at ``position``, heading ``yaw``, zero velocity, actuators at
         ``control``."""
         mujoco.mj_resetData(self.m, self.d)
+        self._applied = None  # xfrc_applied cleared
         attitude = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
         offset = self.com_positions(np.array([[0.0, 0.0, 0.0, *attitude]]))[0]  # R c
         self._qpos[:3] = np.asarray(position, dtype=float) - offset
@@ -94,12 +99,17 @@ class Plant:
         """A world-frame force [N] on the vehicle's centre of mass, held until changed: each body's
         share ``F m_b / m`` at its own centre of mass (``xfrc_applied``), which sums to ``F`` with no
         moment about the vehicle's centre of mass."""
+        force = np.asarray(force, dtype=float)
+        if self._applied == force.tobytes():
+            return  # held: xfrc_applied holds it already
         masses = self.m.body_mass[self._bodies]
         self.d.xfrc_applied[self._bodies, :3] = np.outer(masses / masses.sum(), force)
+        self._applied = force.tobytes()
 
     def scale_inertia(self, mass_scale: float, inertia_scale: float) -> None:
         """Scale the vehicle bodies' masses and principal inertias (plant mismatch), then MuJoCo's constants."""
         self.m.body_mass[self._bodies] *= mass_scale
+        self._applied = None  # each body's share of a force changes with its mass
         self.m.body_inertia[self._bodies] *= inertia_scale
         mujoco.mj_setConst(self.m, self.d)
 
@@ -115,11 +125,13 @@ class Plant:
         run: on a bad qpos, qvel or qacc MuJoCo resets the state (the vehicle would jump back to its
         reference pose), a full contact or constraint buffer drops contacts, a bad inertia or control is
         not the physics the vehicle file describes."""
-        return [mujoco.mjtWarning(w).name for w in range(mujoco.mjtWarning.mjNWARNING) if self.d.warning[w].number]
+        if not self._warnings.any():
+            return []
+        return [mujoco.mjtWarning(int(w)).name for w in np.flatnonzero(self._warnings)]
 
     def warning_count(self) -> int:
         """How many MuJoCo warnings were raised so far (all kinds): a step that raises one changes it."""
-        return int(sum(self.d.warning[w].number for w in range(mujoco.mjtWarning.mjNWARNING)))
+        return int(self._warnings.sum())
 
     # -- safety measurements ---------------------------------------------------------------------
     def obstacle_contacts(self) -> int:
@@ -147,13 +159,11 @@ class Plant:
         Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
         any recorded physics step without touching the running simulation.
         """
-        qa = self.m.jnt_qposadr[self.free_joint]
+        qa = self._free_qpos
         self._scratch.qpos[qa : qa + 7] = pose
         mujoco.mj_kinematics(self.m, self._scratch)
         og = int(self.scene.obstacle_geoms[obstacle])
-        return min(
-            mujoco.mj_geomDistance(self.m, self._scratch, int(g), og, 1e3, None) for g in self.scene.vehicle_geoms
-        )
+        return min(mujoco.mj_geomDistance(self.m, self._scratch, g, og, 1e3, None) for g in self._vehicle_geoms)
 
     def min_geometric_clearance(self, poses: np.ndarray) -> np.ndarray:
         """Exact minimum over the free-joint poses (m, 7) of the geometric clearance, per obstacle (n_obs,).
