@@ -6,9 +6,13 @@ assembles a controller by hand.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
+import mujoco
 import numpy as np
 
 from ..control.cascade import Cascade, Direct
@@ -37,18 +41,34 @@ def vehicle_file(sc: Scenario) -> VehicleFile:
     return PRESETS[v.preset or "paper"] if v.mjcf is None else user_file(v.mjcf, v.body, sc.source_dir)
 
 
+#: Compiled scenes kept per process (:func:`scene_for`), by what composes them; the oldest is dropped beyond this.
+SCENE_CACHE = 4
+_scenes: dict[tuple, Scene] = {}
+
+
 def scene_for(sc: Scenario) -> Scene:
-    """The MuJoCo scene of a scenario: its vehicle and real obstacles (the vehicle identified)."""
+    """The MuJoCo scene of a scenario: its vehicle and real obstacles (the vehicle identified).
+
+    A preset vehicle's scene is composed once per process for each set of obstacles and physics settings (a
+    campaign's runs differ in the seed, or in the controller): each call gets a copy of the compiled model
+    (``mj_copyModel``, the same bits as a new compile) and a new ``MjData`` of it, so what a run does to its plant
+    (the mass mismatch, the state) stays its own. A vehicle file of the user's is composed anew each time (it may
+    have changed)."""
     p = sc.physics
-    return compose(
-        vehicle_file(sc),
-        sc.spheres,
-        timestep=p.timestep,
-        floor_height=p.floor_height,
-        motor_tau=sc.disturbance.motor_tau,
-        density=p.density,
-        viscosity=p.viscosity,
-    )
+    args: dict[str, Any] = dict(timestep=p.timestep, floor_height=p.floor_height, motor_tau=sc.disturbance.motor_tau,
+                density=p.density, viscosity=p.viscosity)  # fmt: skip
+    if sc.vehicle.mjcf is not None:
+        return compose(vehicle_file(sc), sc.spheres, **args)
+    key = (sc.vehicle.preset or "paper", sc.spheres.centers.tobytes(), sc.spheres.radii.tobytes(), *args.items())
+    if key not in _scenes:
+        if len(_scenes) >= SCENE_CACHE:
+            del _scenes[next(iter(_scenes))]
+        _scenes[key] = compose(vehicle_file(sc), sc.spheres, **args)
+    kept = _scenes[key]
+    model = copy.copy(kept.model)
+    return dataclasses.replace(kept, model=model, data=mujoco.MjData(model),
+                               physics_settings=copy.deepcopy(kept.physics_settings),
+                               shapes=copy.deepcopy(kept.shapes))  # fmt: skip
 
 
 @lru_cache(maxsize=8)

@@ -45,7 +45,8 @@ class Scene:
     """A compiled scene, the vehicle identified from it, and the names/ids the plant needs."""
 
     mjcf_model: mjcf.RootElement
-    physics: mjcf.Physics
+    model: mujoco.MjModel
+    data: mujoco.MjData
     vehicle: Vehicle  # what the controller knows, identified from the compiled model
     vehicle_geoms: np.ndarray  # MuJoCo geom ids of the vehicle's collision geoms
     obstacle_geoms: np.ndarray  # one sphere geom id per obstacle
@@ -56,14 +57,6 @@ class Scene:
     core_radius: float  # radius about the CoM enclosing the collision geom nearest the CoM (the hull) [m]
     physics_settings: dict[str, Any] = field(default_factory=dict)  # what MuJoCo runs with, and who set it
     shapes: list[dict[str, Any]] = field(default_factory=list)  # the collision geoms in the body frame (drawing)
-
-    @property
-    def model(self) -> mujoco.MjModel:
-        return self.physics.model.ptr
-
-    @property
-    def data(self) -> mujoco.MjData:
-        return self.physics.data.ptr
 
 
 #: A body's pose attributes in MJCF (its position and the five ways to give its orientation).
@@ -210,7 +203,7 @@ def compose(
     ]
     settings = {"timestep": timestep, "integrator": "RK4", **fluid, "replaced_from_vehicle_file": replaced}
     return Scene(
-        arena, physics, vehicle, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), root,
+        arena, m, physics.data.ptr, vehicle, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), root,
         tuple(bodies), reach[core], settings, shapes,
     )  # fmt: skip
 
