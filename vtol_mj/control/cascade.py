@@ -12,7 +12,6 @@ to a :class:`~vtol_mj.model.plan.Plan` (:mod:`vtol_mj.control.registry` builds t
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -63,13 +62,13 @@ class _Loop:
         self.xbar[:] = extend_state(x, self.xbar)
         return self.xbar
 
-    def observe(self, xb: np.ndarray, t: float) -> Observation:
+    def observe(self, xb: np.ndarray, t: float, z: np.ndarray | None = None) -> Observation:
         """What a planner is given at a sample, from the measured ``xb`` (:meth:`measured`): the
-        measured state, its ``z``, the goal, the obstacles."""
+        measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles."""
         return Observation(
             t=t,
             x=xb[XBAR_OF_X],
-            z=self.dfl.Phi(xb),
+            z=self.dfl.Phi(xb) if z is None else z,
             z_ref=self.z_ref,
             goal=self.goal,
             obstacles=self.obstacles,
@@ -95,9 +94,7 @@ class Cascade(_Loop):
         """One sample on the (possibly noisy) measured state: set the held ``v``; returns (the z the
         planner read, plan)."""
         xb = self.measured(x_measured)
-        obs = self.observe(xb, t)
-        if self.estimator is not None:
-            obs = dataclasses.replace(obs, z=self.estimator.estimate(xb, self.v))
+        obs = self.observe(xb, t, None if self.estimator is None else self.estimator.estimate(xb, self.v))
         plan = self.planner(obs)
         self.v = plan.v[0].copy()
         self._z_pred = plan.z[1]
