@@ -53,6 +53,11 @@ if TYPE_CHECKING:
 
 #: Uncompressed bytes per MCAP chunk.
 CHUNK_BYTES = 256 * 1024
+#: Samples are written to the writer's pipe once this many bytes of them are queued (about ten samples of the
+#: paper's task, half a second of simulation): each write wakes the writer, and a write per sample cost the
+#: closed loop more than packing the sample did (measured). A run killed outright loses these besides the last
+#: chunk.
+BATCH_BYTES = 32 * 1024
 
 
 class _McapFile:
@@ -291,9 +296,11 @@ class McapRecorder(Recorder):
             self._backlog.clear()
 
     def _send(self, kind: str, payload) -> None:
+        """Queue a message; samples go down the pipe :data:`BATCH_BYTES` at a time, the rest at once."""
         if self.error is None:
             self._backlog += pickle.dumps((kind, payload), protocol=pickle.HIGHEST_PROTOCOL)
-            self._push()
+            if kind != "sample" or len(self._backlog) >= BATCH_BYTES:
+                self._push()
 
     def begin(self, info: dict[str, Any]) -> None:
         sc = info["scenario"]
