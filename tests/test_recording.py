@@ -273,3 +273,19 @@ def test_the_foxglove_layout_names_what_the_log_holds(run_dir):
     for value in plotted:
         topic, _, path = value.partition(".")
         assert topic == CONTROL and path.split("[")[0] in CONTROL_SCHEMA["properties"], value
+
+
+def test_the_vehicle_shapes_rotation_is_scipys_without_importing_scipy():
+    """The log writer turns a capsule or mesh by the quaternion without SciPy (0.4 s of the writer's CPU to
+    import): the same matrix as SciPy's to rounding, for any quaternion, and SciPy never loaded."""
+    from scipy.spatial.transform import Rotation
+
+    from vtol_mj.io.rerun import rotation_matrix
+
+    rng = np.random.default_rng(3)
+    for q in rng.normal(size=(200, 4)) * rng.uniform(0.1, 10.0, (200, 1)):
+        expected = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+        np.testing.assert_allclose(rotation_matrix(q), expected, rtol=0, atol=1e-12)
+    code = "import sys; from vtol_mj.io import rerun; rerun.rotation_matrix([0.5] * 4); print('scipy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

@@ -64,10 +64,15 @@ def log_shapes(rec, entity: str, shapes: list[dict[str, Any]]) -> list[str]:
 
 
 def rotation_matrix(q) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (w, x, y, z)."""
-    from scipy.spatial.transform import Rotation
+    r"""Rotation matrix of a quaternion (w, x, y, z), normalized first:
 
-    return Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
+    .. math:: R = I + 2 w [v]_\times + 2 [v]_\times^2, \quad v = (x, y, z)
+
+    (NumPy only: the log writer imports neither CasADi, whose :func:`~vtol_mj.model.readout.rotation_of_quaternion`
+    this is, nor SciPy, whose rotations cost it 0.4 s of CPU to import, measured)."""
+    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
+    v = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + 2.0 * w * v + 2.0 * v @ v
 
 
 #: Colours of the timing view's series: solve (blue), the whole step (orange), the sample period (red).

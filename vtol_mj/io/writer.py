@@ -152,10 +152,10 @@ class _McapFile:
 def _preload(rrd: bool) -> None:
     """Import what the writer needs before the run's first record comes, so that its imports overlap the run
     process's own (MuJoCo, CasADi) instead of the closed loop: the MCAP and Foxglove modules, and for the ``.rrd``
-    Rerun (about a second) and SciPy's rotations (:func:`~vtol_mj.io.rerun.rotation_matrix`). An import that
-    fails is left to fail where the module is used (and reported there)."""
+    Rerun (about a second of CPU). An import that fails is left to fail where the module is used (and reported
+    there)."""
     modules = ["foxglove_schemas_protobuf.PoseInFrame_pb2", "foxglove_schemas_protobuf.SceneUpdate_pb2", "mcap.writer",
-               "mcap_protobuf.schema", *(["rerun", "scipy.spatial.transform"] if rrd else [])]  # fmt: skip
+               "mcap_protobuf.schema", *(["rerun"] if rrd else [])]  # fmt: skip
     for name in modules:
         try:
             importlib.import_module(name)
