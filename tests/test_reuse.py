@@ -8,12 +8,12 @@ import numpy as np
 
 import vtol_mj
 from vtol_mj.sim import build
+from vtol_mj.sim.metrics import is_timing
 from vtol_mj.sim.scenario import from_dict, load_scenario, set_field
+from vtol_mj.sim.trace import TIMING_ARRAYS
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Summary fields that measure the machine, not the run.
-TIMING = ("setup_time_s", "wall_time_s", "real_time_factor", "step_time_ms", "solve_time_ms", "deadline_misses")
 
 
 def _with(sc, **fields):
@@ -27,8 +27,8 @@ def _with(sc, **fields):
 def _flown(sc):
     """A run's summary (timing left out) and every trace array but the timings."""
     result = vtol_mj.run(sc)
-    summary = {k: v for k, v in result.summary.as_dict().items() if k not in TIMING}
-    arrays = {k: v for k, v in vars(result.trace).items() if k not in ("solve_time", "step_time")}
+    summary = {k: v for k, v in result.summary.as_dict().items() if not is_timing(k)}
+    arrays = {k: v for k, v in vars(result.trace).items() if k not in TIMING_ARRAYS}
     return summary, arrays
 
 

@@ -146,6 +146,8 @@ class Trace:
         return com_positions(self.pose, self.com)
 
 
+#: The trace's arrays that measure the machine, not the run (wall times per sample [s]).
+TIMING_ARRAYS = ("solve_time", "qp_time", "step_time", "physics_time")
 #: What can replace a solver's plan, as the trace and the log hold it (vtol_mj.control.options.Fallback).
 FALLBACK_KINDS = tuple(kind.value for kind in Fallback if kind)
 #: Why the fallback chain replaced a plan (vtol_mj.control.options.Rejection).
