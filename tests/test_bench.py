@@ -93,15 +93,24 @@ def test_ratios_are_taken_per_repetition_at_the_same_horizon_and_obstacle_count(
     bench.add_ratios(rows)
     assert rows[0]["ratios"] == pytest.approx({"speedup_vs_qcqp": 20.0, "speedup_p99_vs_qcqp": 20.0,
                                                "clearance_minus_qcqp": -0.01, "speedup_vs_nmpc": 100.0,
-                                               "speedup_p99_vs_nmpc": 100.0, "clearance_minus_nmpc": -0.2})  # fmt: skip
+                                               "speedup_p99_vs_nmpc": 100.0, "clearance_minus_nmpc": -0.2,
+                                               "best_speedup_vs_qcqp": 20.0, "best_speedup_p99_vs_qcqp": 20.0,
+                                               "best_speedup_vs_nmpc": 80.0,
+                                               "best_speedup_p99_vs_nmpc": 80.0})  # fmt: skip
     assert rows[0]["ratio_spread"]["speedup_vs_qcqp"] == pytest.approx(0.0)
     assert rows[0]["ratio_spread"]["speedup_vs_nmpc"] == pytest.approx(0.2)  # 100, 100, 80
     assert rows[3]["ratios"] == pytest.approx({"speedup_vs_qcqp": 30.0, "speedup_p99_vs_qcqp": 30.0,
-                                               "clearance_minus_qcqp": 0.0})  # fmt: skip
+                                               "clearance_minus_qcqp": 0.0, "best_speedup_vs_qcqp": 30.0,
+                                               "best_speedup_p99_vs_qcqp": 30.0})  # fmt: skip
     assert rows[5]["ratios"]["speedup_vs_qcqp"] == pytest.approx(40.0)  # cbf-qp against N = 20
     assert "speedup_vs_qcqp" not in rows[1]["ratios"] and rows[6]["ratios"] == {}
+    assert rows[0]["best_ms"] == pytest.approx({"median": 0.25, "p99": 0.75})  # the least repetition
+    assert rows[0]["ratios"]["best_speedup_vs_nmpc"] == pytest.approx(80.0)  # 20 / 0.25, not a median of ratios
     growth, spread = bench.growth(rows)
-    assert growth == pytest.approx({"rti_N40_over_N20": 2.0, "rti_16obs_over_1obs": 4.0})  # 4, 3, 4
+    assert {k: v for k, v in growth.items() if not k.startswith("best_")} == pytest.approx(
+        {"rti_N40_over_N20": 2.0, "rti_16obs_over_1obs": 4.0}  # 4, 3, 4
+    )
+    assert growth["best_rti_16obs_over_1obs"] == pytest.approx(4.0)  # 1.0 / 0.25
     assert spread == pytest.approx({"rti_N40_over_N20": 0.0, "rti_16obs_over_1obs": 0.25})
 
 
@@ -146,9 +155,11 @@ def test_a_tiny_bench_agrees_with_itself_in_everything_but_time(tmp_path):
             if t["split_ms"] is not None:  # the parts add up to the loop's wall time per sample
                 assert sum(t["split_ms"].values()) == pytest.approx(1e3 * t["wall_time_s"] / t["samples"])
                 assert t["split_ms"]["qp_solves"] > 0 and t["split_ms"]["physics"] > 0
+    best = {f"best_speedup{p99}_vs_{ref}" for p99 in ("", "_p99") for ref in ("qcqp", "nmpc")}
     assert {"speedup_vs_qcqp", "speedup_vs_nmpc"} <= set(rows[0]["ratios"]) <= set(rows[0]["ratio_spread"]) | {
-        "clearance_minus_qcqp", "clearance_minus_nmpc"}  # fmt: skip
-    assert set(result["growth"]) == set(result["growth_spread"]) == {"rti_N40_over_N20", "rti_16obs_over_1obs"}
+        "clearance_minus_qcqp", "clearance_minus_nmpc"} | best  # fmt: skip
+    grown = {"rti_N40_over_N20", "rti_16obs_over_1obs"}
+    assert set(result["growth_spread"]) == grown and set(result["growth"]) == grown | {f"best_{g}" for g in grown}
     assert result["recording"]["repeatable"] and result["repeat"] == 2 and result["warmup_s"] == 0.25
     m = result["machine"]
     assert m["affinity"] == sorted(os.sched_getaffinity(0)) and len(m["load_before"]) == len(m["load_after"]) == 3

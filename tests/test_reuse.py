@@ -15,7 +15,6 @@ from vtol_mj.sim.trace import TIMING_ARRAYS
 ROOT = Path(__file__).resolve().parents[1]
 
 
-
 def _with(sc, **fields):
     """``sc`` with the dotted fields set."""
     data = sc.model_dump(mode="python")

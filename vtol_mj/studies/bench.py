@@ -209,9 +209,10 @@ def combine(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
     Its :data:`FIGURES` are the first run's; ``repeatable`` says whether every run gave the same (else
     ``differs`` names those that moved). ``step_ms`` and ``solve_ms`` hold, for each statistic, its median
-    across the repetitions; ``real_time_factor`` and ``split_ms`` the same; ``spread`` the relative spread
-    (:func:`~vtol_mj.studies.timing.spread`) of the median step and solve, the p99 step and the real-time
-    factor; ``deadline_misses`` and ``time_budget_cuts`` are totals over the repetitions; ``repetitions`` each
+    across the repetitions; ``best_ms`` the best (least) median and p99 step of any repetition
+    (:func:`~vtol_mj.studies.timing.best`); ``real_time_factor`` and ``split_ms`` the same; ``spread`` the
+    relative spread (:func:`~vtol_mj.studies.timing.spread`) of the median step and solve, the p99 step and the
+    real-time factor; ``deadline_misses`` and ``time_budget_cuts`` are totals over the repetitions; ``repetitions`` each
     run's ``timing``.
     """
     first, reps = runs[0], [r["timing"] for r in runs]
@@ -224,6 +225,7 @@ def combine(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     splits = [t["split_ms"] for t in reps]
     row["split_ms"] = (None if any(sp is None for sp in splits)
                        else {k: timing.across([sp[k] for sp in splits])[0] for k in splits[0]})  # fmt: skip
+    row["best_ms"] = {stat: timing.best([t["step_ms"][stat] for t in reps]) for stat in ("median", "p99")}
     row["spread"] = {
         "step_median": timing.across([t["step_ms"]["median"] for t in reps])[1],
         "step_p99": timing.across([t["step_ms"]["p99"] for t in reps])[1],
@@ -255,7 +257,8 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
     ``ratio_spread``.
 
     ``speedup_vs_X``: X's median step time over this row's, taken within each repetition, the median across
-    repetitions (``speedup_p99_vs_X``: the same of the 99th percentiles); ``clearance_minus_X`` [m] (no
+    repetitions (``speedup_p99_vs_X``: the same of the 99th percentiles); ``best_speedup_vs_X``,
+    ``best_speedup_p99_vs_X``: the ratio of the two rows' bests (``best_ms``); ``clearance_minus_X`` [m] (no
     spread: the clearances do not depend on the machine). For ``cbf-qp`` (no horizon) the N = 20 rows are
     the reference.
     """
@@ -272,6 +275,7 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
                 ratios[name], spread[name] = timing.across(
                     timing.ratios(_per_repetition(other, stat), _per_repetition(r, stat))
                 )
+                ratios[f"best_{name}"] = timing.ratios([other["best_ms"][stat]], [r["best_ms"][stat]])[0]
             if r["min_center_clearance"] is not None and other["min_center_clearance"] is not None:
                 ratios[f"clearance_minus_{ref}"] = r["min_center_clearance"] - other["min_center_clearance"]
         r["ratios"], r["ratio_spread"] = ratios, spread
@@ -279,14 +283,17 @@ def add_ratios(rows: list[dict[str, Any]]) -> None:
 
 def growth(rows: list[dict[str, Any]]) -> tuple[dict[str, float | None], dict[str, float | None]]:
     """The fast path's cost growth and its spread: median step at N = 40 over N = 20, and 16 over 1 obstacle,
-    taken within each repetition, the median across repetitions."""
+    taken within each repetition, the median across repetitions; ``best_...``: the same of the rows' bests."""
     index = {key(r): r for r in rows}
     rti = Method.RTI
-    out, spread = {}, {}
+    out: dict[str, float | None] = {}
+    spread: dict[str, float | None] = {}
     for name, num in (("rti_N40_over_N20", (rti, 40, 1)), ("rti_16obs_over_1obs", (rti, 20, 16))):
         if num in index and (rti, 20, 1) in index:
-            per = timing.ratios(_per_repetition(index[num], "median"), _per_repetition(index[(rti, 20, 1)], "median"))
-            out[name], spread[name] = timing.across(per)
+            a, b = index[num], index[(rti, 20, 1)]
+            out[name], spread[name] = timing.across(timing.ratios(_per_repetition(a, "median"),
+                                                                  _per_repetition(b, "median")))  # fmt: skip
+            out[f"best_{name}"] = timing.ratios([a["best_ms"]["median"]], [b["best_ms"]["median"]])[0]
     return out, spread
 
 
@@ -386,19 +393,22 @@ def table(result: dict[str, Any]) -> str:
     the recording, the machine and its load."""
     k = result["repeat"]
     head = (
-        f"| method | N | obstacles | step median (spread) / p95 / p99 / max [ms] | solve median [ms] | RTF | path [m] "
-        f"| min clearance [m] | deadline misses ({k} runs) | x qcqp (p99) | x nmpc (p99) | outcome |"
+        "| method | N | obstacles | step median (spread) / p95 / p99 / max [ms] | best median [ms] "
+        f"| solve median [ms] | RTF | path [m] | min clearance [m] | deadline misses ({k} runs) | x qcqp (p99) [best] "
+        "| x nmpc (p99) [best] | outcome |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in result["rows"]:
         st, ra, rs = r["step_ms"], r["ratios"], r["ratio_spread"]
         cc = "n/a" if r["min_center_clearance"] is None else f"{r['min_center_clearance']:.3f}"
         x = {ref: f"{_pm(ra.get(f'speedup_vs_{ref}'), rs.get(f'speedup_vs_{ref}'), 1)} "
-                  f"({_pm(ra.get(f'speedup_p99_vs_{ref}'), None, 1)})" for ref in ("qcqp", "nmpc")}  # fmt: skip
+                  f"({_pm(ra.get(f'speedup_p99_vs_{ref}'), None, 1)}) "
+                  f"[{_pm(ra.get(f'best_speedup_vs_{ref}'), None, 1)}]" for ref in ("qcqp", "nmpc")}  # fmt: skip
         lines.append(
             f"| {r['method']} | {r['horizon'] if r['horizon'] is not None else '-'} | {r['obstacles']} | "
             f"{_pm(st['median'], r['spread']['step_median'])} / {_pm(st['p95'], None)} / {_pm(st['p99'], None)} / "
-            f"{_pm(st['max'], None, 1)} | {_pm(r['solve_ms']['median'], None)} | "
+            f"{_pm(st['max'], None, 1)} | {_pm(r['best_ms']['median'], None, 3)} | "
+            f"{_pm(r['solve_ms']['median'], None)} | "
             f"{_pm(r['real_time_factor'], None, 1)} | {r['path_length']:.2f} | {cc} | {r['deadline_misses']} | "
             f"{x['qcqp']} | {x['nmpc']} | {r['outcome']} |"
         )
@@ -427,7 +437,8 @@ def table(result: dict[str, Any]) -> str:
     lines += [
         f"timing: {k} interleaved repetition(s) after a {result['warmup_s']:g} s warm-up run of each row; each figure "
         "the median across repetitions, ± its largest relative distance from any repetition; ratios taken within a "
-        "repetition",
+        "repetition; [best]: the ratio of the two rows' least medians (the repeatable cost: a busy machine only "
+        "slows a repetition)",
         f"machine: {m['cpu']}, {m['cores']} cores, {pin} (allowed CPUs: {_cpus(m['affinity'])}); load average "
         f"(1/5/15 min) {_load(m['load_before'])} before, {_load(m['load_after'])} after; Python {m['python']}; "
         + ", ".join(f"{name} {v}" for name, v in m["packages"].items()),

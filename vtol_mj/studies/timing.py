@@ -1,7 +1,8 @@
 """How the bench times, as benchmarking tools do (pyperf, hyperfine, Google Benchmark): every item once untimed
 first (the warm-up), then the items in interleaved repetitions (A B C A B C ...: a drift of the machine hits
-every item alike), a figure as the median across the repetitions with its spread beside it, a ratio taken
-within each repetition; the process optionally pinned to one CPU, the machine's load noted."""
+every item alike), a figure as the median across the repetitions with its spread beside it and as the best
+(least) of them, a ratio taken within each repetition and as the ratio of the bests; the process optionally
+pinned to one CPU, the machine's load noted."""
 
 from __future__ import annotations
 
@@ -40,6 +41,16 @@ def across(values: Sequence[float | None]) -> tuple[float | None, float | None]:
         return None, None
     known = [float(v) for v in values if v is not None]
     return statistics.median(known), spread(known)
+
+
+def best(values: Sequence[float | None]) -> float | None:
+    """The least of the repetitions' values (None where any has none): the repeatable cost of an item. A
+    repetition is slowed by what else the machine does, never sped up (Python's ``timeit``: "higher values are
+    typically not caused by variability in Python's speed, but by other processes interfering"), so on a
+    machine whose speed moves within a repetition the least holds still where the median does not."""
+    if not values or any(v is None for v in values):
+        return None
+    return min(float(v) for v in values if v is not None)
 
 
 def ratios(numerators: Sequence[float | None], denominators: Sequence[float | None]) -> list[float | None]:
