@@ -22,7 +22,8 @@ from hypothesis import strategies as st
 from lxml import etree
 
 import vtol_mj
-from vtol_mj.cli import _write_json, main
+from vtol_mj.cli import main
+from vtol_mj.io.channels import write_json
 from vtol_mj.model.safety import Spheres
 from vtol_mj.sim.build import scene_for
 from vtol_mj.sim.scenario import Scenario, ScenarioError, from_dict, load_scenario, with_overrides
@@ -337,7 +338,7 @@ def test_the_noise_override_is_bounded():
 
 def test_summary_json_is_strict_json(tmp_path):
     """Non-finite floats are written as null, never Infinity or NaN (not JSON)."""
-    _write_json(tmp_path / "s.json", {"a": math.inf, "b": [np.nan, 1.5], "c": np.float64(-np.inf)})
+    write_json(tmp_path / "s.json", {"a": math.inf, "b": [np.nan, 1.5], "c": np.float64(-np.inf)})
 
     def refuse(constant):
         raise ValueError(constant)
@@ -530,3 +531,36 @@ def test_the_vehicle_loader_raises_only_vehicle_errors(tmp_path, source, edits):
         assert message.startswith(f"vehicle.mjcf: {path}: ") and "\n" not in message and "pymjcf" not in message
         return
     assert scene.vehicle.mass > 0 and np.all(np.isfinite(scene.vehicle.B))
+
+
+def test_json_files_are_written_whole_and_readable_whatever_the_umask(tmp_path, monkeypatch):
+    """summary.json, sweep.json and aggregate.json go through one writer: mode 0644 under any umask, and a
+    write that fails (a full disk) leaves neither a half-written file nor its temporary."""
+    old = os.umask(0o077)
+    try:
+        write_json(tmp_path / "a.json", {"x": 1})
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
+
+    def full(*args):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full)
+    with pytest.raises(OSError):
+        write_json(tmp_path / "b.json", {"x": 2})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json"]
+
+
+def test_report_refuses_a_scenario_without_an_obstacle_in_one_line(tmp_path, capsys):
+    """Its claims are about avoiding an obstacle: refused before any run (it ended in a traceback after the
+    runs)."""
+    path = tmp_path / "empty.toml"
+    path.write_text(
+        'name = "empty"\nduration = 5.0\n[start]\nposition = [7.0, 7.0, 0.0]\n[goal]\nposition = [0.0, 0.0, 0.0]\n'
+    )
+    assert main(["report", "--quick", "--scenario", str(path), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "empty has no obstacle" in err
+    assert not (tmp_path / "r").exists()

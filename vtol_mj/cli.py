@@ -28,23 +28,6 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: {message}\n")
 
 
-def _write_json(path: Path, data) -> None:
-    """Write strict JSON (a non-finite float as null, never ``Infinity`` or ``NaN``) atomically (temp
-    file + rename): never a half-written file, no temporary left on failure (a full disk); mode 0644
-    like the logs."""
-    text = _json(data)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.write("\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _json(data) -> str:
     """What ``--json`` prints: strict JSON (:func:`vtol_mj.io.channels.strict_json`), indented."""
     from .io.channels import strict_json
@@ -281,6 +264,7 @@ def _cmd_run(args) -> int:
 
 def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
     """The run proper of ``vtol-mj run``, into the claimed folder's staging copy."""
+    from .io.channels import write_json
     from .io.writer import McapRecorder
     from .sim.metrics import Outcome
     from .sim.scenario import ScenarioError
@@ -313,7 +297,7 @@ def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
         raise
     summary = result.summary
     try:
-        _write_json(staging / "summary.json", summary.as_dict())
+        write_json(staging / "summary.json", summary.as_dict())
     except OSError as err:
         print(f"vtol-mj: {out / 'summary.json'} not written: {err.strerror or err}", file=sys.stderr)
     folder.commit()
@@ -420,6 +404,10 @@ def _cmd_report(args) -> int:
         scenario = load_scenario(args.scenario)
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    if not scenario.obstacles:  # the report's claims are about avoiding an obstacle
+        print(f"vtol-mj: --scenario: {scenario.name} has no obstacle: the report checks how one is avoided",
+              file=sys.stderr)  # fmt: skip
         return 2
     seeds = campaign.QUICK_SEEDS if args.quick else args.seeds
     if seeds < 1:

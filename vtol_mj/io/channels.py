@@ -165,6 +165,25 @@ def strict_json(data: Any, **options: Any) -> str:
     return json.dumps(plain(data), allow_nan=False, **options)
 
 
+def write_json(path: Path, data: Any) -> None:
+    """``data`` as indented strict JSON (:func:`strict_json`) in ``path``, atomically: written to a temporary beside
+    it (``tempfile.mkstemp``, ``.NAME.XXXXXXXX``) and renamed, so never a half-written file and no temporary left
+    on failure (a full disk); mode 0644, like the logs."""
+    import os
+    import tempfile
+
+    text = strict_json(data, indent=2) + "\n"
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(

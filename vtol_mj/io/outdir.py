@@ -80,7 +80,7 @@ class Kind(NamedTuple):
 
 
 #: The name of a temporary file that vtol-mj writes and renames to FILE: ``.FILE.tmp``, or ``.FILE.`` and
-#: the eight characters of ``tempfile.mkstemp`` (``cli._write_json``).
+#: the eight characters of ``tempfile.mkstemp`` (``io.channels.write_json``; ``.FILE.tmp``: an earlier version's).
 TEMPORARY = re.compile(r"\.(?P<file>.+)\.(tmp|[a-z0-9_]{8})")
 #: ``vtol-mj run``: its log of record is the witness. No marker file: a folder is a run's by its files
 #: alone, so one written by any earlier version is too.

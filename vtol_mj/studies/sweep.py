@@ -34,7 +34,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from .. import __version__
-from ..io.channels import strict_json
+from ..io.channels import strict_json, write_json
 from ..sim.metrics import Outcome, Summary
 from ..sim.scenario import OVERRIDES, Scenario, ScenarioError, from_dict, set_field
 from . import executor
@@ -532,18 +532,6 @@ def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
     """``aggregate.json`` and ``aggregate.csv`` (written to temporary names, then renamed)."""
     write_json(out / "aggregate.json", table)
     write_table(out / "aggregate.csv", table)
-
-
-def write_json(path: Path, data: Any) -> None:
-    """``data`` as indented strict JSON, written to ``.NAME.tmp`` and renamed to ``path`` (the temporary removed
-    if the write fails)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(strict_json(data, indent=2) + "\n")
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def execute(

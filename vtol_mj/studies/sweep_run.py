@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..io.channels import write_json
 from ..io.outdir import SWEEP, Folder, OutDirError
 from ..sim.scenario import Scenario
 from . import sweep
@@ -101,7 +102,7 @@ def _check(out: Path, definition: dict[str, Any], resume: bool) -> None:
     elif journal.exists():
         raise SweepRefused(f"--out: {out} already holds a sweep (use --resume to continue it)")
     try:
-        sweep.write_json(def_path, definition)
+        write_json(def_path, definition)
     except OSError as err:
         raise SweepRefused(f"--out: cannot write into {out}: {err.strerror}") from None
 
