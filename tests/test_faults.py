@@ -76,10 +76,13 @@ def test_a_non_empty_out_is_refused_and_force_replaces_it(tmp_path):
 
 def test_concurrent_runs_into_one_folder_fail_fast(tmp_path):
     out = tmp_path / "D"
-    first = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out))
+    # 600 s of flight (about 25 s here): still flying when the signal comes, however slow the second refusal is
+    # (at 60 s, 2.5 s of flight, a loaded machine's run had ended and its exit restored SIGTERM's default action).
+    first = _start("run", str(PAPER), "--duration", "600", "--no-rrd", "--out", str(out))
     _wait_for(lambda: any(p.name.startswith("D.partial-") for p in tmp_path.iterdir()))
     second = _cli("run", str(PAPER), "--duration", "0.3", "--no-rrd", "--out", str(out))
     assert second.returncode == 2 and "in use by another vtol-mj process" in _one_line(second.stderr)
+    assert first.poll() is None, "the first run ended before the signal"
     first.send_signal(signal.SIGTERM)  # stops cleanly: aborted, its log whole and moved into place
     assert first.wait(timeout=600) == 1
     log = read_log(out / "run.mcap")
@@ -138,7 +141,7 @@ def test_a_full_disk_found_only_at_the_end_is_still_an_abort(tmp_path):
 def test_sigkill_of_the_run_leaves_a_readable_log(tmp_path):
     """The writer outlives a killed run and closes the MCAP: replay --summary reads it (aborted)."""
     out = tmp_path / "D"
-    p = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out))
+    p = _start("run", str(PAPER), "--duration", "600", "--no-rrd", "--out", str(out))
     staging = tmp_path / f"D.partial-{p.pid}"
     _wait_for(lambda: (staging / "run.mcap").exists() and (staging / "run.mcap").stat().st_size > 50_000)
     p.send_signal(signal.SIGKILL)
@@ -174,7 +177,7 @@ def _children(pid: int) -> list[tuple[int, str]]:
 
 def test_sigkill_of_the_writer_aborts_the_run(tmp_path):
     out = tmp_path / "D"
-    p = _start("run", str(PAPER), "--duration", "60", "--no-rrd", "--out", str(out), "--json")
+    p = _start("run", str(PAPER), "--duration", "600", "--no-rrd", "--out", str(out), "--json")
     staging = tmp_path / f"D.partial-{p.pid}"
     _wait_for(lambda: (staging / "run.mcap").exists() and (staging / "run.mcap").stat().st_size > 50_000)
     writers = [pid for pid, cmd in _children(p.pid) if "vtol_mj.io.writer" in cmd]
