@@ -587,6 +587,111 @@ def _cmd_sweep(args) -> int:
     return 1 if invalid or lost else 0
 
 
+def _cmd_check(args) -> int:
+    """``vtol-mj check SUITE``: fly a clearance regression suite, judge each case (or ``--record`` the goldens, or
+    ``--add`` a scenario as a case), one line per case, JUnit on request. Exit 0 only if every case held."""
+    from tqdm import tqdm
+
+    from .io import junit
+    from .io.outdir import CHECK, Folder, OutDirError
+    from .sim.scenario import ScenarioError, load_scenario, scenario_path
+    from .studies import check
+
+    suite_path = Path(args.suite)
+    try:
+        if args.workers is not None and args.workers < 1:
+            raise ScenarioError("--workers: must be >= 1")
+        if args.add and (args.case or args.skip_slow):
+            raise ScenarioError("--add: flies the added case only (no --case or --skip-slow with it)")
+        if args.junit and Path(args.junit).is_dir():
+            raise ScenarioError(f"--junit: {args.junit} is a folder: give the XML file to write")
+        suite = check.load_suite(suite_path)
+        check.load_goldens(suite.goldens)
+        if args.add:  # a scenario (a counterexample of vtol-mj falsify) as a new case, its golden recorded
+            added = load_scenario(args.add)
+            if why := check.untrusted_module(added):
+                raise ScenarioError(f"--add: {args.add}: {why}")
+            name = args.name or check.plain_name(scenario_path(args.add).stem)
+            if any(c.name == name for c in suite.cases):
+                raise ScenarioError(f"--name: {suite_path} already has a case {name!r}: give another with --name")
+            kind = check.kind_for(added)
+            note = f"added by vtol-mj check --add {args.add} on {datetime.now():%Y-%m-%d %H:%M}"
+            text = check.add_case_text(suite_path, scenario_path(args.add), name, kind, note)
+            check.parse_suite(text, str(suite_path))
+        elif args.name:
+            raise ScenarioError("--name: names the case that --add adds")
+        cases = suite.select(args.case or [], args.skip_slow)
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    folder = Folder(args.out or _default_out(f"check-{suite_path.stem}"), CHECK, replace=True,
+                    scenario_dir=str(suite_path.resolve().parent))  # fmt: skip
+    try:
+        out = folder.claim()
+    except OutDirError as err:
+        print(f"vtol-mj: --out: {err}", file=sys.stderr)
+        return 2
+    record = args.record
+    if args.add:
+        check.write_text(suite_path, text)
+        suite = check.load_suite(suite_path)
+        cases, record = suite.select([name]), True
+        print(f"added case {name} ({kind}) to {suite_path}")
+    stop = _StopOnSignal()
+    runs = sum(len(c.seeds) for c in cases)
+    bar = tqdm(total=runs, unit="run", desc=f"check {suite_path.stem}", file=sys.stderr, disable=None, leave=False)
+
+    def said(o) -> None:
+        if not args.json:
+            bar.write(o.line, file=sys.stdout)
+            for line in o.table:
+                bar.write(line, file=sys.stdout)
+
+    try:
+        if record and not args.json:
+            print(f"  {'case':28s} {'field':24s} {'old':>10s} {'new':>10s} {'change':>9s}")
+        result = check.run(suite, cases, logs=out / "logs", workers=args.workers or os.cpu_count() or 1,
+                           dask=args.dask, record=record, record_failures=args.record_failures,
+                           keep_logs=args.keep_logs, stop=lambda: stop.signal is not None, on_outcome=said,
+                           progress=lambda: bar.update(1))  # fmt: skip
+    except OSError as err:
+        print(f"vtol-mj: --dask: cannot reach {args.dask}: {err}", file=sys.stderr)
+        return 1
+    finally:
+        bar.close()
+        stop.restore()
+        folder.release(remove=False)
+    report = {**check.report(suite, [o.result for o in result.outcomes]), "record": record, "out": str(out)}
+    from .io.channels import write_json
+
+    write_json(out / "check.json", report)
+    if args.junit:
+        tests = [junit.TestCase(o.result.case.name, {"passed": "passed", "recorded": "passed", "refused": "failure"}
+                                .get(o.status, o.status), o.result.seconds, "; ".join(o.result.failures) or o.line,
+                                "\n".join([*o.result.failures, *(f"log: {p}" for p in o.result.logs)]), o.line)
+                 for o in result.outcomes]  # fmt: skip
+        done = {o.result.case.name for o in result.outcomes}
+        tests += [junit.TestCase(c.name, "skipped", message="not flown: the check was stopped")
+                  for c in cases if c.name not in done]  # fmt: skip
+        tests += [junit.TestCase(c.name, "skipped", message="slow (--skip-slow)")
+                  for c in suite.cases if c not in cases and c.slow and args.skip_slow]  # fmt: skip
+        junit.write(Path(args.junit), suite_path.stem, tests, sum(t.seconds for t in tests))
+    if args.json:
+        print(_json(report))
+    else:
+        held = sum(o.status in ("passed", "recorded") for o in result.outcomes)
+        verb = "recorded" if record else "held"
+        wrote = [str(out / "check.json"), *([args.junit] if args.junit else [])]
+        print(f"{held} of {len(cases)} cases {verb}; wrote {', '.join(wrote)}")
+        if result.goldens_written:
+            dropped = f" (dropped, no longer in the suite: {', '.join(result.dropped)})" if result.dropped else ""
+            print(f"wrote {result.goldens_written}{dropped}")
+    if not result.complete:
+        print(f"vtol-mj: check stopped after {len(result.outcomes)} of {len(cases)} cases", file=sys.stderr)
+        return 130
+    return 0 if result.ok else 1
+
+
 def _trust_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trust-code", action="store_true", dest="trust_code",
                         help="import the Python module a scenario names beside it (controller.solver = "
@@ -689,6 +794,33 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping finished runs")
     _trust_flag(w)
     w.set_defaults(func=_cmd_sweep)
+    c = sub.add_parser("check", help="fly a clearance regression suite against its goldens; one line per case, JUnit")
+    c.add_argument("suite", help="the suite TOML file (README: vtol-mj check)")
+    c.add_argument("--record", action="store_true", help="re-record the goldens (old and new printed side by side)")
+    c.add_argument(
+        "--record-failures",
+        action="store_true",
+        dest="record_failures",
+        help="with --record: also record a case whose run collided, aborted or had a controller error",
+    )
+    c.add_argument("--add", metavar="SCENARIO", help="append SCENARIO (a counterexample) to the suite as a case and "
+                   "record its golden")  # fmt: skip
+    c.add_argument("--name", help="the name of the case --add adds (default: the scenario file's stem)")
+    c.add_argument("--case", action="append", metavar="PATTERN", help="fly only the cases matching (fnmatch; repeat)")
+    c.add_argument("--skip-slow", action="store_true", dest="skip_slow", help="leave out the cases marked slow")
+    c.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
+    c.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")
+    c.add_argument("--junit", metavar="FILE", help="also write JUnit XML (a <failure> per failing case) for CI")
+    c.add_argument("--json", action="store_true", help="print the results as JSON instead of the lines")
+    c.add_argument("--out", help="output folder: check.json, the failing cases' logs (default: a new one under logs/)")
+    c.add_argument(
+        "--keep-logs",
+        action="store_true",
+        dest="keep_logs",
+        help="keep every case's run.mcap (default: only the failing cases')",
+    )
+    _trust_flag(c)
+    c.set_defaults(func=_cmd_check)
     return parser
 
 

@@ -102,6 +102,15 @@ SWEEP = Kind(
     frozenset({"logs"}),
 )
 
+#: ``vtol-mj check`` (``check.json``; ``logs/``: the failing cases' runs, every case's with ``--keep-logs``).
+CHECK = Kind(
+    "check",
+    frozenset({"check.json"}),
+    "check.json",
+    _json_with("suite", "cases"),  # (vtol_mj.studies.check.report)
+    frozenset({"logs"}),
+)
+
 
 def _own(entry: os.DirEntry[str], kind: Kind) -> bool:
     """Whether ``entry`` is a regular file ``kind``'s command writes (or one of its temporaries)."""

@@ -473,8 +473,6 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
     bounds are the exact Clopper-Pearson interval's (``scipy.stats.binomtest``). Clearance quantiles are over the runs'
     minimum clearances; step times: the median of the runs' medians and the largest p95 / p99 / max.
     """
-    from scipy.stats import binomtest
-
     out = []
     for config in configs:
         cid = config_id(config)
@@ -496,7 +494,7 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
         reached = verdicts.count(Verdict.REACHED)
 
         def upper95(k: int, n: int = n) -> float:
-            return float(binomtest(k, n).proportion_ci(confidence_level=0.95, method="exact").high)
+            return upper_bound(k, n, 0.95)
 
         agg = {
             "config": cid,
@@ -526,6 +524,14 @@ def aggregate(rows: list[dict[str, Any]], configs: list[dict[str, Any]]) -> list
             agg[f"step_time_ms.{p}"] = float(np.nanmax(times)) if np.isfinite(times).any() else None
         out.append(agg)
     return out
+
+
+def upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
+    """The exact (Clopper-Pearson) upper bound at ``confidence`` of a rate of which ``k`` of ``n`` runs were
+    seen (``scipy.stats.binomtest``): the rates of the sweep's aggregates, of campaigns and of ``vtol-mj check``."""
+    from scipy.stats import binomtest
+
+    return float(binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact").high)
 
 
 def write_aggregate(out: Path, table: list[dict[str, Any]]) -> None:
