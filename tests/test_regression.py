@@ -1,26 +1,20 @@
-"""Clearance regression: every case flies without contact and keeps its recorded clearance.
+"""Clearance regression: every case of the project's suite flies without contact and keeps its recorded clearance.
 
-Goldens in ``tests/golden/clearance.json`` come from real runs (``python tests/golden.py
---record`` re-records them and prints old and new side by side); tolerance
-:data:`golden.TOLERANCE` (1 cm, justified there).
+The suite is ``tests/golden/clearance.toml`` (its cases, the 1 cm tolerance and why, the noisy sample paths
+checked for safety only), its goldens ``tests/golden/clearance.json``; the cases fly through the pytest plugin's
+``vtol_check`` fixture, the same code as ``vtol-mj check tests/golden/clearance.toml`` (which ``--record`` s them
+again and prints old and new side by side; ``pytest tests/test_regression.py --vtol-record`` does too).
 """
 
-import golden
+from pathlib import Path
+
 import pytest
 
-GOLDEN = golden.load()
+from vtol_mj.pytest_plugin import suite_cases
+
+SUITE = Path(__file__).resolve().parent / "golden" / "clearance.toml"
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if slow else n for n, (_, _, slow) in golden.CASES.items()]
-)
-def test_clearance_matches_golden(name):
-    assert name in GOLDEN, f"no golden for {name}: run python tests/golden.py --record"
-    got = golden.run_case(name)
-    assert got["contacts"] == 0
-    assert got["min_geometric_clearance"] > 0
-    assert got["outcome"] == GOLDEN[name]["outcome"]
-    if name in golden.SAMPLE_PATHS:
-        return
-    for metric in golden.METRICS:
-        assert abs(got[metric] - GOLDEN[name][metric]) <= golden.TOLERANCE, (metric, got[metric], GOLDEN[name][metric])
+@pytest.mark.parametrize("name", suite_cases(SUITE))
+def test_clearance_matches_golden(vtol_check, name):
+    vtol_check(SUITE, name)

@@ -353,6 +353,14 @@ def log_of(logs: Path, case: Case, seed: int) -> Path:
     return logs / case.name / sweep.task_id(case.config, seed) / "run.mcap"
 
 
+def logs_of(case: Case, rows: list[dict[str, Any]], logs: Path | None) -> list[Path]:
+    """The logs a case's runs recorded (its rows in seed order), the worst run's first (the lowest clearance)."""
+    if logs is None:
+        return []
+    ranked = sorted(zip(case.seeds, rows), key=lambda sr: clearance(sr[1]))
+    return [p for seed, _ in ranked if (p := log_of(logs, case, seed)).exists()]
+
+
 def task_args(case: Case, seed: int, logs: Path | None) -> tuple:
     """The arguments of :func:`vtol_mj.studies.sweep.run_task` for one run of a case."""
     assert case.base is not None, "a case loaded without its scenario does not fly"
@@ -735,16 +743,17 @@ def run(
 
     def finished(case: Case, rows: list[dict[str, Any]]) -> None:
         result = judge(case, rows, old.get(case.name))
-        result.logs = [p for r in sorted(rows, key=clearance) if (p := log_of(logs, case, int(r["seed"]))).exists()]
+        result.logs = logs_of(case, rows, logs)
         if record:
             why = refusal(case, rows)
+            name = case.name.ljust(width)
             if why and not record_failures:
-                o = CaseReport(result, "refused", f"NOT RECORDED {case.name.ljust(width)}  {why}: --record-failures records it"
-                            + (f"; log: {result.logs[0]}" if result.logs else ""))  # fmt: skip
+                log = f"; log: {result.logs[0]}" if result.logs else ""
+                o = CaseReport(result, "refused", f"NOT RECORDED {name}  {why}: --record-failures records it{log}")
             else:
                 new[case.name] = result.measured
-                o = CaseReport(result, "recorded", f"RECORDED {case.name.ljust(width)}", side_by_side(case, old.get(case.name),
-                                                                                       result.measured))  # fmt: skip
+                table = side_by_side(case, old.get(case.name), result.measured)
+                o = CaseReport(result, "recorded", f"RECORDED {name}", table)
         else:
             status = "passed" if result.passed else ("error" if result.error else "failure")
             o = CaseReport(result, status, result.line(width))
