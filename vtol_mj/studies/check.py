@@ -753,7 +753,7 @@ def run(
             else:
                 new[case.name] = result.measured
                 table = side_by_side(case, old.get(case.name), result.measured)
-                o = CaseReport(result, "recorded", f"RECORDED {name}", table)
+                o = CaseReport(result, "recorded", f"RECORDED {case.name}", table)
         else:
             status = "passed" if result.passed else ("error" if result.error else "failure")
             o = CaseReport(result, status, result.line(width))
