@@ -15,7 +15,7 @@ DOCS = ("README.md", "ARCHITECTURE.md")
 #: The package's layers, as the documents abbreviate dotted names (``model.dfl.lie_terms``).
 LAYERS = ("model", "control", "sim", "io", "studies")
 #: Top-level folders a path may start with.
-FOLDERS = ("vtol_mj", "tests", "scenarios", "models", "benchmarks", "tools", "docs", ".ci", "logs")
+FOLDERS = ("vtol_mj", "tests", "scenarios", "models", "benchmarks", "tools", "docs", ".ci", "logs", "examples")
 #: Paths the documents name that a run writes, not the checkout (output folders and their files).
 WRITTEN = ("logs/", "docs/screenshots/")
 

@@ -633,7 +633,7 @@ def side_by_side(case: Case, old: dict[str, Any] | None, new: dict[str, Any]) ->
         else:
             ov, nv = ("-" if o is None else str(o)), str(value)
             change = "" if o is None or o == value else "changed"
-        lines.append(f"  {case.name:28s} {key:24s} {ov:>10s} {nv:>10s} {change:>9s}")
+        lines.append(f"  {case.name:28s} {key:24s} {ov:>10s} {nv:>10s} {change:>9s}".rstrip())
     return lines
 
 
