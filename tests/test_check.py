@@ -147,7 +147,8 @@ def test_a_golden_case_holds_within_its_tolerance_and_names_what_failed():
     r = check.judge(_case(), [_row("collided", -0.01, 12)], golden)
     assert r.failures[:3] == ["12 contact steps (golden 0)", "min_geometric_clearance -0.0100 m <= min_clearance 0 m",
                               "outcome collided, expected reached"]  # fmt: skip
-    assert check.judge(_case(), [_row()], None).failures == ["no golden: record it with vtol-mj check SUITE --record"]
+    (none,) = check.judge(_case(), [_row()], None).failures
+    assert none == "no golden: record it with vtol-mj check SUITE --record (pytest: --vtol-record)"
     sample = _case(kind="sample-path")  # safety only: the clearance may move, the outcome may not
     assert check.judge(sample, [_row(clearance=0.9)], golden).passed
     assert not check.judge(sample, [_row("timeout", 0.9)], golden).passed
@@ -248,6 +249,8 @@ def test_add_appends_a_counterexample_keeping_the_file_and_records_its_golden(tm
     before = suite.read_text()
     rc, _, err = _check(capsys, str(suite), *add, "--out", str(tmp_path / "c"))
     assert rc == 2 and "--name:" in err and "already has a case 'falsified-1'" in err and suite.read_text() == before
+    rc, _, err = _check(capsys, str(suite), "--add", str(found), "--name", "again", "--out", str(tmp_path / "c"))
+    assert rc == 2 and "is already case falsified-1 of" in err and suite.read_text() == before
     (tmp_path / "col.toml").write_text(COLLIDES)  # a counterexample that still collides: added, not recorded
     rc, out, _ = _check(capsys, str(suite), "--add", str(tmp_path / "col.toml"), "--out", str(tmp_path / "d"))
     assert rc == 1 and "added case col (golden)" in out and "NOT RECORDED col  the run collided" in out

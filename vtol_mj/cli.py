@@ -615,6 +615,10 @@ def _cmd_check(args) -> int:
             name = args.name or check.plain_name(scenario_path(args.add).stem)
             if any(c.name == name for c in suite.cases):
                 raise ScenarioError(f"--name: {suite_path} already has a case {name!r}: give another with --name")
+            same = [c.name for c in suite.cases if c.scenario.resolve() == scenario_path(args.add).resolve()
+                    and not c.config and c.kind != "distribution"]  # fmt: skip
+            if same:
+                raise ScenarioError(f"--add: {args.add} is already case {same[0]} of {suite_path}")
             kind = check.kind_for(added)
             note = f"added by vtol-mj check --add {args.add} on {datetime.now():%Y-%m-%d %H:%M}"
             text = check.add_case_text(suite_path, scenario_path(args.add), name, kind, note)

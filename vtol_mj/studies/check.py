@@ -519,7 +519,7 @@ def judge(case: Case, rows: list[dict[str, Any]], golden: dict[str, Any] | None)
         failures.append(f"min_geometric_clearance {_m(geometric)} <= min_clearance {case.min_clearance:g} m")
     expected = case.outcome or (golden or {}).get("outcome")
     if expected is None:
-        failures.append("no golden: record it with vtol-mj check SUITE --record")
+        failures.append("no golden: record it with vtol-mj check SUITE --record (pytest: --vtol-record)")
     elif row.get("outcome") != expected:
         why = f" ({row['reason']})" if row.get("reason") else ""
         failures.append(f"outcome {row.get('outcome')}{why}, expected {expected}")
