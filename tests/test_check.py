@@ -359,3 +359,14 @@ def test_the_example_reads_like_the_projects_own_tests():
     text = (EXAMPLE / "test_suite.py").read_text()
     assert "suite_cases(SUITE)" in text and "vtol_check(SUITE, case, trust_code=True)" in text
     assert textwrap.dedent(text).count("def test_") == 1
+
+
+def test_a_case_measures_the_same_on_the_executor_as_in_pytests_process(tmp_path, capsys):
+    """`vtol-mj check` (a worker process) and the plugin (this process) fly a case through the same task: the
+    same numbers to the bit, and the project's golden holds."""
+    suite = ROOT / "tests" / "golden" / "clearance.toml"
+    rc, out, err = _check(capsys, str(suite), "--case", "paper-cbf-rti", "--json", "--out", str(tmp_path / "o"))
+    assert rc == 0, err
+    (case,) = json.loads(out)["cases"]
+    (here,) = [c for c in check.load_suite(suite).cases if c.name == "paper-cbf-rti"]
+    assert case["passed"] and case["measured"] == check.measure(here, check.fly_here(here, None))

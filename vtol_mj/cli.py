@@ -638,7 +638,12 @@ def _cmd_check(args) -> int:
         return 2
     record = args.record
     if args.add:
-        check.write_text(suite_path, text)
+        try:
+            check.write_text(suite_path, text)
+        except OSError as err:
+            folder.release(remove=True)
+            print(f"vtol-mj: --add: cannot write {suite_path}: {err.strerror or err}", file=sys.stderr)
+            return 2
         suite = check.load_suite(suite_path)
         cases, record = suite.select([name]), True
         print(f"added case {name} ({kind}) to {suite_path}")
@@ -660,6 +665,8 @@ def _cmd_check(args) -> int:
                            keep_logs=args.keep_logs, stop=lambda: stop.signal is not None, on_outcome=said,
                            progress=lambda: bar.update(1))  # fmt: skip
     except OSError as err:
+        if args.dask is None:
+            raise
         print(f"vtol-mj: --dask: cannot reach {args.dask}: {err}", file=sys.stderr)
         return 1
     finally:
@@ -680,7 +687,11 @@ def _cmd_check(args) -> int:
                   for c in cases if c.name not in done]  # fmt: skip
         tests += [junit.TestCase(c.name, "skipped", message="slow (--skip-slow)")
                   for c in suite.cases if c not in cases and c.slow and args.skip_slow]  # fmt: skip
-        junit.write(Path(args.junit), suite_path.stem, tests, sum(t.seconds for t in tests))
+        try:
+            junit.write(Path(args.junit), suite_path.stem, tests, sum(t.seconds for t in tests))
+        except OSError as err:
+            print(f"vtol-mj: --junit: cannot write {args.junit}: {err.strerror or err}", file=sys.stderr)
+            return 1
     if args.json:
         print(_json(report))
     else:
