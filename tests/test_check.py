@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -370,3 +371,26 @@ def test_a_case_measures_the_same_on_the_executor_as_in_pytests_process(tmp_path
     (case,) = json.loads(out)["cases"]
     (here,) = [c for c in check.load_suite(suite).cases if c.name == "paper-cbf-rti"]
     assert case["passed"] and case["measured"] == check.measure(here, check.fly_here(here, None))
+
+
+def test_goldens_merge_in_suite_order_and_only_a_whole_suite_drops_stale_ones():
+    old = {"gone": {"x": 1}, "b": {"x": 2}, "a": {"x": 3}}
+    assert list(check.merged(old, {"a": {"x": 4}}, ["a", "b"])) == ["a", "b", "gone"]
+    assert check.merged(old, {"a": {"x": 4}}, ["a", "b"], drop=["gone"]) == {"a": {"x": 4}, "b": {"x": 2}}
+
+
+def test_sigint_stops_a_check_after_the_running_case_and_exits_130(tmp_path):
+    cases = "".join(f'[[case]]\nname = "c{i}"\nscenario = "paper"\nset = {{ gamma = {0.1 + i / 100} }}\n'
+                    for i in range(8))  # fmt: skip
+    suite = _suite(tmp_path, cases)
+    args = [sys.executable, "-m", "vtol_mj", "check", str(suite), "--record", "--workers", "1", "--out", "o"]
+    p = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert p.stdout is not None
+    while not (line := p.stdout.readline()).startswith("RECORDED") and line:  # the lines arrive as cases finish
+        pass
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 130 and "check stopped after" in err and "Traceback" not in err, err
+    recorded = json.loads((tmp_path / "suite.golden.json").read_text())
+    assert 1 <= len(recorded) < 8 and list(recorded) == [f"c{i}" for i in range(len(recorded))]
+    assert json.loads((tmp_path / "o" / "check.json").read_text())["record"] is True

@@ -656,6 +656,7 @@ def _cmd_check(args) -> int:
             bar.write(o.line, file=sys.stdout)
             for line in o.table:
                 bar.write(line, file=sys.stdout)
+            sys.stdout.flush()  # each case's line as it finishes, also into a CI log through a pipe
 
     try:
         if record and not args.json:

@@ -335,11 +335,11 @@ def _validated(file: Path, config: dict[str, Any], seeds: tuple[int | None, ...]
         base = load_scenario(file)
     except ScenarioError as err:
         raise ScenarioError(f"{where}.scenario: {err}") from None
-    for seed in seeds:
-        try:
-            sc = sweep.scenario_for(base, config, base.noise.seed if seed is None else seed)
-        except ScenarioError as err:
-            raise ScenarioError(f"{where}: {str(err).removeprefix('--grid: ')}") from None
+    seed = seeds[0]  # (the seeds are in range: one of them validates the others' scenarios too)
+    try:
+        sc = sweep.scenario_for(base, config, base.noise.seed if seed is None else seed)
+    except ScenarioError as err:
+        raise ScenarioError(f"{where}: {str(err).removeprefix('--grid: ')}") from None
     if why := untrusted_module(sc):
         raise ScenarioError(f"{where}: {why}")
     return base
