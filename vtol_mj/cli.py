@@ -1,11 +1,10 @@
 """Command line: ``vtol-mj run`` (fly one scenario), ``replay`` (a log's Rerun recording or summary), ``report``
-(the paper's Fig. 1 in MuJoCo), ``bench`` (the methods timed side by side), ``sweep`` (a Monte Carlo campaign) and
-``check`` (a clearance regression suite against its goldens).
+(the paper's Fig. 1 in MuJoCo), ``bench`` (the methods timed side by side) and ``sweep`` (a Monte Carlo campaign).
 
 A thin layer over :func:`vtol_mj.run` and :mod:`vtol_mj.studies`: arguments in, one-line errors and exit codes
-out. Exit codes: 0 done (``run``: the goal reached with no contact; ``check``: every case held); 1 done otherwise
-(``run``: collided, timeout, aborted or controller_error; ``bench --check``: a deadline missed; ``check``: a case
-failed or was not recorded); 2 invalid input (one line on stderr, nothing written); 130 interrupted.
+out. Exit codes: 0 done (``run``: the goal reached with no contact); 1 done otherwise (``run``: collided, timeout,
+aborted or controller_error; ``bench --check``: a deadline missed); 2 invalid input (one line on stderr, nothing
+written); 130 interrupted.
 """
 
 from __future__ import annotations
