@@ -824,11 +824,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--name", help="the name of the case --add adds (default: the scenario file's stem)")
     c.add_argument("--case", action="append", metavar="PATTERN", help="fly only the cases matching (fnmatch; repeat)")
     c.add_argument("--skip-slow", action="store_true", dest="skip_slow", help="leave out the cases marked slow")
-    c.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
+    c.add_argument("--workers", type=int, metavar="K", help="processes (default: all cores; with --dask local: "
+                   "its workers)")  # fmt: skip
     c.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")
     c.add_argument("--junit", metavar="FILE", help="also write JUnit XML (a <failure> per failing case) for CI")
     c.add_argument("--json", action="store_true", help="print the results as JSON instead of the lines")
-    c.add_argument("--out", help="output folder: check.json, the failing cases' logs (default: a new one under logs/)")
+    c.add_argument("--out", metavar="DIR", help="output folder: check.json, the failing cases' logs (default: a new "
+                   "one under logs/)")  # fmt: skip
     c.add_argument(
         "--keep-logs",
         action="store_true",
