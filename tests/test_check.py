@@ -342,6 +342,8 @@ def test_the_plugin_flies_a_users_cases_records_them_and_fails_a_regression(tmp_
     done = _pytest(tmp_path, "-m", "not slow")
     assert done.returncode == 1 and "FAIL short  outcome timeout, expected reached" in done.stdout, done.stdout
     assert "short-ed" not in done.stdout
+    log = Path(done.stdout.split("; log: ")[1].split()[0])  # the failing run's log, kept under pytest's tmp_path
+    assert log.name == "run.mcap" and log.is_file()
 
 
 def test_the_plugin_refuses_to_record_a_collided_run_unless_asked(tmp_path):

@@ -7,7 +7,7 @@ CasADi at load) and changes no other test: it adds
 * the fixture ``vtol_check``: ``vtol_check(SUITE, CASE, trust_code=False)`` flies one case of a suite file in this
   process, through the same task and the same rules as ``vtol-mj check`` (:mod:`vtol_mj.studies.check`), and
   fails the test with the case's line (the number that failed, its golden, the run's log under the test's
-  ``tmp_path``); it returns the judged :class:`vtol_mj.studies.check.Result`;
+  ``tmp_path``, kept only for a case that failed); it returns the judged :class:`vtol_mj.studies.check.Result`;
 * :func:`suite_cases`: a suite's case names for ``pytest.mark.parametrize``, the slow ones marked ``slow``;
 * ``--vtol-record``: the cases fly and record their goldens instead of being compared (old against new printed
   at the end); a run that collided, aborted, had a controller error or could not fly is not recorded (the test
@@ -74,6 +74,10 @@ def vtol_check(request: pytest.FixtureRequest, tmp_path: Path):
         result.logs = ch.logs_of(c, rows, logs)
         if not result.passed:
             pytest.fail(result.line(), pytrace=False)
+        import shutil
+
+        shutil.rmtree(logs, ignore_errors=True)  # a passing case's log is not kept (as vtol-mj check)
+        result.logs = []
         return result
 
     return check
