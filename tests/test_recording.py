@@ -2,6 +2,7 @@
 interrupted runs leave finalized logs."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -171,6 +172,28 @@ def test_a_run_without_obstacles_has_its_recording(tmp_path):
     rows = _rrd_rows(tmp_path / "D" / "run.rrd")
     assert "/controls/torque/x" in rows and "/timing/solve_ms" in rows
     assert not any(k.startswith(("/clearance", "/safety")) for k in rows)
+
+
+def test_the_writer_runs_this_package_from_a_folder_holding_another(tmp_path):
+    """The log writer is a process of its own: started in a user's folder that holds another ``vtol_mj``
+    (their project, an older checkout), it still imports the run's package (``python -m`` imported the
+    folder's: the log was lost, "the log writer ended without a report")."""
+    shadow = tmp_path / "vtol_mj" / "io"
+    shadow.mkdir(parents=True)
+    for init in (tmp_path / "vtol_mj" / "__init__.py", shadow / "__init__.py"):
+        init.write_text("")
+    (shadow / "writer.py").write_text("raise SystemExit(3)\n")
+    (tmp_path / "D").mkdir()
+    cwd = Path.cwd()
+    try:
+        os.chdir(tmp_path)  # the writer process starts here
+        recorder = McapRecorder(tmp_path / "D", rrd=False)
+        result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=0.2, recorder=recorder)
+    finally:
+        os.chdir(cwd)
+    recorder.close()
+    assert recorder.error is None, recorder.error
+    assert len(read_log(tmp_path / "D" / "run.mcap").trace.t) == result.summary.samples == 4
 
 
 def test_replay_of_a_bad_file_is_one_line(tmp_path):

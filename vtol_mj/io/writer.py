@@ -163,6 +163,17 @@ def _preload(rrd: bool) -> None:
             pass
 
 
+#: The folder that holds this ``vtol_mj`` package: the writer process imports the same code as the run
+#: (``python -m vtol_mj.io.writer`` searched the working folder first, where a user's project or another
+#: checkout may hold another ``vtol_mj``; ``-P`` keeps it off the path).
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
+#: The writer process's program: the package from :data:`_PACKAGE_ROOT`, then :func:`_writer_main`.
+_WRITER = (
+    "import sys; sys.path.insert(0, sys.argv.pop(1)); from vtol_mj.io.writer import _writer_main; "
+    "_writer_main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)"
+)
+
+
 def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
     """Writer process: the MCAP from the stream on stdin, and the .rrd from the same records.
 
@@ -250,7 +261,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
 class McapRecorder(Recorder):
     """Records a run to ``directory/run.mcap`` (and ``run.rrd`` unless ``rrd=False``).
 
-    The files are written by a separate Python process (``python -m vtol_mj.io.writer``) fed
+    The files are written by a separate Python process (:func:`_writer_main`, this package) fed
     through a pipe, so serialization runs on another core. The run never waits for the writer
     (e.g. while it is still importing): the pipe is non-blocking and what it cannot take yet is
     kept and sent at the next sample (a feeder thread instead cost the loop 15 %, measured: its
@@ -264,7 +275,7 @@ class McapRecorder(Recorder):
         self.rrd_path = self.directory / "run.rrd" if rrd else None
         self.recording_id = str(uuid.uuid4())
         self.error: str | None = None
-        cmd = [sys.executable, "-m", "vtol_mj.io.writer", str(self.mcap_path)]
+        cmd = [sys.executable, "-P", "-c", _WRITER, _PACKAGE_ROOT, str(self.mcap_path)]
         if rrd:
             cmd.append(str(self.rrd_path))
         # One BLAS thread: the writer does no linear algebra, and NumPy's thread pool start-up is CPU
@@ -384,7 +395,3 @@ class McapRecorder(Recorder):
         except OSError as err:  # the pipe is already closed (close() called twice) or broken
             error = f"the log writer stopped ({err})"
         self.error = error or self.error  # the writer's own report says more than a broken pipe
-
-
-if __name__ == "__main__":  # the log writer process of McapRecorder
-    _writer_main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)
