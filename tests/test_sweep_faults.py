@@ -112,7 +112,11 @@ def test_the_files_a_scenario_reads_are_those_dm_control_reads(tmp_path):
 
 def test_the_identity_names_the_file_that_changed(tmp_path):
     _mjcf_tree(tmp_path, tmp_path)
-    (tmp_path / "ctl.py").write_text("class C:\n    output = 'v'\n")
+    (tmp_path / "ctl.py").write_text("import numpy\nfrom gains import K\n\nclass C:\n    output = 'v'\n")
+    (tmp_path / "gains.py").write_text("import math\nimport tune.steps\nK = 1.0\n")  # beside it: part of the identity
+    (tmp_path / "tune").mkdir()
+    (tmp_path / "tune" / "__init__.py").write_text("raise SystemExit('never run')\n")
+    (tmp_path / "tune" / "steps.py").write_text("")
     path = tmp_path / "s.toml"
     path.write_text(PAPER.read_text().replace('preset = "paper"', 'mjcf = "drone.xml"'))
     base = load_scenario(path)
@@ -124,8 +128,12 @@ def test_the_identity_names_the_file_that_changed(tmp_path):
 
     before = identity()
     assert sweep.difference(before, identity()) is None
-    assert "controller module ctl.py" in before["inputs"]
+    assert {"controller module ctl.py", "controller module gains.py", "controller module tune/steps.py"} <= set(
+        before["inputs"]
+    )
+    assert not any("numpy" in label or "math" in label for label in before["inputs"])  # installed: the version's
     for name, what in [("parts/arm.stl", "vehicle file parts/arm.stl"), ("ctl.py", "controller module ctl.py"),
+                       ("gains.py", "controller module gains.py"), ("tune/steps.py", "controller module tune/steps.py"),
                        ("s.toml", "scenario file s.toml"), ("assets/u.png", "vehicle file assets/u.png")]:  # fmt: skip
         (tmp_path / name).write_text((tmp_path / name).read_text() + "\n# edited\n")
         assert sweep.difference(before, identity()) == f"{what} changed since the sweep began"

@@ -22,6 +22,7 @@ import hashlib
 import itertools
 import json
 import math
+import modulefinder
 import os
 import stat
 from collections.abc import Callable, Iterable
@@ -284,7 +285,8 @@ def files_read(sc: Scenario) -> dict[str, Path]:
     """The files a run of ``sc`` reads besides its scenario file, by what they are: ``vehicle file X`` for
     the vehicle's MJCF (a preset's packaged one too) and every file it includes or references
     (:func:`mjcf_files`), ``controller module X`` for a user's controller module beside the scenario
-    (``controller.solver = "module:Class"`` with ``module.py`` there). Paths are named relative to the
+    (``controller.solver = "module:Class"`` with ``module.py`` there) and the modules beside it that it
+    imports (:func:`plugin_imports`). Paths are named relative to the
     scenario's folder (a preset's: to the package's)."""
     from ..control.registry import BUILTIN, module_file
     from ..sim.build import vehicle_file
@@ -296,8 +298,24 @@ def files_read(sc: Scenario) -> dict[str, Path]:
     solver = sc.controller.solver
     module, sep, _ = solver.partition(":")
     if solver not in BUILTIN and sep and (path := module_file(module, sc.source_dir)) is not None:
-        files[f"controller module {_relative(path, here)}"] = path
+        for p in [path, *plugin_imports(module, here)]:
+            files[f"controller module {_relative(p, here)}"] = p
     return files
+
+
+def plugin_imports(module: str, folder: Path) -> list[Path]:
+    """The files of the modules beside a scenario that its controller module ``module`` imports, directly or
+    through each other (a ``helpers.py``, a package of the user's), found by :mod:`modulefinder`: the files
+    are compiled and their imports read, nothing is run. Modules found elsewhere (installed ones) are not
+    listed; a file that does not compile ends the search there (the run then reports it)."""
+    finder = modulefinder.ModuleFinder(path=[str(folder)])
+    try:
+        finder.import_hook(module)
+    except (ImportError, SyntaxError, ValueError, OSError):
+        pass
+    found = (getattr(m, "__file__", None) for name, m in finder.modules.items() if name != module)
+    files = [Path(f) for f in found if f]
+    return sorted(p for p in files if p.suffix == ".py")
 
 
 def _relative(path: Path, base: Path) -> str:
