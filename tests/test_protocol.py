@@ -67,6 +67,42 @@ def test_a_direct_controller_drives_the_actuators(tmp_path):
     assert np.all(np.isnan(r.trace.v)) and r.summary.samples == 40
 
 
+def test_a_controller_package_beside_the_scenario_flies_with_its_relative_imports(tmp_path):
+    """``controller.solver = "mypkg:Lqr"`` names a package (``mypkg/__init__.py``) whose modules import each other
+    relatively, and ``"mypkg.law:Lqr"`` a module of it: both fly (a package was refused: no ``mypkg.py``)."""
+    pkg = tmp_path / "mypkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("from .law import Lqr\n")
+    (pkg / "law.py").write_text(
+        textwrap.dedent("""
+        from .gains import ACTIVE
+
+        class Lqr:
+            output = "v"
+
+            def __init__(self, context):
+                self.problem = context.problem
+
+            def __call__(self, obs):
+                return ACTIVE * self.problem.terminal_law(obs.z, obs.z_ref)
+        """)
+    )
+    (pkg / "gains.py").write_text("ACTIVE = 1.0\n")
+    data = {"name": "pkg", "duration": 0.5, "start": {"position": [0, 0, 0]}, "goal": {"position": [0.2, 0, 0]}}
+    for solver in ("mypkg:Lqr", "mypkg.law:Lqr", "mypkg.law:Lqr"):  # the last from the modules already loaded
+        sc = from_dict(data | {"controller": {"solver": solver}}, source_dir=str(tmp_path))
+        r = vtol_mj.run(sc, trust_code=True)
+        assert r.summary.controller_errors == 0 and r.summary.samples == 10, (solver, r.summary.reason)
+    (tmp_path / "s.toml").write_text(
+        'name = "pkg"\nduration = 0.5\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [0.2, 0, 0]\n'
+        '[controller]\nsolver = "mypkg.law:Lqr"\n'
+    )
+    r = _cli("run", "s.toml", "--trust-code", "--json", "--no-rrd", "--out", "o", cwd=tmp_path)
+    assert json.loads(r.stdout)["controller_errors"] == 0, r.stderr
+    with pytest.raises(ScenarioError, match=r"no nopkg.py or nopkg/__init__.py beside the scenario"):
+        from_dict(data | {"controller": {"solver": "nopkg:Lqr"}}, source_dir=str(tmp_path))
+
+
 @pytest.mark.parametrize(
     "name, match",
     [("nope", "neither a built-in"), ("missing_module:X", "cannot import"), ("waypoint_lqr:Missing", "has no class"),

@@ -104,11 +104,12 @@ def _parts(name: str) -> tuple[str, str]:
 
 
 def module_file(module_name: str, search_dir: str | Path | None) -> Path | None:
-    """``module.py`` in the scenario's folder ``search_dir``, if there is one."""
+    """``module.py`` in the scenario's folder ``search_dir``, or the package ``module/__init__.py`` there, if
+    there is one."""
     if not search_dir:
         return None
-    path = Path(search_dir) / (module_name.replace(".", "/") + ".py")
-    return path if path.is_file() else None
+    stem = Path(search_dir) / module_name.replace(".", "/")
+    return next((p for p in (stem.with_name(stem.name + ".py"), stem / "__init__.py") if p.is_file()), None)
 
 
 def _installed(module_name: str) -> bool:
@@ -135,7 +136,8 @@ def check(name: str, search_dir: str | Path | None = None) -> None:
         return
     module_name, _ = _parts(name)
     if module_file(module_name, search_dir) is None and not _installed(module_name):
-        beside = f"no {module_name.replace('.', '/')}.py beside the scenario" if search_dir else "not found"
+        stem = module_name.replace(".", "/")
+        beside = f"no {stem}.py or {stem}/__init__.py beside the scenario" if search_dir else "not found"
         raise ValueError(f"cannot import {module_name!r} ({beside}, and no installed module of that name)")
 
 
@@ -162,10 +164,11 @@ def _raised(err: BaseException, cls_file: str | None) -> str:
 def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | None = None) -> type:
     """The class a user's controller name stands for; ``ValueError`` (one line) if there is none.
 
-    ``name`` is an entry point of :data:`ENTRY_POINTS`, or ``module:Class`` — ``module.py`` in
-    ``search_dir`` (the scenario file's folder: imported only with ``trust_code``, :func:`trusted`, or from
-    the bundled scenarios; its folder is then put on ``sys.path``, for the modules it imports beside it),
-    else an installed module (not one in the working directory).
+    ``name`` is an entry point of :data:`ENTRY_POINTS`, or ``module:Class`` — ``module.py`` or the package
+    ``module/__init__.py`` in ``search_dir`` (the scenario file's folder: imported only with ``trust_code``,
+    :func:`trusted`, or from the bundled scenarios; its folder is then put on ``sys.path``, for the modules it
+    imports beside it; ``package.module`` is imported through its package, so its relative imports work), else
+    an installed module (not one in the working directory).
     """
     if (ep := _entry_point(name)) is not None:
         return ep.load()
@@ -176,23 +179,29 @@ def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | 
             f"{name!r} is the Python file {path} beside the scenario: flying the scenario runs it. If you trust it, "
             f"pass --trust-code (vtol_mj.run(..., trust_code=True), or {TRUST_ENV}=1)"
         )
-    key = f"vtol_mj_user.{path.resolve()}" if path is not None else module_name
+    top, _, rest = module_name.partition(".")
+    package = module_file(top, search_dir) if rest and path is not None else None
+    if package is not None and package.name != "__init__.py":
+        package = None  # ``top.py`` and a folder ``top/``: the file is loaded alone, as before
+    key = f"vtol_mj_user.{(package or path).resolve()}" if path is not None else module_name
+    full = f"{key}.{rest}" if package is not None else key
     try:
-        if key in sys.modules:
-            module = sys.modules[key]
+        if full in sys.modules:
+            module = sys.modules[full]
         elif path is not None:
-            if (folder := str(path.parent.resolve())) not in sys.path:  # its own imports of modules beside it
+            beside = package.parent.parent if package is not None else path.parent
+            if (folder := str(beside.resolve())) not in sys.path:  # its own imports of modules beside it
                 sys.path.insert(0, folder)
-            spec = importlib.util.spec_from_file_location(key, path)
-            module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-            sys.modules[key] = module
-            spec.loader.exec_module(module)  # type: ignore[union-attr]
+            module = sys.modules.get(key) or _load_file(key, package or path)
+            if package is not None:  # a module of a package beside the scenario: imported through the package
+                module = importlib.import_module(full)
         elif _installed(module_name):
             module = importlib.import_module(module_name)
         else:
             raise ModuleNotFoundError(f"no module named {module_name!r}")
-    except (Exception, SystemExit) as err:  # a module that fails half-way is not kept
-        sys.modules.pop(key, None)
+    except (Exception, SystemExit) as err:  # a module that fails half-way is not kept (nor its package's)
+        for loaded in [n for n in sys.modules if n == key or n.startswith(f"{key}.")]:
+            sys.modules.pop(loaded, None)
         raise ValueError(f"cannot import {module_name!r} ({_raised(err, str(path) if path else None)})") from None
     cls = getattr(module, attr, None)
     if not isinstance(cls, type):
@@ -200,6 +209,17 @@ def resolve(name: str, search_dir: str | Path | None = None, trust_code: bool | 
     if getattr(cls, "output", None) not in ("v", "u"):
         raise ValueError(f"{name}: the class needs output = 'v' (the chains' input) or 'u' (the actuators)")
     return cls
+
+
+def _load_file(key: str, path: Path):
+    """The module (a package if ``path`` is an ``__init__.py``: its relative imports work) of the file ``path``,
+    under the name ``key`` in ``sys.modules``."""
+    package = [str(path.parent)] if path.name == "__init__.py" else None
+    spec = importlib.util.spec_from_file_location(key, path, submodule_search_locations=package)
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    sys.modules[key] = module
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module
 
 
 def _source_file(cls: type) -> str | None:
