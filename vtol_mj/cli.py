@@ -587,6 +587,67 @@ def _cmd_sweep(args) -> int:
     return 1 if invalid or lost else 0
 
 
+def _cmd_falsify(args) -> int:
+    from tqdm import tqdm
+
+    from .sim.scenario import ScenarioError
+    from .studies import falsify, optimizers
+
+    try:
+        problem = falsify.load_problem(args.scenario, args.space)
+        if args.budget < 1:
+            raise ScenarioError("--budget: must be >= 1")
+        if args.batch < 1:
+            raise ScenarioError("--batch: must be >= 1")
+        if args.workers is not None and args.workers < 1:
+            raise ScenarioError("--workers: must be >= 1")
+        if not 0 <= args.seed < 2**32:
+            raise ScenarioError("--seed: must be in [0, 2^32)")
+        if args.optimizer not in optimizers.OPTIMIZERS:
+            raise ScenarioError(f"--optimizer: {args.optimizer!r}: one of {', '.join(optimizers.OPTIMIZERS)}")
+    except ScenarioError as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    if args.resume and not args.out:
+        print("vtol-mj: --resume: needs --out DIR (the falsification to continue)", file=sys.stderr)
+        return 2
+    stop = _StopOnSignal()
+    bars: list[tqdm] = []
+
+    def progress(done: int, total: int, best: float | None) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, initial=done, unit="sim", desc=f"falsify {problem.base.name}",
+                             file=sys.stderr, disable=None))  # fmt: skip
+        bars[0].update(done - bars[0].n)
+        if best is not None:
+            bars[0].set_postfix_str(f"best robustness {best:.4g}", refresh=False)
+
+    try:
+        result = falsify.run_falsify(
+            problem, budget=args.budget, optimizer=args.optimizer, seed=args.seed, batch=args.batch,
+            out=Path(args.out or _default_out(f"falsify-{problem.base.name}")), resume=args.resume,
+            workers=args.workers or os.cpu_count() or 1, dask=args.dask, stop=lambda: stop.signal is not None,
+            progress=progress,
+        )  # fmt: skip
+    except falsify.FalsifyRefused as err:
+        print(f"vtol-mj: {err}", file=sys.stderr)
+        return 2
+    finally:
+        stop.restore()
+        for bar in bars:
+            bar.close()
+    if result.error:
+        print(f"vtol-mj: {result.error}", file=sys.stderr)
+    print(result.line())
+    best = " ".join(str(result.out / f) for f in ("best.toml", "counterexamples") if (result.out / f).exists())
+    print(f"wrote {result.out / 'runs.jsonl'}, {result.out / 'convergence.png'}, {best}".rstrip(", "))
+    if not result.complete:
+        print(f"vtol-mj: falsify stopped after {len(result.rows)} of {result.budget} simulations; continue with "
+              f"--resume --out {result.out}", file=sys.stderr)  # fmt: skip
+        return 1
+    return 0
+
+
 def _trust_flag(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trust-code", action="store_true", dest="trust_code",
                         help="import the Python module a scenario names beside it (controller.solver = "
@@ -689,6 +750,19 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--resume", action="store_true", help="continue the sweep in --out, skipping finished runs")
     _trust_flag(w)
     w.set_defaults(func=_cmd_sweep)
+    f = sub.add_parser("falsify", help="search a scenario's [falsify] space for the worst case of its STL spec")
+    f.add_argument("scenario", help=f"scenario TOML file with a [falsify] table, or a bundled one ({BUNDLED_HELP})")
+    f.add_argument("--budget", type=int, required=True, help="simulations to spend")
+    f.add_argument("--optimizer", default="tpe", help="random, cma or tpe (default tpe)")
+    f.add_argument("--space", help="a TOML file with spec and space (instead of the scenario's [falsify] table)")
+    f.add_argument("--seed", type=int, default=0, help="the optimizer's seed (default 0)")
+    f.add_argument("--batch", type=int, default=8, help="points asked and flown at a time (default 8)")
+    f.add_argument("--workers", type=int, help="processes (default: all cores; with --dask local: its workers)")
+    f.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:PORT, or 'local'")
+    f.add_argument("--out", help="output folder (default: a new folder under logs/)")
+    f.add_argument("--resume", action="store_true", help="continue the falsification in --out")
+    _trust_flag(f)
+    f.set_defaults(func=_cmd_falsify)
     return parser
 
 

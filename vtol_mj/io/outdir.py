@@ -103,6 +103,16 @@ SWEEP = Kind(
 )
 
 
+#: ``vtol-mj falsify`` (:mod:`vtol_mj.studies.falsify`; ``counterexamples/``: a scenario file per falsifying point).
+FALSIFY = Kind(
+    "falsify",
+    frozenset({"falsify.json", "runs.jsonl", "runs.csv", "best.toml", "convergence.png", "result.json"}),
+    "falsify.json",
+    _json_with("spec", "space"),
+    frozenset({"counterexamples"}),
+)
+
+
 def _own(entry: os.DirEntry[str], kind: Kind) -> bool:
     """Whether ``entry`` is a regular file ``kind``'s command writes (or one of its temporaries)."""
     temporary = TEMPORARY.fullmatch(entry.name)

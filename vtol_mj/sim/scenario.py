@@ -274,6 +274,9 @@ class Scenario(_Section):
     source_text: str = Field(default="", exclude=True)
     #: The file's folder, where a user's controller module may sit; not a TOML key.
     source_dir: str = Field(default="", exclude=True)
+    #: The ``[falsify]`` table (the search space and the requirement of ``vtol-mj falsify``, read by
+    #: vtol_mj.studies.falsify): not flown, and not part of the resolved configuration.
+    falsify: dict[str, Any] | None = Field(default=None, exclude=True)
 
     @field_validator("name")
     @classmethod
