@@ -215,9 +215,12 @@ def run_falsify(
     dask: str | None,
     stop: Callable[[], bool],
     progress: Callable[[int, int, float | None], None],
+    until_falsified: bool = False,
 ) -> FalsifyResult:
     """The falsification into ``out``: :class:`FalsifyRefused` (the folder left as it was) if the folder cannot
-    be claimed or holds another falsification. ``progress(done, budget, best)`` after each row."""
+    be claimed or holds another falsification. ``progress(done, budget, best)`` after each row.
+    ``until_falsified``: end after the batch that falsified (the measurement's runs: simulations to the first
+    falsification)."""
     definition = identity(problem, optimizer, seed, batch)
     folder = Folder(out, FALSIFY, replace=True, scenario_dir=problem.base.source_dir)
     try:
@@ -231,7 +234,7 @@ def run_falsify(
         raise
     try:
         return _search(problem, out, budget=budget, optimizer=optimizer, seed=seed, batch=batch, workers=workers,
-                       dask=dask, stop=stop, progress=progress)  # fmt: skip
+                       dask=dask, stop=stop, progress=progress, until_falsified=until_falsified)  # fmt: skip
     finally:
         folder.release(remove=False)
 
@@ -265,8 +268,8 @@ def _row(index: int, batch: int, optimizer: str, u: np.ndarray, values: dict[str
 
 
 def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: int, batch: int, workers: int,
-            dask: str | None, stop: Callable[[], bool], progress: Callable[[int, int, float | None], None]
-            ) -> FalsifyResult:  # fmt: skip
+            dask: str | None, stop: Callable[[], bool], progress: Callable[[int, int, float | None], None],
+            until_falsified: bool = False) -> FalsifyResult:  # fmt: skip
     base, space = problem.base, problem.space
     journal_path = out / "runs.jsonl"
     rows: dict[int, dict[str, Any]] = {}
@@ -303,7 +306,9 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
                 try:
                     scenario_at(base, values)
                 except ScenarioError as err:
-                    row = _row(i, b, optimizer, u, values, Evaluation(None, Verdict.INVALID.value, {"reason": str(err)}))
+                    row = _row(
+                        i, b, optimizer, u, values, Evaluation(None, Verdict.INVALID.value, {"reason": str(err)})
+                    )
                     journal.append(row)
                     rows[i] = row
                     continue
@@ -339,6 +344,8 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
                 break
             opt.tell([rows[start + j].get("robustness") for j in range(n)])
             start += n
+            if until_falsified and (lowest := best()) is not None and lowest < 0:
+                break
     finally:
         journal.close()
     ordered = [rows[i] for i in sorted(rows)]
@@ -471,15 +478,15 @@ def plot_convergence(curves: dict[str, list[tuple[int, float]]], path: Path, tit
         if not pts:
             continue
         name = label.split(" ")[0]
+        first = name not in colors
         color = colors.setdefault(name, f"C{len(colors)}")
         x, y = zip(*pts)
-        ax.step(x, y, where="post", color=color, alpha=0.7, lw=1, label=name if list(colors).count(name) and
-                label == next(k for k in curves if k.split(' ')[0] == name) else None)  # fmt: skip
+        ax.step(x, y, where="post", color=color, alpha=0.6, lw=1, label=(name or None) if first else None)
     ax.axhline(0.0, color="k", lw=0.8)
     ax.set_xlabel("simulations")
     ax.set_ylabel("best robustness so far")
     ax.set_title(title, fontsize=8)
-    if curves:
+    if any(colors):
         ax.legend(fontsize=8)
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp")

@@ -174,7 +174,11 @@ def _field(at: str, field: str, spec: Any, current: Any) -> Field:
         raise ScenarioError(f"{at}: a true/false field: give {{choices = [false, true]}}")
     if isinstance(current, (list, tuple)) or isinstance(lo, list) or isinstance(hi, list):
         n = len(current) if isinstance(current, (list, tuple)) else None
-        if not (isinstance(lo, list) and isinstance(hi, list)) or len(lo) != len(hi) or (n is not None and len(lo) != n):
+        if (
+            not (isinstance(lo, list) and isinstance(hi, list))
+            or len(lo) != len(hi)
+            or (n is not None and len(lo) != n)
+        ):
             raise ScenarioError(f"{at}: expected [[LOW, ...], [HIGH, ...]] of {n or 'equal'} numbers each")
         dims, fixed = [], {}
         for i, (a, b) in enumerate(zip(lo, hi)):

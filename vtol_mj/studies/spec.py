@@ -76,8 +76,8 @@ def parse_spec(text: object, where: str = "falsify.spec") -> Spec:
     except KeyError as err:
         raise ScenarioError(f"{where}: unknown signal {err.args[0]!r} (signals: {', '.join(SIGNALS)})") from None
     except Exception as err:  # rtamt's RTAMTException and the parser's own
-        why = " ".join(str(err).replace("RTAMT Exception:", "").split())
-        raise ScenarioError(f"{where}: does not parse: {why[:200]}") from None
+        why = " ".join(str(err).replace("RTAMT Exception:", "").split()).partition(" expecting ")[0]
+        raise ScenarioError(f"{where}: does not parse: {why[:160]}") from None
     used = tuple(name for name in SIGNALS if _names(text, name))
     if not used:
         raise ScenarioError(f"{where}: names no signal (signals: {', '.join(SIGNALS)})")
