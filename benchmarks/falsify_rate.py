@@ -68,7 +68,8 @@ def main() -> int:
             "best_min": min(bests) if bests else None,
         })  # fmt: skip
     print(f"\n{problem.base.name}: spec {problem.spec.text!r}, budget {args.budget}, batch {args.batch}, "
-          f"{args.reps} repetitions (optimizer seeds 0..{args.reps - 1}), {args.workers} workers, {wall:.0f} s\n")  # fmt: skip
+          f"{args.reps} repetitions (optimizer seeds 0..{args.reps - 1}), {args.workers} workers, "
+          f"{wall:.0f} s\n")  # fmt: skip
     print("| optimizer | falsified | rate | median (mean) simulations to first falsification | simulations run "
           "| best robustness: median / min [m] |")  # fmt: skip
     print("| --- | --- | --- | --- | --- | --- |")

@@ -140,7 +140,7 @@ def evaluate(base_data: dict[str, Any], source_text: str, source_dir: str, value
     from ..sim.trace import Recorder
 
     class _Scene(Recorder):
-        scene = None
+        scene: Any = None
 
         def begin(self, info: dict[str, Any]) -> None:
             self.scene = info["scene"]
@@ -315,14 +315,14 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
                 todo.append((i, u, values))
             args = [(base_data, base.source_text, base.source_dir, values, problem.spec.text) for _, _, values in todo]
 
-            def done(k: int, ev: Evaluation) -> None:
+            def done(k: int, ev: Evaluation, todo=todo, b=b) -> None:
                 i, u, values = todo[k]
                 row = _row(i, b, optimizer, u, values, ev)
                 journal.append(row)
                 rows[i] = row
                 progress(len(rows), budget, best())
 
-            def died(k: int, reason: str) -> None:
+            def died(k: int, reason: str, todo=todo, b=b) -> None:
                 i, u, values = todo[k]
                 row = _row(i, b, optimizer, u, values, None, reason)
                 journal.append(row)
@@ -415,7 +415,7 @@ def scenario_toml(problem: Problem, row: dict[str, Any]) -> str:
         f"# A point of `vtol-mj falsify {problem.scenario_file}` (point {row['index']}, optimizer {row['optimizer']}):",
         f"# {point}",
         f"# spec: {problem.spec.text}",
-        f"# robustness {row['robustness']!r} (outcome {row['outcome']}); `vtol-mj run` on this file flies the same run.",
+        f"# robustness {row['robustness']!r} (outcome {row['outcome']}); `vtol-mj run` on this file flies this run.",
         "# Keep it as a regression case: vtol-mj check SUITE --add THIS_FILE",
         "",
     ]

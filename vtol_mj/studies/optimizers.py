@@ -78,7 +78,9 @@ class Tpe:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
-        self._dist = {f"x{i}": optuna.distributions.FloatDistribution(0.0, 1.0) for i in range(dim)}
+        self._dist: dict[str, optuna.distributions.BaseDistribution] = {
+            f"x{i}": optuna.distributions.FloatDistribution(0.0, 1.0) for i in range(dim)
+        }
         self._trials: list = []
 
     def ask(self, n: int) -> np.ndarray:

@@ -142,7 +142,7 @@ def parse_space(table: Any, base: Scenario, where: str = "falsify.space") -> Spa
     seen: set[str] = set()
     for key, spec in table.items():
         at = f"{where}.{key}"
-        field = OVERRIDES.get(key, key)
+        field = str(OVERRIDES.get(key, key))
         if field in seen:
             raise ScenarioError(f"{at}: {field} given twice")
         seen.add(field)
@@ -217,7 +217,7 @@ def _check_bounds(base: Scenario, f: Field, where: str) -> None:
                 value = list(current)
                 for i, v in f.fixed.items():
                     value[i] = v
-                value[d.index] = end  # type: ignore[index]
+                value[d.index] = end
             try:
                 scenario_at(base, {f.field: value}, origin="falsify")
             except ScenarioError as err:

@@ -48,8 +48,27 @@ class Spec:
         return float(monitor.evaluate(data)[0][1])
 
 
-def _monitor(text: str, period: float):
+def _rtamt():
+    """rtamt, imported. Its parsers (0.4.10) import ``typing.io``, which Python 3.13 removed: where it is missing,
+    a stand-in module that holds ``TextIO`` (all they import from it) is registered first."""
+    import importlib
+    import sys
+    import types
+    import typing
+
+    try:
+        importlib.import_module("typing.io")
+    except ImportError:
+        shim = types.ModuleType("typing.io")
+        shim.TextIO = typing.TextIO  # type: ignore[attr-defined]
+        sys.modules.setdefault("typing.io", shim)
     import rtamt
+
+    return rtamt
+
+
+def _monitor(text: str, period: float):
+    rtamt = _rtamt()
 
     spec = rtamt.StlDiscreteTimeSpecification()
     for name in SIGNALS:
