@@ -286,7 +286,15 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
     progress(len(rows), budget, best())
     journal = sweep.Journal(journal_path)
     complete, error = True, None
+    cluster = None
     try:
+        if dask == "local":  # one cluster for every batch (the executor would start one per call)
+            from dask.distributed import LocalCluster
+
+            with executor._quiet("distributed"):
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)  # fmt: skip
+            dask = cluster.scheduler_address
         start = 0
         while start < budget:
             n = min(batch, budget - start)
@@ -348,6 +356,9 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
                 break
     finally:
         journal.close()
+        if cluster is not None:
+            with executor._quiet("distributed"):
+                cluster.close()
     ordered = [rows[i] for i in sorted(rows)]
     result = FalsifyResult(out, ordered, budget, complete, error)
     write_outputs(problem, result)
