@@ -751,7 +751,8 @@ def build_parser() -> argparse.ArgumentParser:
     _trust_flag(w)
     w.set_defaults(func=_cmd_sweep)
     f = sub.add_parser("falsify", help="search a scenario's [falsify] space for the worst case of its STL spec")
-    f.add_argument("scenario", help=f"scenario TOML file with a [falsify] table, or a bundled one ({BUNDLED_HELP})")
+    f.add_argument("scenario", help="scenario TOML file with a [falsify] table, or a bundled one (paper-falsify, "
+                                 "paper-pointmass-falsify, paper-robust-falsify)")  # fmt: skip
     f.add_argument("--budget", type=int, required=True, help="simulations to spend")
     f.add_argument("--optimizer", default="tpe", help="random, cma or tpe (default tpe)")
     f.add_argument("--space", help="a TOML file with spec and space (instead of the scenario's [falsify] table)")
