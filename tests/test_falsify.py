@@ -272,3 +272,13 @@ def test_sigint_stops_cleanly_and_resume_goes_on(tmp_path):
     again = subprocess.run([*args, "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
     assert "8 of 8 simulations" in again.stdout and journal.read_text().count("\n") == 8
+
+
+def test_an_out_folder_holding_a_users_file_is_refused_and_left_alone(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "notes.txt").write_text("mine")
+    assert main(["falsify", str(_scenario(tmp_path)), "--budget", "2", "--out", "o"]) == 2
+    err = capsys.readouterr().err
+    assert "notes.txt, which vtol-mj falsify does not write" in err and err.count("\n") == 1
+    assert [p.name for p in (tmp_path / "o").iterdir()] == ["notes.txt"]
