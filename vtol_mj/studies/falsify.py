@@ -32,12 +32,13 @@ import numpy as np
 
 from .. import __version__
 from ..io.channels import write_json
-from ..io.outdir import FALSIFY, Folder, OutDirError
+from ..io.outdir import FALSIFY, Folder
 from ..sim.scenario import Scenario, ScenarioError, load_scenario, scenario_path
 from . import executor, optimizers, sweep
 from .space import Space, parse_space, scenario_at
 from .spec import Spec, parse_spec, signals
 from .sweep import Verdict
+from .sweep_run import claimed
 
 #: Points asked (and flown in parallel) at a time unless ``--batch`` says otherwise: fixed, so that the points
 #: do not depend on the number of workers.
@@ -223,39 +224,10 @@ def run_falsify(
     falsification)."""
     definition = identity(problem, optimizer, seed, batch)
     folder = Folder(out, FALSIFY, replace=True, scenario_dir=problem.base.source_dir)
-    try:
-        out = folder.claim()
-    except OutDirError as err:
-        raise FalsifyRefused(f"--out: {err}") from None
-    try:
-        _check(out, definition, resume)
-    except FalsifyRefused:
-        folder.release(remove=True)
-        raise
-    try:
+    with claimed(folder, "falsify.json", definition, resume, what="falsification", difference=difference,
+                 refused=FalsifyRefused) as out:  # fmt: skip
         return _search(problem, out, budget=budget, optimizer=optimizer, seed=seed, batch=batch, workers=workers,
                        dask=dask, stop=stop, progress=progress, until_falsified=until_falsified)  # fmt: skip
-    finally:
-        folder.release(remove=False)
-
-
-def _check(out: Path, definition: dict[str, Any], resume: bool) -> None:
-    def_path, journal = out / "falsify.json", out / "runs.jsonl"
-    if resume:
-        try:
-            old = json.loads(def_path.read_text())
-        except FileNotFoundError:
-            raise FalsifyRefused(f"--resume: {def_path} not found (not a falsification folder)") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise FalsifyRefused(f"--resume: {def_path}: not a falsification ({err})") from None
-        if not isinstance(old, dict) or (why := difference(old, definition)):
-            raise FalsifyRefused(f"--resume: {out}: {why if isinstance(old, dict) else 'not a falsification'}")
-    elif journal.exists():
-        raise FalsifyRefused(f"--out: {out} already holds a falsification (use --resume to continue it)")
-    try:
-        write_json(def_path, definition)
-    except OSError as err:
-        raise FalsifyRefused(f"--out: cannot write into {out}: {err.strerror}") from None
 
 
 def _row(index: int, batch: int, optimizer: str, u: np.ndarray, values: dict[str, Any], ev: Evaluation | None,

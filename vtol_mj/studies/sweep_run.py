@@ -3,13 +3,15 @@
 :func:`run_sweep` claims the output folder (locked until the sweep ends: a concurrent sweep or ``--resume``
 into it is refused), checks that a resume continues the same sweep (:func:`~vtol_mj.studies.sweep.difference`),
 writes ``sweep.json``, runs the tasks the journal ``runs.jsonl`` lacks (each row appended as it finishes), and
-writes ``runs.csv`` and the aggregates from every row, also when the sweep was stopped.
+writes ``runs.csv`` and the aggregates from every row, also when the sweep was stopped. :func:`claimed` is that
+folder's part, which ``vtol-mj falsify`` shares.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -66,45 +68,64 @@ def run_sweep(
     total)`` before the runs and after each; ``stop()`` true stops the sweep (finished rows kept).
     :class:`SweepRefused` (nothing run, the folder left as it was) if the folder cannot be claimed or holds
     another sweep."""
-    folder = Folder(out, SWEEP, replace=True, scenario_dir=base.source_dir)
+    with claimed(Folder(out, SWEEP, replace=True, scenario_dir=base.source_dir), "sweep.json", definition, resume,
+                 what="sweep", difference=sweep.difference, refused=SweepRefused) as out:  # fmt: skip
+        return _run(base, configs, seeds, out, workers=workers, dask=dask, keep_logs=keep_logs, stop=stop,
+                    progress=progress)  # fmt: skip
+
+
+@contextlib.contextmanager
+def claimed(
+    folder: Folder,
+    definition_file: str,
+    definition: dict[str, Any],
+    resume: bool,
+    *,
+    what: str,
+    difference: Callable[[dict[str, Any], dict[str, Any]], str | None],
+    refused: type[Exception],
+) -> Iterator[Path]:
+    """A study's folder, claimed and locked for the block: ``refused`` (one line; nothing run, the folder left as
+    it was) if it cannot be claimed, if a resume (``resume``) does not continue the same study (``what``: its noun;
+    ``difference(old, new)`` of its definitions), or if a new study is begun in a folder holding one (its journal
+    ``runs.jsonl``). Then ``definition`` is written to ``definition_file`` there."""
     try:
         out = folder.claim()
     except OutDirError as err:
-        raise SweepRefused(f"--out: {err}") from None
+        raise refused(f"--out: {err}") from None
     try:
-        _check(out, definition, resume)
-    except SweepRefused:
+        _check(out / definition_file, definition, resume, what, difference, refused)
+    except refused:
         folder.release(remove=True)
         raise
     try:
-        return _run(base, configs, seeds, out, workers=workers, dask=dask, keep_logs=keep_logs, stop=stop,
-                    progress=progress)  # fmt: skip
+        yield out
     finally:
         folder.release(remove=False)
 
 
-def _check(out: Path, definition: dict[str, Any], resume: bool) -> None:
-    """Refuse a resume of another sweep (or of no sweep), and a new sweep into a folder that holds one; then
-    write ``sweep.json``."""
-    def_path, journal = out / "sweep.json", out / "runs.jsonl"
+def _check(def_path: Path, definition: dict[str, Any], resume: bool, what: str, difference, refused) -> None:
+    """Refuse a resume of another study (or of none), and a new study into a folder that holds one; then write
+    the definition."""
+    out, journal = def_path.parent, def_path.parent / "runs.jsonl"
     if resume:
         if not def_path.exists():
-            raise SweepRefused(f"--resume: {def_path} not found (not a sweep folder)")
+            raise refused(f"--resume: {def_path} not found (not a {what} folder)")
         try:
             old = json.loads(def_path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             why = getattr(err, "strerror", None) or err
-            raise SweepRefused(f"--resume: {def_path}: not a sweep definition ({why})") from None
+            raise refused(f"--resume: {def_path}: not a {what} definition ({why})") from None
         if not isinstance(old, dict):
-            raise SweepRefused(f"--resume: {def_path}: not a sweep definition")
-        if why := sweep.difference(old, definition):
-            raise SweepRefused(f"--resume: {out}: {why}")
+            raise refused(f"--resume: {def_path}: not a {what} definition")
+        if why := difference(old, definition):
+            raise refused(f"--resume: {out}: {why}")
     elif journal.exists():
-        raise SweepRefused(f"--out: {out} already holds a sweep (use --resume to continue it)")
+        raise refused(f"--out: {out} already holds a {what} (use --resume to continue it)")
     try:
         write_json(def_path, definition)
     except OSError as err:
-        raise SweepRefused(f"--out: cannot write into {out}: {err.strerror}") from None
+        raise refused(f"--out: cannot write into {out}: {err.strerror}") from None
 
 
 def _run(
