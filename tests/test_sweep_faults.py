@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -251,6 +252,31 @@ def test_a_dead_worker_costs_only_its_own_task():
     assert lost == {2: "worker process died (signal SIGKILL)", 4: "worker process died (exit code 3)"}
     with pytest.raises(executor.WorkerDied, match="exit code 3"):  # a study that cannot record it stops
         executor.execute(_dies, [(4,)], workers=1, on_result=results.__setitem__)
+
+
+def _slow(i: int, started: str) -> int:
+    """A task that notes its start in the folder ``started`` and takes 1 s."""
+    (Path(started) / str(i)).touch()
+    time.sleep(1.0)
+    return i
+
+
+def test_a_task_sent_ahead_does_not_run_after_the_stop(tmp_path):
+    # each worker holds its running task and the next; once stop() is true no worker begins another
+    # (stop() turns true while the first two run, polled within 0.2 s: before either ends)
+    results: dict[int, int] = {}
+    done = executor.execute(_slow, [(i, str(tmp_path)) for i in range(8)], workers=2, on_result=results.__setitem__,
+                            stop=lambda: any(tmp_path.iterdir()))  # fmt: skip
+    started = {int(p.name) for p in tmp_path.iterdir()}
+    assert not done and started == set(results) == {0, 1}
+
+
+def test_a_worker_that_dies_holding_a_task_sent_ahead_hands_it_on():
+    # one worker: task 2 runs while task 3 waits in its pipe; task 3 goes to the next worker and runs
+    results, lost = {}, {}
+    done = executor.execute(_dies, [(i,) for i in range(6)], workers=1, on_result=results.__setitem__,
+                            on_lost=lost.__setitem__)  # fmt: skip
+    assert done and results == {0: 0, 1: 1, 3: 3, 5: 5} and set(lost) == {2, 4}
 
 
 def test_a_lost_run_counts_as_failed_and_never_as_collision_free():

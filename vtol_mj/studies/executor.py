@@ -1,9 +1,10 @@
 """One executor for every study: tasks on a local pool of worker processes, or on a Dask cluster.
 
 Results come back in completion order through ``on_result(index, result)``. A local worker runs one
-task at a time, handed to it over its own pipe, so the parent knows which task each worker runs: a
-worker that dies (``os._exit``, a segfault, SIGKILL, the OOM killer) costs only the task it was
-running, reported through ``on_lost(index, reason)``, and the next task goes to a fresh worker (a
+task at a time, handed to it over its own pipe with the next one sent ahead (so that it never waits
+for the parent between two), and the parent knows which task each worker runs: a worker that dies
+(``os._exit``, a segfault, SIGKILL, the OOM killer) costs only the task it was running, reported
+through ``on_lost(index, reason)``, and the tasks after it go to a fresh worker (a
 ``ProcessPoolExecutor`` cannot tell which task killed it: it fails every pending future). Workers
 print to stderr only (their stdout is joined to it), leave SIGINT to the parent (which stops the
 study cleanly), take SIGTERM's default action, and on Linux are sent SIGTERM when the parent dies
@@ -59,9 +60,10 @@ def _worker_init() -> None:
             pass
 
 
-def _serve(conn: Connection, fn: Callable[..., Any]) -> None:
+def _serve(conn: Connection, fn: Callable[..., Any], stopped: Any) -> None:
     """A worker: ``fn(*task)`` for each task received on ``conn`` (None: stop), answered with
-    ``("ok", result)`` or ``("error", exception, traceback)``. ``SystemExit`` ends the process (a
+    ``("ok", result)`` or ``("error", exception, traceback)``; a task received after the study's
+    ``stopped`` event was set is not run: ``("skipped",)``. ``SystemExit`` ends the process (a
     death, like ``os._exit``)."""
     import traceback
 
@@ -73,6 +75,9 @@ def _serve(conn: Connection, fn: Callable[..., Any]) -> None:
             return
         if task is None:
             return
+        if stopped.is_set():
+            conn.send(("skipped",))
+            continue
         try:
             reply: tuple = ("ok", fn(*task))
         except Exception as err:
@@ -111,76 +116,118 @@ def _raise_lost(i: int, reason: str) -> None:
     raise WorkerDied(f"task {i}: {reason}")
 
 
+#: Tasks a local worker holds at once: the one it runs and the next, sent ahead so that it never waits
+#: for the parent between two tasks.
+IN_FLIGHT = 2
+
+
+class _Worker:
+    """A local worker process, the parent's end of its pipe, and the tasks sent to it in order (the first
+    is the one it runs)."""
+
+    def __init__(self, ctx, fn, stopped):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_serve, args=(child, fn, stopped), name="vtol-mj worker")
+        self.proc.start()
+        child.close()  # only the worker holds its end: its death closes the pipe
+        self.tasks: deque[int] = deque()
+        self.answered = 0  # tasks it has answered
+
+    def close(self) -> None:
+        """Close the parent's end of the pipe and reap the worker (it has stopped or is stopping)."""
+        self.conn.close()
+        self.proc.join()
+
+
 def _execute_local(fn, tasks: Sequence[tuple], workers: int, on_result, on_lost, stop) -> bool:
-    """:func:`execute` on local worker processes, started as needed, each running one task at a time."""
+    """:func:`execute` on local worker processes, started as needed, each holding up to :data:`IN_FLIGHT`
+    tasks. Once ``stop()`` is true a worker runs no task it had not begun: it answers ``skipped``."""
     ctx = multiprocessing.get_context()
+    stopped = ctx.Event()
     todo = deque(range(len(tasks)))
-    busy: dict[Connection, tuple[Any, int]] = {}  # a worker's pipe -> (its process, the task it runs)
-    idle: list[tuple[Connection, Any]] = []
-    stopped = False
+    pool: list[_Worker] = []
+
+    def send(w: _Worker) -> bool:
+        """Send the next task to ``w``; False if ``w`` is gone (the task back in ``todo``, or charged to a worker
+        that never answered: one dying at its start cannot respawn without end)."""
+        i = todo.popleft()
+        try:
+            w.conn.send(tasks[i])
+        except OSError:
+            pool.remove(w)
+            w.close()
+            if w.answered == 0 and not w.tasks:
+                on_lost(i, died(w.proc.exitcode))
+            else:
+                todo.appendleft(i)
+                lose(w)
+            return False
+        w.tasks.append(i)
+        return True
+
+    def lose(w: _Worker) -> None:
+        """``w`` is gone: the task it ran is lost, those sent after it go back to ``todo``, not run."""
+        if w.tasks:
+            on_lost(w.tasks.popleft(), died(w.proc.exitcode))
+        todo.extendleft(reversed(w.tasks))
+        w.tasks.clear()
+
     try:
         while True:
-            stopped = stopped or stop()
-            while todo and not stopped and len(busy) < workers:
-                fresh = not idle
-                conn, proc = idle.pop() if idle else _start(ctx, fn)
-                i = todo.popleft()
-                try:
-                    conn.send(tasks[i])
-                except OSError:  # the worker is gone: an idle one that never had the task, or a fresh one
-                    _close(conn, proc)
-                    if fresh:  # charged, so that a worker dying at its start cannot respawn without end
-                        on_lost(i, died(proc.exitcode))
-                    else:
-                        todo.appendleft(i)
-                    continue
-                busy[conn] = (proc, i)
+            if not stopped.is_set() and stop():
+                stopped.set()
+            while todo and not stopped.is_set():
+                # an idle worker first, then a new one, then a second task ahead while enough are left
+                idle = [w for w in pool if not w.tasks]
+                if idle:
+                    send(idle[0])
+                elif len(pool) < workers:
+                    pool.append(_Worker(ctx, fn, stopped))
+                    send(pool[-1])
+                else:
+                    ahead = [w for w in pool if len(w.tasks) < IN_FLIGHT]
+                    if not ahead or len(todo) < len(pool):
+                        break
+                    send(ahead[0])
+            busy = [w for w in pool if w.tasks]
             if not busy:
                 return not todo
-            ready = set(wait([*busy, *(proc.sentinel for proc, _ in busy.values())], timeout=_POLL))
-            for conn, (proc, i) in list(busy.items()):
-                if conn not in ready and proc.sentinel not in ready:
+            ready = set(wait([x for w in busy for x in (w.conn, w.proc.sentinel)], timeout=_POLL))
+            for w in busy:
+                gone = w.proc.sentinel in ready
+                if w.conn not in ready and not gone:
                     continue
-                try:
-                    reply = conn.recv()
-                except (EOFError, OSError):  # the pipe closed: the worker is gone
-                    del busy[conn]
-                    _close(conn, proc)
-                    on_lost(i, died(proc.exitcode))
-                    continue
-                del busy[conn]
-                if proc.sentinel in ready:  # it answered, then exited: not given another task
-                    _close(conn, proc)
-                else:
-                    idle.append((conn, proc))
-                if reply[0] == "error":
-                    raise reply[1] from RemoteError(reply[2])
-                on_result(i, reply[1])
+                while w.tasks:
+                    try:
+                        if not w.conn.poll():
+                            break
+                        reply = w.conn.recv()
+                    except (EOFError, OSError):  # the pipe closed: the worker is gone
+                        gone = True
+                        break
+                    i = w.tasks.popleft()
+                    w.answered += 1
+                    if reply[0] == "skipped":
+                        todo.appendleft(i)
+                    elif reply[0] == "error":
+                        raise reply[1] from RemoteError(reply[2])
+                    else:
+                        on_result(i, reply[1])
+                if gone:  # what it answered is kept; the task it ran is lost
+                    pool.remove(w)
+                    w.close()
+                    lose(w)
     finally:
-        for conn, _proc in idle:
-            try:
-                conn.send(None)
-            except OSError:
-                pass
-        for proc, _ in busy.values():  # an error in the parent: what still runs is not waited for
-            proc.terminate()
-        for conn, proc in [*idle, *((c, p) for c, (p, _) in busy.items())]:
-            _close(conn, proc)
-
-
-def _start(ctx, fn) -> tuple[Connection, Any]:
-    """A new worker process serving ``fn`` and the parent's end of its pipe."""
-    parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_serve, args=(child, fn), name="vtol-mj worker")
-    proc.start()
-    child.close()  # only the worker holds its end: its death closes the pipe
-    return parent, proc
-
-
-def _close(conn: Connection, proc) -> None:
-    """Close the parent's end of a worker's pipe and reap the worker (it has stopped or is stopping)."""
-    conn.close()
-    proc.join()
+        for w in pool:
+            if w.tasks:  # an error in the parent: what still runs is not waited for
+                w.proc.terminate()
+            else:
+                try:
+                    w.conn.send(None)
+                except OSError:
+                    pass
+        for w in pool:
+            w.close()
 
 
 @contextlib.contextmanager
