@@ -266,7 +266,7 @@ def test_sigint_stops_cleanly_and_resume_goes_on(tmp_path):
         time.sleep(0.1)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
-    assert p.returncode == 1 and "--resume --out f" in err and "Traceback" not in err, err
+    assert p.returncode == 130 and "--resume --out f" in err and "Traceback" not in err, err
     kept = journal.read_text().count("\n")
     assert 1 <= kept < 8 and (tmp_path / "f" / "result.json").exists()
     again = subprocess.run([*args, "--resume"], cwd=tmp_path, capture_output=True, text=True, timeout=300)

@@ -192,7 +192,7 @@ def test_sigint_stops_a_sweep_keeping_finished_rows(tmp_path):
         time.sleep(0.2)
     p.send_signal(signal.SIGINT)
     out, err = p.communicate(timeout=120)
-    assert p.returncode == 1 and "--resume" in err and "Traceback" not in err
+    assert p.returncode == 130 and "--resume" in err and "Traceback" not in err
     rows = _rows(tmp_path / "s" / "runs.csv")
     assert 2 <= len(rows) < 40 and (tmp_path / "s" / "aggregate.json").exists()
     assert len(rows) == journal.read_text().count("\n")

@@ -5,7 +5,8 @@
 A thin layer over :func:`vtol_mj.run` and :mod:`vtol_mj.studies`: arguments in, one-line errors and exit codes
 out. Exit codes: 0 done (``run``: the goal reached with no contact; ``check``: every case held); 1 done otherwise
 (``run``: collided, timeout, aborted or controller_error; ``bench --check``: a deadline missed; ``check``: a case
-failed or has no golden); 2 invalid input (one line on stderr, nothing written); 130 interrupted.
+failed or has no golden); 2 invalid input (one line on stderr, nothing written); 130 interrupted (``run``: during
+the setup; ``sweep``, ``check``, ``falsify``: stopped before every run was flown, what finished is kept).
 """
 
 from __future__ import annotations
@@ -579,7 +580,7 @@ def _cmd_sweep(args) -> int:
             f"vtol-mj: sweep stopped after {len(rows)} of {total} runs; continue with --resume --out {out}",
             file=sys.stderr,
         )
-        return 1
+        return 130
     invalid = result.invalid
     if invalid:
         labels = "; ".join(", ".join(f"{k}={a[k]}" for k in grid) or "base" for a in invalid)
@@ -766,7 +767,7 @@ def _cmd_falsify(args) -> int:
     if not result.complete:
         print(f"vtol-mj: falsify stopped after {len(result.rows)} of {result.budget} simulations; continue with "
               f"--resume --out {result.out}", file=sys.stderr)  # fmt: skip
-        return 1
+        return 130
     return 0
 
 
