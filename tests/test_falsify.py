@@ -2,6 +2,7 @@
 resume, best.toml and the counterexamples, bad input. Short runs (1-3 s of the paper's task), budgets of 4-6."""
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from vtol_mj.sim.plant import Plant
 from vtol_mj.sim.runner import run
 from vtol_mj.sim.scenario import ScenarioError, load_scenario
 from vtol_mj.sim.trace import Recorder
-from vtol_mj.studies import falsify, optimizers
+from vtol_mj.studies import falsify, optimizers, sweep
 from vtol_mj.studies.space import parse_space
 from vtol_mj.studies.spec import parse_spec, signals
 
@@ -212,6 +213,18 @@ def test_resume_after_a_stop_gives_the_uninterrupted_journal(tmp_path):
     resumed = _go(problem, tmp_path / "cut", optimizer="tpe", budget=6, resume=True)
     assert resumed.complete and len(resumed.rows) == 6
     assert _journal(tmp_path / "cut") == _journal(tmp_path / "whole")  # each point once, the same values
+
+
+def test_an_infinite_robustness_survives_the_journal(tmp_path):
+    # strict JSON has no infinity: written as null it came back on --resume as a lost run
+    row = {"task": "p0", "index": 0, "robustness": math.inf, "outcome": "reached"}
+    journal = sweep.Journal(tmp_path / "runs.jsonl")
+    journal.append(falsify.journaled(row))
+    journal.close()
+    (back,) = [falsify.unjournaled(r) for r in sweep.Journal.read(tmp_path / "runs.jsonl")]
+    assert back == row
+    result = falsify.FalsifyResult(tmp_path, [back], 1, True)
+    assert result.best == row and "lost" not in result.line() and "best robustness inf" in result.line()
 
 
 def test_dask_gives_the_journal_of_the_pool(tmp_path):

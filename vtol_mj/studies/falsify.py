@@ -239,6 +239,19 @@ def _row(index: int, batch: int, optimizer: str, u: np.ndarray, values: dict[str
     return {**row, "robustness": ev.robustness, "outcome": ev.outcome, **ev.fields}
 
 
+def journaled(row: dict[str, Any]) -> dict[str, Any]:
+    """A row as the journal holds it: a robustness of +-inf (``always (clearance > 0)`` with no obstacle in reach of
+    the signal) as the text ``"inf"`` / ``"-inf"``, which strict JSON would turn into null, a lost run's mark."""
+    rho = row.get("robustness")
+    return {**row, "robustness": repr(rho)} if isinstance(rho, float) and math.isinf(rho) else row
+
+
+def unjournaled(row: dict[str, Any]) -> dict[str, Any]:
+    """A journal's row back as :func:`journaled` wrote it: ``"inf"`` / ``"-inf"`` as the float."""
+    rho = row.get("robustness")
+    return {**row, "robustness": float(rho)} if rho in ("inf", "-inf") else row
+
+
 def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: int, batch: int, workers: int,
             dask: str | None, stop: Callable[[], bool], progress: Callable[[int, int, float | None], None],
             until_falsified: bool = False) -> FalsifyResult:  # fmt: skip
@@ -247,7 +260,7 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
     rows: dict[int, dict[str, Any]] = {}
     for r in sweep.Journal.read(journal_path):
         if isinstance(r.get("index"), int) and r["index"] < budget:
-            rows.setdefault(r["index"], r)
+            rows.setdefault(r["index"], unjournaled(r))
     opt = optimizers.make(optimizer, len(space.dims), seed, batch)
     base_data = base.model_dump(mode="python")
 
@@ -257,6 +270,12 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
 
     progress(len(rows), budget, best())
     journal = sweep.Journal(journal_path)
+
+    def keep(row: dict[str, Any]) -> None:
+        journal.append(journaled(row))
+        rows[row["index"]] = row
+        progress(len(rows), budget, best())
+
     complete, error = True, None
     cluster = None
     try:
@@ -286,28 +305,20 @@ def _search(problem: Problem, out: Path, *, budget: int, optimizer: str, seed: i
                 try:
                     scenario_at(base, values)
                 except ScenarioError as err:
-                    row = _row(
-                        i, b, optimizer, u, values, Evaluation(None, Verdict.INVALID.value, {"reason": str(err)})
+                    keep(
+                        _row(i, b, optimizer, u, values, Evaluation(None, Verdict.INVALID.value, {"reason": str(err)}))
                     )
-                    journal.append(row)
-                    rows[i] = row
                     continue
                 todo.append((i, u, values))
             args = [(base_data, base.source_text, base.source_dir, values, problem.spec.text) for _, _, values in todo]
 
             def done(k: int, ev: Evaluation, todo=todo, b=b) -> None:
                 i, u, values = todo[k]
-                row = _row(i, b, optimizer, u, values, ev)
-                journal.append(row)
-                rows[i] = row
-                progress(len(rows), budget, best())
+                keep(_row(i, b, optimizer, u, values, ev))
 
             def died(k: int, reason: str, todo=todo, b=b) -> None:
                 i, u, values = todo[k]
-                row = _row(i, b, optimizer, u, values, None, reason)
-                journal.append(row)
-                rows[i] = row
-                progress(len(rows), budget, best())
+                keep(_row(i, b, optimizer, u, values, None, reason))
 
             if todo and stop():
                 complete = False
