@@ -3,6 +3,7 @@ resume, best.toml and the counterexamples, bad input. Short runs (1-3 s of the p
 
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -170,6 +171,25 @@ def test_pool_of_two_gives_the_journal_of_one_and_best_toml_reflies_bit_for_bit(
     assert res["best_robustness"] == best["robustness"] and res["falsified"] is False
     assert (tmp_path / "one" / "convergence.png").stat().st_size > 1000
     assert one.line().startswith("not falsified; best robustness")
+
+
+def test_best_toml_of_a_users_controller_flies_from_anywhere(tmp_path, monkeypatch):
+    # the controller module sits beside the searched scenario, not beside best.toml: best.toml names its folder
+    project = tmp_path / "project"
+    project.mkdir()
+    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", project / "mine.py")
+    text = _scenario(tmp_path, duration=0.5).read_text().replace('solver = "rti"', 'solver = "mine:WaypointLqr"')
+    assert 'solver = "mine:WaypointLqr"' in text
+    (project / "case.toml").write_text(text)
+    monkeypatch.setenv("VTOL_MJ_TRUST_CODE", "1")
+    one = _go(falsify.load_problem(project / "case.toml"), tmp_path / "out", optimizer="random", budget=1)
+    assert one.complete and one.rows[0]["outcome"] != "invalid", one.rows
+    moved = tmp_path / "elsewhere" / "best.toml"
+    moved.parent.mkdir()
+    shutil.copy(tmp_path / "out" / "best.toml", moved)
+    again = load_scenario(moved)
+    assert Path(again.controller_dir) == project.resolve()
+    assert falsify.robustness_of(again, parse_spec("always (clearance > 0)")).robustness == one.rows[0]["robustness"]
 
 
 def test_counterexamples_are_scenario_files_smallest_robustness_first(tmp_path):

@@ -1,6 +1,7 @@
 """Fly your own controller: the protocol, the example in scenarios/, and its place in run, bench and sweep."""
 
 import json
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -99,8 +100,24 @@ def test_a_controller_package_beside_the_scenario_flies_with_its_relative_import
     )
     r = _cli("run", "s.toml", "--trust-code", "--json", "--no-rrd", "--out", "o", cwd=tmp_path)
     assert json.loads(r.stdout)["controller_errors"] == 0, r.stderr
-    with pytest.raises(ScenarioError, match=r"no nopkg.py or nopkg/__init__.py beside the scenario"):
+    with pytest.raises(ScenarioError, match=rf"no nopkg.py or nopkg/__init__.py in {tmp_path}"):
         from_dict(data | {"controller": {"solver": "nopkg:Lqr"}}, source_dir=str(tmp_path))
+
+
+def test_module_dir_names_the_folder_of_the_controller_module(tmp_path):
+    """``controller.module_dir`` (relative to the scenario's folder) is where ``module:Class`` is looked for."""
+    (tmp_path / "ctrl").mkdir()
+    (tmp_path / "runs").mkdir()
+    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", tmp_path / "ctrl" / "mine.py")
+    text = ('name = "md"\nduration = 0.5\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [0.2, 0, 0]\n'
+            '[controller]\nsolver = "mine:WaypointLqr"\n')  # fmt: skip
+    (tmp_path / "runs" / "t.toml").write_text(text)  # without it: beside the scenario, where there is none
+    with pytest.raises(ScenarioError, match=rf"no mine.py or mine/__init__.py in {tmp_path}/runs"):
+        load_scenario(tmp_path / "runs" / "t.toml")
+    (tmp_path / "runs" / "s.toml").write_text(text + 'module_dir = "../ctrl"\n')
+    sc = load_scenario(tmp_path / "runs" / "s.toml")
+    assert sc.controller_dir == str(tmp_path / "ctrl")
+    assert vtol_mj.run(sc, trust_code=True).summary.controller_errors == 0
 
 
 @pytest.mark.parametrize(

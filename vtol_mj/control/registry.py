@@ -131,13 +131,14 @@ def _entry_point(name: str):
 
 def check(name: str, search_dir: str | Path | None = None) -> None:
     """``ValueError`` (one line) unless ``name`` is built in, an entry point, or ``module:Class`` whose module is
-    a file beside the scenario or installed. Nothing is imported (a scenario read from a log is checked too)."""
+    a file in ``search_dir`` (the scenario's :attr:`~vtol_mj.sim.scenario.Scenario.controller_dir`) or installed.
+    Nothing is imported (a scenario read from a log is checked too)."""
     if name in BUILTIN or _entry_point(name) is not None:
         return
     module_name, _ = _parts(name)
     if module_file(module_name, search_dir) is None and not _installed(module_name):
         stem = module_name.replace(".", "/")
-        beside = f"no {stem}.py or {stem}/__init__.py beside the scenario" if search_dir else "not found"
+        beside = f"no {stem}.py or {stem}/__init__.py in {search_dir}" if search_dir else "not found"
         raise ValueError(f"cannot import {module_name!r} ({beside}, and no installed module of that name)")
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import difflib
 import math
+import os
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -126,6 +127,9 @@ class Controller(_Section):
     #: cascade's MPCs; cbf-qp, nmpc: the baselines; or a user's controller, "module:Class" or an entry-point
     #: name (vtol_mj.control.registry). The old names osqp and ipopt are read as rti and qcqp, with a note.
     solver: Text = Method.RTI.value
+    #: The folder a user's controller module ("module:Class") is looked for in, relative to the scenario
+    #: file's folder (default: that folder); a falsification's best.toml names the searched scenario's.
+    module_dir: Text | None = None
     horizon: Annotated[Int, Field(ge=1, le=500)] = _MPC.horizon
     gamma: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] = _MPC.gamma
     #: The sample period [s], at most a second.
@@ -304,10 +308,17 @@ class Scenario(_Section):
                 if math.dist(pose.position, ob.center) <= ob.radius:
                     raise ValueError(f"{label}.position lies inside obstacles.{i}")
         try:
-            registry.check(self.controller.solver, self.source_dir or None)
+            registry.check(self.controller.solver, self.controller_dir or None)
         except ValueError as err:
             raise ValueError(f"controller.solver: {err}") from None
         return self
+
+    @property
+    def controller_dir(self) -> str:
+        """The folder a user's controller module is looked for in: ``controller.module_dir`` from the scenario's
+        folder, or that folder ("" for a scenario without a file)."""
+        named = self.controller.module_dir
+        return os.path.normpath(os.path.join(self.source_dir, named)) if named else self.source_dir
 
     @property
     def spheres(self) -> Spheres:

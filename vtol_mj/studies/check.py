@@ -251,7 +251,7 @@ def untrusted_module(sc: Scenario) -> str | None:
     module, sep, _ = sc.controller.solver.partition(":")
     if sc.controller.solver in registry.BUILTIN or not sep:
         return None
-    path = registry.module_file(module, sc.source_dir)
+    path = registry.module_file(module, sc.controller_dir)
     if path is None or registry.trusted(None) or path.resolve().is_relative_to(registry.PACKAGE_DIR):
         return None
     return f"controller.solver: the Python file {path} beside the scenario runs when it flies: pass --trust-code"

@@ -397,13 +397,16 @@ def point_values(row: dict[str, Any]) -> dict[str, Any]:
 
 def scenario_toml(problem: Problem, row: dict[str, Any]) -> str:
     """A row's point as a standalone scenario file: every field of the base scenario with the point applied (a
-    vehicle MJCF named by its absolute path), so that ``vtol-mj run FILE`` flies the same run."""
+    vehicle MJCF and a controller module's folder named by their absolute paths), so that ``vtol-mj run FILE``
+    flies the same run wherever the file is."""
     base = problem.base
     sc = scenario_at(base, point_values(row))
     data = sc.model_dump(mode="python")
     vehicle = data.get("vehicle", {})
     if vehicle.get("mjcf") is not None and not os.path.isabs(vehicle["mjcf"]):
         vehicle["mjcf"] = os.path.normpath(os.path.join(base.source_dir, vehicle["mjcf"]))
+    if ":" in sc.controller.solver and sc.controller_dir:  # a user's "module:Class", looked for in its folder
+        data["controller"]["module_dir"] = os.path.abspath(sc.controller_dir)
     point = ", ".join(f"{k} = {_toml_value(v)}" for k, v in point_values(row).items())
     head = [
         f"# A point of `vtol-mj falsify {problem.scenario_file}` (point {row['index']}, optimizer {row['optimizer']}):",

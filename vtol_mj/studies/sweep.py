@@ -292,13 +292,13 @@ def files_read(sc: Scenario) -> dict[str, Path]:
     from ..sim.build import vehicle_file
     from ..sim.vehicles import MODELS
 
-    here = Path(sc.source_dir or ".")
+    here, modules = Path(sc.source_dir or "."), Path(sc.controller_dir or ".")
     base = here if sc.vehicle.mjcf is not None else MODELS.parent
     files = {f"vehicle file {_relative(p, base)}": p for p in mjcf_files(vehicle_file(sc).path)}
     solver = sc.controller.solver
     module, sep, _ = solver.partition(":")
-    if solver not in BUILTIN and sep and (path := module_file(module, sc.source_dir)) is not None:
-        for p in [path, *plugin_imports(module, here)]:
+    if solver not in BUILTIN and sep and (path := module_file(module, sc.controller_dir)) is not None:
+        for p in [path, *plugin_imports(module, modules)]:
             files[f"controller module {_relative(p, here)}"] = p
     return files
 
