@@ -184,7 +184,7 @@ def test_record_then_check_then_a_regression_fails_with_its_line_log_and_junit(t
     assert "RECORDED short" in out and "RECORDED short-ed" in out and "2 of 2 cases recorded" in out
     assert any(line.split()[:3] == ["short", "min_geometric_clearance", "-"] for line in out.splitlines()), out
     goldens = json.loads((tmp_path / "suite.golden.json").read_text())
-    assert list(goldens) == ["short", "short-ed"] and set(goldens["short"]) == set(check.GOLDEN_FIELDS)
+    assert list(goldens) == ["short", "short-ed"] and set(goldens["short"]) == {*check.GOLDEN_FIELDS, "scenario"}
 
     rc, out, err = _check(capsys, str(suite), "--out", str(tmp_path / "ok"), "--junit", str(tmp_path / "ok.xml"))
     assert rc == 0 and out.count("PASS ") == 2 and "2 of 2 cases held" in out, (out, err)
@@ -214,6 +214,26 @@ def test_record_then_check_then_a_regression_fails_with_its_line_log_and_junit(t
     data = json.loads(out)  # only the JSON on stdout
     assert rc == 1 and [c["name"] for c in data["cases"]] == ["short"]
     assert data["cases"][0]["golden"] == goldens["short"] and data["passed"] is False
+
+
+def test_a_golden_recorded_for_another_scenario_is_stale_not_a_regression(tmp_path, capsys):
+    (tmp_path / "task.toml").write_text((ROOT / "scenarios" / "paper.toml").read_text())
+    suite = _suite(tmp_path, CHEAP.replace('scenario = "paper"', 'scenario = "task.toml"'))
+    rc, _, err = _check(capsys, str(suite), "--record", "--skip-slow", "--out", str(tmp_path / "rec"))
+    assert rc == 0, err
+    # the text's comments and layout are no part of what flies
+    (tmp_path / "task.toml").write_text("# a comment\n" + (ROOT / "scenarios" / "paper.toml").read_text())
+    rc, out, _ = _check(capsys, str(suite), "--skip-slow", "--out", str(tmp_path / "same"))
+    assert rc == 0 and "PASS short" in out, out
+    # the obstacle moved 1 mm: the golden no longer speaks for this case (its clearance may still be in tolerance)
+    text = (tmp_path / "task.toml").read_text()
+    assert "center = [3.5, 3.5, 0.0]" in text
+    (tmp_path / "task.toml").write_text(text.replace("center = [3.5, 3.5, 0.0]", "center = [3.501, 3.5, 0.0]"))
+    rc, out, _ = _check(capsys, str(suite), "--skip-slow", "--out", str(tmp_path / "moved"))
+    (line,) = [line for line in out.splitlines() if line.startswith("FAIL ")]
+    assert rc == 1 and "stale golden: recorded for another scenario" in line and "--record" in line, out
+    rc, out, _ = _check(capsys, str(suite), "--record", "--skip-slow", "--out", str(tmp_path / "again"))
+    assert rc == 0 and any(line.split()[:2] == ["short", "scenario"] and "changed" in line for line in out.splitlines())
 
 
 def test_record_refuses_a_collided_run_unless_asked_and_keeps_its_log(tmp_path, capsys):

@@ -20,8 +20,9 @@ Cases fly through the sweep's task (:func:`vtol_mj.studies.sweep.run_task`) on i
 (:func:`vtol_mj.studies.executor.execute`), each recording ``run.mcap``; :func:`judge` compares a case's rows with
 its golden; :func:`record` gives the goldens to write, refusing a run that collided, aborted, had a controller
 error or could not fly unless asked. The goldens file is ``{case: {outcome, contacts, min_center_clearance,
-min_geometric_clearance}}`` (a distribution case: ``{runs, failed, failure_rate_upper, clearance_quantile}``),
-written atomically (:func:`vtol_mj.io.channels.write_json`).
+min_geometric_clearance, scenario}}`` (a distribution case: ``{runs, failed, failure_rate_upper, clearance_quantile,
+scenario}``; ``scenario``: the case's :func:`fingerprint`, which a one-run case's check compares: a golden recorded
+for another scenario is stale, not a regression), written atomically (:func:`vtol_mj.io.channels.write_json`).
 """
 
 from __future__ import annotations
@@ -477,17 +478,44 @@ def failed(row: dict[str, Any]) -> bool:
     return Verdict.of(row) in FAILED or _float(row.get("contacts")) > 0 or not sweep.measured(row)
 
 
+def fingerprint(case: Case) -> str | None:
+    """What a case flies, as a short SHA-256: its scenario's fields that differ from the defaults (the text's
+    comments and layout aside), its overrides and seeds; None for a case loaded without its scenario. A golden
+    records it (``scenario``), so that a check can tell a golden recorded for another scenario from a regression.
+    The vehicle's files and a controller's code are not in it: a change to them is what the suite is there to
+    judge."""
+    if case.base is None:
+        return None
+    import hashlib
+    import json
+
+    what = {"scenario": case.base.model_dump(mode="json", exclude_defaults=True), "set": case.config,
+            "seeds": list(case.seeds), "kind": case.kind}  # fmt: skip
+    return hashlib.sha256(json.dumps(what, sort_keys=True, allow_nan=True).encode()).hexdigest()[:16]
+
+
 def measure(case: Case, rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """What a case's golden holds, from its rows."""
+    """What a case's golden holds, from its rows (and the case's :func:`fingerprint`, ``scenario``)."""
+    mark = {} if (print_ := fingerprint(case)) is None else {"scenario": print_}
     if case.kind != "distribution":
         (row,) = rows
-        return {k: row.get(k) for k in GOLDEN_FIELDS}
+        return {**{k: row.get(k) for k in GOLDEN_FIELDS}, **mark}
     n, k = len(rows), sum(failed(r) for r in rows)
     import numpy as np
 
     q = float(np.quantile([clearance(r) for r in rows], case.quantile, method="inverted_cdf"))
     return {"runs": n, "failed": k, "failure_rate_upper": sweep.upper_bound(k, n, case.confidence),
-            "clearance_quantile": q}  # fmt: skip
+            "clearance_quantile": q, **mark}  # fmt: skip
+
+
+def stale(measured: dict[str, Any], golden: dict[str, Any] | None) -> str | None:
+    """Why ``golden`` was recorded for another case than the one flown (its ``scenario`` fingerprint differs), or
+    None (the same, or a golden recorded before fingerprints were)."""
+    then, now = (golden or {}).get("scenario"), measured.get("scenario")
+    if then is None or now is None or then == now:
+        return None
+    return ("stale golden: recorded for another scenario (its fields, overrides or seeds changed since); "
+            "re-record it with --record if the change is meant")  # fmt: skip
 
 
 def judge(case: Case, rows: list[dict[str, Any]], golden: dict[str, Any] | None) -> Result:
@@ -497,6 +525,8 @@ def judge(case: Case, rows: list[dict[str, Any]], golden: dict[str, Any] | None)
     if invalid:
         return Result(case, {}, golden, [f"could not fly: {invalid[0].get('reason')}"], rows, error=True)
     measured = measure(case, rows)
+    if case.kind != "distribution" and (why := stale(measured, golden)):  # (a distribution's is not compared)
+        failures.append(why)
     if case.kind == "distribution":
         n, k, upper = measured["runs"], measured["failed"], measured["failure_rate_upper"]
         pct = f"{case.confidence:.0%}"

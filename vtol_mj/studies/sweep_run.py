@@ -70,8 +70,33 @@ def run_sweep(
     another sweep."""
     with claimed(Folder(out, SWEEP, replace=True, scenario_dir=base.source_dir), "sweep.json", definition, resume,
                  what="sweep", difference=sweep.difference, refused=SweepRefused) as out:  # fmt: skip
-        return _run(base, configs, seeds, out, workers=workers, dask=dask, keep_logs=keep_logs, stop=stop,
-                    progress=progress)  # fmt: skip
+        journal_path = out / "runs.jsonl"
+        order = {sweep.task_id(c, s): i for i, (c, s) in enumerate((c, s) for c in configs for s in seeds)}
+        rows = [r for r in sweep.Journal.read(journal_path) if r.get("task") in order]
+        finished = {r["task"] for r in rows}
+        tasks = [(c, s) for c in configs for s in seeds if sweep.task_id(c, s) not in finished]
+        total = len(order)
+        progress(total - len(tasks), total)
+        journal = sweep.Journal(journal_path)
+
+        def on_row(row: dict[str, Any]) -> None:
+            journal.append(row)
+            rows.append(row)
+            progress(len(rows), total)
+
+        error = None
+        try:
+            logs = str(out / "logs") if keep_logs else None
+            complete = sweep.execute(tasks, base, workers=workers, dask=dask, log_dir=logs, on_row=on_row, stop=stop)
+        except OSError as err:
+            error, complete = f"--dask: cannot reach {dask}: {err}", False
+        finally:
+            journal.close()
+        rows.sort(key=lambda r: order[r["task"]])
+        sweep.write_table(out / "runs.csv", rows)
+        table = sweep.aggregate(rows, configs)
+        sweep.write_aggregate(out, table)
+        return SweepResult(out, rows, table, total, complete, error)
 
 
 @contextlib.contextmanager
@@ -126,45 +151,3 @@ def _check(def_path: Path, definition: dict[str, Any], resume: bool, what: str, 
         write_json(def_path, definition)
     except OSError as err:
         raise refused(f"--out: cannot write into {out}: {err.strerror}") from None
-
-
-def _run(
-    base: Scenario,
-    configs: list[dict[str, Any]],
-    seeds: range,
-    out: Path,
-    *,
-    workers: int,
-    dask: str | None,
-    keep_logs: bool,
-    stop: Callable[[], bool],
-    progress: Callable[[int, int], None],
-) -> SweepResult:
-    """The tasks the journal lacks, each row journaled as it arrives; then ``runs.csv`` and the aggregates."""
-    journal_path = out / "runs.jsonl"
-    order = {sweep.task_id(c, s): i for i, (c, s) in enumerate((c, s) for c in configs for s in seeds)}
-    rows = [r for r in sweep.Journal.read(journal_path) if r.get("task") in order]
-    finished = {r["task"] for r in rows}
-    tasks = [(c, s) for c in configs for s in seeds if sweep.task_id(c, s) not in finished]
-    total = len(order)
-    progress(total - len(tasks), total)
-    journal = sweep.Journal(journal_path)
-
-    def on_row(row: dict[str, Any]) -> None:
-        journal.append(row)
-        rows.append(row)
-        progress(len(rows), total)
-
-    error = None
-    try:
-        logs = str(out / "logs") if keep_logs else None
-        complete = sweep.execute(tasks, base, workers=workers, dask=dask, log_dir=logs, on_row=on_row, stop=stop)
-    except OSError as err:
-        error, complete = f"--dask: cannot reach {dask}: {err}", False
-    finally:
-        journal.close()
-    rows.sort(key=lambda r: order[r["task"]])
-    sweep.write_table(out / "runs.csv", rows)
-    table = sweep.aggregate(rows, configs)
-    sweep.write_aggregate(out, table)
-    return SweepResult(out, rows, table, total, complete, error)
