@@ -23,6 +23,7 @@ from ..model.readout import extend_state, unwrap
 from ..model.safety import Spheres
 from ..model.state import N_XBAR, PSI, XBAR_OF_X, ZETA, ZETA_DOT, goal_state
 from .estimator import ChainKalman
+from .obstacles import ObstacleForecast
 from .protocol import Observation
 
 Planner = Callable[[Observation], Plan]
@@ -55,6 +56,9 @@ class _Loop:
         self.v = np.zeros(4)
         #: Stages of the planner's plans (the horizon; 1 for a controller without one).
         self.N = stages
+        #: The moving obstacles' forecast (vtol_mj.control.obstacles), set where some obstacle moves; None: static.
+        self.forecast: ObstacleForecast | None = None
+        self._still = np.zeros((obstacles.count, 3))
 
     def read(self, x: np.ndarray) -> np.ndarray:
         """``xbar`` from the plant state ``x`` (yaw unwrapped near the last one) and the controller's
@@ -65,15 +69,25 @@ class _Loop:
     def observe(self, xb: np.ndarray, t: float, z: np.ndarray | None = None) -> Observation:
         """What a planner is given at a sample, from the measured ``xb`` (:meth:`measured`): the
         measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles."""
+        positions, velocities, obstacles, constrained = self._obstacles_at(t)
         return Observation(
             t=t,
             x=xb[XBAR_OF_X],
             z=self.dfl.Phi(xb) if z is None else z,
             z_ref=self.z_ref,
             goal=self.goal,
-            obstacles=self.obstacles,
-            constrained=self.problem.spheres,
+            obstacles=obstacles,
+            constrained=constrained,
+            obstacle_positions=positions,
+            obstacle_velocities=velocities,
         )
+
+    def _obstacles_at(self, t: float) -> tuple[np.ndarray, np.ndarray, Spheres, Spheres]:
+        """Observed centres (o, 3), velocities (o, 3), the real and the constrained spheres at ``t``: static ones as
+        they are; with a moving obstacle, stage-wise over the horizon (:class:`ObstacleForecast`)."""
+        if self.forecast is None:
+            return self.obstacles.centers, self._still, self.obstacles, self.problem.spheres
+        return self.forecast.observe(t)
 
     def measured(self, x_measured: np.ndarray) -> np.ndarray:
         """``xbar`` of a measured plant state (yaw unwrapped, the controller's thrust states), a new array."""

@@ -82,7 +82,16 @@ class Observation:
         The goal position [m].
     obstacles, constrained : Spheres
         The real obstacles, and the same enlarged by the vehicle's bounding radius (what a
-        constraint must keep the centre of mass out of).
+        constraint must keep the centre of mass out of). Static obstacles: centres (o, 3), radii (o,).
+        When some obstacle moves, stage-wise: centres (N+1, o, 3) and radii (N+1, o), stage ``k`` the
+        forecast at ``t + k * delta`` (``context.problem``'s horizon and sample time) by
+        ``controller.obstacle_model`` (:mod:`vtol_mj.control.obstacles`: the scenario's trajectory, ``known``,
+        or the observed centres moved on at the estimated velocity, ``constant-velocity``).
+    obstacle_positions : ndarray (o, 3)
+        The obstacles' centres observed at ``t`` [m] (static ones: their centres).
+    obstacle_velocities : ndarray (o, 3)
+        Their velocities [m/s]: the true ones (``known``) or estimated from the centres observed at the
+        last samples (``constant-velocity``); zero for static obstacles.
     """
 
     t: float
@@ -92,6 +101,8 @@ class Observation:
     goal: np.ndarray
     obstacles: Spheres
     constrained: Spheres
+    obstacle_positions: np.ndarray | None = None
+    obstacle_velocities: np.ndarray | None = None
 
 
 @runtime_checkable

@@ -7,8 +7,10 @@ topic                  schema                     rate and content
 =====================  =========================  ==========================================
 ``/vehicle/pose``      ``foxglove.PoseInFrame``   every physics step: the vehicle body's frame
                                                   (origin and attitude; :data:`POSE_METADATA`)
-``/scene/obstacles``   ``foxglove.SceneUpdate``   once at t = 0: spheres (real and
-                                                  constrained radius), start and goal
+``/scene/obstacles``   ``foxglove.SceneUpdate``   at t = 0: spheres (real and
+                                                  constrained radius), start and goal; with a
+                                                  moving obstacle, again at every MPC sample
+                                                  (the spheres where they are then)
 ``/mpc/plan``          ``foxglove.SceneUpdate``   every MPC sample: the predicted path
 ``/vtol/control``      ``vtol_mj.ControlSample``  every MPC sample: the full controller record
                        (JSON Schema)              and the sample's physics steps (controls,
@@ -40,6 +42,35 @@ from typing import Any
 import numpy as np
 
 from ..sim.trace import FALLBACK_KINDS, REJECTIONS
+
+
+def obstacle_motion(begin: dict[str, Any]):
+    """The obstacles' motions of a begin record (:class:`vtol_mj.model.motion.Obstacles`), from its
+    ``obstacle_motions`` (one ``{times, points, velocity}`` per obstacle, written only when one moves), or None
+    (every obstacle static: a log before moving obstacles, or a static scene)."""
+    motions = begin.get("obstacle_motions")
+    if not motions:
+        return None
+    from ..model.motion import Motion, Obstacles
+
+    return Obstacles(
+        tuple(Motion(np.asarray(m["times"], float).reshape(-1), np.asarray(m["points"], float).reshape(-1, 3),
+                     np.asarray(m["velocity"], float).reshape(3)) for m in motions),
+        np.asarray(begin["obstacle_radii"], dtype=float),
+    )  # fmt: skip
+
+
+def obstacle_positions(begin: dict[str, Any], steps: int) -> np.ndarray:
+    """Every obstacle's centre after each of the first ``steps`` physics steps (steps, o, 3), from the begin record
+    (its motions, or its static centres): what the plant moved them to, the same function of the same times
+    (MuJoCo's clock, ``t += timestep`` step by step: the log's nanosecond stamps would round them)."""
+    centres = np.asarray(begin["obstacle_centers"], dtype=float).reshape(-1, 3)
+    motion = obstacle_motion(begin)
+    if motion is None:
+        return np.broadcast_to(centres, (steps, *centres.shape)).copy()
+    times = np.cumsum(np.full(steps, float(begin["timestep"])))
+    return motion.centres(times).reshape(steps, -1, 3)
+
 
 POSE, OBSTACLES, PLAN, CONTROL, RUN = "/vehicle/pose", "/scene/obstacles", "/mpc/plan", "/vtol/control", "/vtol/run"
 FRAME = "world"

@@ -28,7 +28,7 @@ import orjson
 
 from ..control.options import TIME_BUDGET
 from ..sim.trace import Trace
-from .channels import CONTROL, FIELDS, FLOATS, OBSTACLES, PLAN, POSE, RUN
+from .channels import CONTROL, FIELDS, FLOATS, OBSTACLES, PLAN, POSE, RUN, obstacle_motion, obstacle_positions
 
 if TYPE_CHECKING:
     from ..sim.metrics import Summary
@@ -255,6 +255,19 @@ def _begin(ev: dict) -> dict[str, Any]:
     for name, (shape, optional) in BEGIN_NUMBERS.items():
         if not (optional and name not in ev):
             _floats(ev.get(name), name, tuple(sizes[n] if isinstance(n, str) else n for n in shape), finite=True)
+    if "obstacle_motions" in ev:  # moving obstacles (logs before them have none)
+        motions = ev["obstacle_motions"]
+        if not isinstance(motions, list) or len(motions) != o:
+            raise _Bad(f"obstacle_motions: not a list of {o} motions")
+        for i, m in enumerate(motions):
+            if not isinstance(m, dict):
+                raise _Bad(f"obstacle_motions.{i}: not an object")
+            times = _floats(m.get("times"), f"obstacle_motions.{i}.times", (None,), finite=True)
+            _floats(m.get("points"), f"obstacle_motions.{i}.points", (len(times), 3), finite=True)
+            _floats(m.get("velocity"), f"obstacle_motions.{i}.velocity", (3,), finite=True)
+            if len(times) == 0 or np.any(np.diff(times) <= 0):
+                raise _Bad(f"obstacle_motions.{i}.times: not strictly increasing")
+        obstacle_motion(ev)
     samples, substeps = _typed(ev, "samples", int), _typed(ev, "substeps", int)
     if samples < 0 or substeps < 1 or samples * substeps >= MAX_STEPS:
         raise _Bad(f"samples x substeps: not a count of physics steps (at most {MAX_STEPS - 1})")
@@ -452,8 +465,9 @@ class _Reading:
             got = f"{len(poses)} poses for {m} physics steps" if len(poses) < m else f"{self.n_plans} plans"
             raise refused(f"{got} of {n} control records: the log's channels disagree")
         plans = np.frombuffer(self.plans, dtype=float).reshape(self.n_plans, self.plan_points, 3)
-        trace = columns.trace(np.frombuffer(self.t_phys, dtype=float), poses, plans, begin["start_pose"],
-                              begin.get("com", (0.0, 0.0, 0.0)))  # fmt: skip
+        t_phys = np.frombuffer(self.t_phys, dtype=float)
+        trace = columns.trace(t_phys, poses, plans, begin["start_pose"], begin.get("com", (0.0, 0.0, 0.0)),
+                              obstacle_positions(begin, m))  # fmt: skip
         return RunLog(sc, begin, self.end, trace, meta, self.counts, damage, bool(damage) and self.in_data)
 
 
@@ -534,10 +548,12 @@ class Columns:
         self.contacts.frombytes(np.asarray(record["physics_contacts"], dtype=np.int64).tobytes())
         self.n += 1
 
-    def trace(self, t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray, start_pose, com) -> Trace:
+    def trace(
+        self, t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray, start_pose, com, obstacles: np.ndarray
+    ) -> Trace:
         """The :class:`Trace` of the records added, with the physics steps' times and poses (as many as
-        the records' controls, or more: the rest is dropped) and the planned paths (n, N+1, 3; none: a
-        one-point path at the origin)."""
+        the records' controls, or more: the rest is dropped), the planned paths (n, N+1, 3; none: a
+        one-point path at the origin) and the obstacles' centres at the steps (m, o, 3)."""
         n, m = self.n, len(self.contacts)
 
         def column(name: str, width) -> np.ndarray:
@@ -562,6 +578,7 @@ class Columns:
             pose=np.array(poses[:m], dtype=float).reshape(m, 7),
             ctrl=np.array(self.ctrl).reshape(m, self.nu),
             contacts=np.array(self.contacts, dtype=int),
+            obstacle_position=np.asarray(obstacles, dtype=float)[:m].reshape(m, self.o, 3),
             start_pose=np.array(start_pose, dtype=float),
             com=np.array(com, dtype=float),
         )
@@ -574,7 +591,9 @@ def trace_of_records(
     columns = Columns(len(begin["obstacle_radii"]), len(begin["ctrl_range"]))
     for record in records:
         columns.add(record)
-    return columns.trace(t_phys, poses, plans, begin["start_pose"], begin.get("com", (0.0, 0.0, 0.0)))
+    m = len(columns.contacts)
+    return columns.trace(t_phys, poses, plans, begin["start_pose"], begin.get("com", (0.0, 0.0, 0.0)),
+                         obstacle_positions(begin, m))  # fmt: skip
 
 
 def summary_from_log(log: RunLog) -> Summary:
@@ -585,7 +604,7 @@ def summary_from_log(log: RunLog) -> Summary:
     from ..sim.metrics import summarize
     from ..sim.plant import Plant
 
-    plant = Plant(scene_for(log.scenario))
+    plant = Plant(scene_for(log.scenario), log.scenario.motion)
     if plant.m.nu != log.trace.ctrl.shape[1]:
         raise LogError(f"the log has {log.trace.ctrl.shape[1]} controls per physics step, its vehicle {plant.m.nu}")
     end = log.end or {}  # a killed run's writer ends the log with a reason only

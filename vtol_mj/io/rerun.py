@@ -11,6 +11,7 @@ import numpy as np
 
 from ..sim.trace import Trace
 from .blueprint import Curve, Plot, blueprint
+from .channels import obstacle_motion
 
 #: Colour of the vehicle's collision geometry.
 VEHICLE_RGBA = [64, 77, 89, 230]
@@ -79,10 +80,10 @@ def rotation_matrix(q) -> np.ndarray:
 TIMING_COLORS = {"solve_ms": [31, 119, 180], "step_ms": [255, 127, 14], "sample_period_ms": [214, 39, 40]}
 
 
-def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.ndarray) -> list[list[Plot]]:
+def plots(begin: dict[str, Any], trace: Trace, radii: np.ndarray) -> list[list[Plot]]:
     """The time series of a run, in the blueprint's rows: clearance per obstacle (centre at every
-    physics step, geometric at the samples); the wrench MuJoCo applies (thrust, torque); safety margin
-    and slack per obstacle; solve and step time with the sample period."""
+    physics step, against where the obstacle is then; geometric at the samples); the wrench MuJoCo applies
+    (thrust, torque); safety margin and slack per obstacle; solve and step time with the sample period."""
     b, tr = begin, trace
     phys, samples = tr.t_physics, tr.t
     com = tr.com_position
@@ -90,7 +91,7 @@ def plots(begin: dict[str, Any], trace: Trace, centers: np.ndarray, radii: np.nd
     for j in range(len(radii)):
         clearance += [
             Curve(f"clearance/center/obstacle_{j}", f"centre, obstacle {j}", phys,
-                  np.linalg.norm(com - centers[j], axis=1) - radii[j]),
+                  np.linalg.norm(com - tr.obstacle_position[:, j], axis=1) - radii[j]),
             Curve(f"clearance/geometric/obstacle_{j}", f"geometric, obstacle {j}", samples,
                   tr.geometric_clearance[:, j]),
         ]  # fmt: skip
@@ -138,17 +139,9 @@ class RrdFile:
             np.array(b[k], dtype=float).reshape(-1, *s)
             for k, s in (("obstacle_centers", (3,)), ("obstacle_radii", ()), ("constrained_radii", ()))
         )
-        if len(self.radii):
-            rec.log(
-                "world/obstacles",
-                rr.Ellipsoids3D(centers=self.centers, radii=self.radii, colors=[217, 77, 51, 220], fill_mode="solid"),
-                static=True,
-            )
-            rec.log(
-                "world/obstacles_constrained",
-                rr.Ellipsoids3D(centers=self.centers, radii=inflated, colors=[217, 77, 51, 90]),
-                static=True,
-            )
+        self.motion, self.inflated = obstacle_motion(b), inflated
+        if len(self.radii) and self.motion is None:  # moving spheres are logged at every sample (finish)
+            self._spheres(self.centers, static=True)
         rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
         rec.log(
             "world/start",
@@ -157,13 +150,23 @@ class RrdFile:
         )
         self.shapes = log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))
 
+    def _spheres(self, centers: np.ndarray, static: bool = False) -> None:
+        """The obstacles and their constrained spheres at ``centers`` (o, 3)."""
+        import rerun as rr
+
+        rec = self.rec
+        solid = rr.Ellipsoids3D(centers=centers, radii=self.radii, colors=[217, 77, 51, 220], fill_mode="solid")
+        rec.log("world/obstacles", solid, static=static)
+        constrained = rr.Ellipsoids3D(centers=centers, radii=self.inflated, colors=[217, 77, 51, 90])
+        rec.log("world/obstacles_constrained", constrained, static=static)
+
     def finish(self, trace: Trace) -> None:
         """Log the trace as columns under the blueprint fitted to it, close the recording and move it
         into place."""
         import rerun as rr
 
         rec, tr = self.rec, trace
-        rows = plots(self.begin, tr, self.centers, self.radii)
+        rows = plots(self.begin, tr, self.radii)
         tracked = self.shapes[0] if self.shapes else "/world/vehicle"
         rec.save(self.tmp, default_blueprint=blueprint(self.begin, rows, tr.xbar[:, :3], tracked))
         poses = np.vstack([tr.start_pose, tr.pose])
@@ -174,6 +177,10 @@ class RrdFile:
             columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]),
         )
         n = len(tr.t)
+        if self.motion is not None:  # the spheres where they are at each sample
+            for t in tr.t:
+                rec.set_time("sim_time", duration=float(t))
+                self._spheres(self.motion.centres(float(t)))
         if n:
             samples = [rr.TimeColumn("sim_time", duration=tr.t)]
             rec.send_columns(

@@ -38,6 +38,7 @@ from .channels import (
     RUN,
     RUN_SCHEMA,
     git_commit,
+    obstacle_motion,
     plain,
     to_ns,
     tolist,
@@ -96,7 +97,9 @@ class _McapFile:
         for name, data in meta.items():
             self.w.add_metadata(name, data)
         self._json(RUN, 0.0, {"event": "begin", **begin["event"]})
-        self._obstacles(begin["event"])
+        self._motion = obstacle_motion(begin["event"])
+        self._begin = begin["event"]
+        self._obstacles(begin["event"], np.asarray(begin["event"]["obstacle_centers"], dtype=float).reshape(-1, 3), 0.0)
 
     def _add(self, topic: str, t: float, data: bytes) -> None:
         ns = to_ns(t)
@@ -107,10 +110,14 @@ class _McapFile:
         self._add(topic, t, orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY, default=tolist))
         return record
 
-    def _obstacles(self, ev: dict) -> None:
+    def _obstacles(self, ev: dict, centres: np.ndarray, t: float) -> None:
+        """The scene at ``t``: the spheres at ``centres`` (o, 3), the start and the goal (the same entity id: a
+        later update replaces it)."""
         msg = self._SceneUpdate()
         ent = msg.entities.add(id="obstacles", frame_id=FRAME)
-        for c, r, rc in zip(ev["obstacle_centers"], ev["obstacle_radii"], ev["constrained_radii"]):
+        if t > 0:  # (the first, at t = 0, as before moving obstacles)
+            ent.timestamp.seconds, ent.timestamp.nanos = divmod(to_ns(t), 1_000_000_000)
+        for c, r, rc in zip(centres.tolist(), ev["obstacle_radii"], ev["constrained_radii"]):
             for radius, alpha in ((r, 0.8), (rc, 0.15)):
                 s = ent.spheres.add()
                 s.pose.position.x, s.pose.position.y, s.pose.position.z = c
@@ -123,7 +130,7 @@ class _McapFile:
             s.pose.orientation.w = 1.0
             s.size.x = s.size.y = s.size.z = 0.15
             s.color.r, s.color.g, s.color.b, s.color.a = r, g, b, 1.0
-        self._add(OBSTACLES, 0.0, msg.SerializeToString())
+        self._add(OBSTACLES, t, msg.SerializeToString())
 
     def sample(self, rec: dict) -> dict:
         m = self._pose_msg
@@ -141,6 +148,8 @@ class _McapFile:
             line.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
         plan.entities[0].timestamp.seconds, plan.entities[0].timestamp.nanos = divmod(to_ns(rec["t"]), 1_000_000_000)
         self._add(PLAN, rec["t"], plan.SerializeToString())
+        if self._motion is not None and rec["t"] > 0:  # the spheres where they are at the sample (t = 0: logged)
+            self._obstacles(self._begin, self._motion.centres(float(rec["t"])), float(rec["t"]))
         return self._json(CONTROL, rec["t"], rec)
 
     def end(self, t: float, record: dict) -> None:
@@ -335,6 +344,10 @@ class McapRecorder(Recorder):
             "substeps": info["substeps"],
             "timestep": sc.physics.timestep,
         }
+        if sc.moving:  # the obstacles' motions: each step's centre is this function of its time (io.channels)
+            event["obstacle_motions"] = [
+                {"times": m.times, "points": m.points, "velocity": m.velocity} for m in sc.motion.motions
+            ]
         meta = {  # the writer adds "versions" and the git commit (same environment, off the run's core)
             "scenario": {"name": sc.name, "text": sc.source_text, "dir": sc.source_dir},
             "config": {"json": json.dumps(sc.config())},

@@ -28,7 +28,10 @@ class WaypointLqr:
         p, goal = obs.z[[0, 4, 8]], obs.goal
         way = goal - p
         length = np.linalg.norm(way)
-        for c, r in zip(obs.constrained.centers, obs.constrained.radii):
+        centers, radii = obs.constrained.centers, obs.constrained.radii
+        if centers.ndim == 3:  # moving obstacles: stage-wise (N+1, o, 3); stage 0 is now
+            centers, radii = centers[0], radii[0]
+        for c, r in zip(centers, radii):
             s = np.dot(c - p, way) / max(length**2, 1e-12)  # where c projects onto the way, 0..1
             if 0.0 < s < 1.0 and np.linalg.norm(p + s * way - c) < r + MARGIN:
                 side = np.cross([0.0, 0.0, 1.0], way)  # pass anticlockwise, seen from above

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..control.cascade import Cascade, Direct
 from ..control.estimator import ChainKalman
+from ..control.obstacles import ObstacleForecast
 from ..control.registry import controller_for
 from ..model.dfl import DFL
 from ..model.envelope import Agility, agility
@@ -57,6 +58,8 @@ def scene_for(sc: Scenario) -> Scene:
     p = sc.physics
     args: dict[str, Any] = dict(timestep=p.timestep, floor_height=p.floor_height, motor_tau=sc.disturbance.motor_tau,
                 density=p.density, viscosity=p.viscosity)  # fmt: skip
+    if sc.moving:
+        args["moving"] = tuple(bool(m) for m in sc.motion.moving)
     if sc.vehicle.mjcf is not None:
         return compose(vehicle_file(sc), sc.spheres, **args)
     key = (sc.vehicle.preset or "paper", sc.spheres.centers.tobytes(), sc.spheres.radii.tobytes(), *args.items())
@@ -140,7 +143,7 @@ def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
     a user's controller module beside the scenario (:func:`vtol_mj.control.registry.trusted`)."""
     scene = scene_for(sc)
     vehicle = scene.vehicle
-    plant = Plant(scene)
+    plant = Plant(scene, sc.motion)
     dist = sc.disturbance
     plant.scale_inertia(1.0 + dist.mass_error_percent / 100.0, 1.0 + dist.inertia_error_percent / 100.0)
     inflation, constrained = constrained_spheres(sc, scene)
@@ -168,5 +171,9 @@ def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
     if sc.estimator.kind != "none" and not isinstance(controller, Cascade):
         raise ScenarioError(f"estimator.kind: {sc.estimator.kind!r} filters z for the cascade; "
                             f"controller.solver {sc.controller.solver!r} reads the measured state")  # fmt: skip
+    if sc.moving:
+        controller.forecast = ObstacleForecast(
+            sc.motion, problem.spheres.radii, problem.delta, problem.horizon, sc.controller.obstacle_model
+        )
     plant.reset(np.array(sc.start.position), sc.start.yaw, vehicle.hover_ctrl)
     return Setup(sc, vehicle, scene, plant, inflation, problem, controller)

@@ -3,7 +3,9 @@
 For each of the sample's physics steps: the controller's physics-rate law (the cascade's
 :meth:`~vtol_mj.model.dfl.DFL.step`: the pose read into ``xbar``, the guard, the DFL law at the
 step's midpoint and the thrust integrator; or a direct controller's held command), MuJoCo's
-step, and the time, pose, controls and vehicle-obstacle contacts recorded into the trace.
+step, and the time, pose, controls and vehicle-obstacle contacts recorded into the trace. Moving
+obstacles (mocap bodies) are put where their motion has them at each step's start time before it is
+taken (:func:`obstacle_steps`), and their centres at the step's end, the recorded pose's time, go into the trace.
 
 :class:`CompiledSubsteps` runs the cascade's loop as C: ``inner_loop.c`` around CasADi's C of
 that same law, in one translation unit built once into the cache of
@@ -55,6 +57,17 @@ def loop_defines() -> str:
     return "".join(f"#define {name} {int(value)}\n" for name, value in values.items())
 
 
+def obstacle_steps(plant: Plant, trace: Trace, i0: int, n: int, h: float) -> np.ndarray | None:
+    """For steps ``i0 .. i0 + n - 1`` from the plant's time: the ``mocap_pos`` rows (n, n_mocap * 3) at each
+    step's start, and ``trace.obstacle_position`` filled at each step's end; None when no obstacle moves."""
+    if plant.motion is None:
+        return None
+    times = np.cumsum(np.r_[plant.time, np.full(n, h)])  # MuJoCo's clock, t += h step by step (io.channels too)
+    centres = plant.obstacle_centres(times)
+    trace.obstacle_position[i0 : i0 + n] = centres[1:]
+    return plant.mocap_positions(centres[:-1])
+
+
 class PythonSubsteps:
     """The inner loop in Python, for any controller with ``actuation(pose, qvel, h)``.
 
@@ -70,6 +83,7 @@ class PythonSubsteps:
         A step that raises a MuJoCo warning ends the call before it is recorded (fewer steps done)."""
         plant, tr, law = self.plant, self.trace, 0.0
         warned = plant.warning_count()
+        mocap = obstacle_steps(plant, tr, i0, n, h)
         for j in range(n):
             t0 = time.perf_counter()
             try:
@@ -80,6 +94,8 @@ class PythonSubsteps:
             i = i0 + j
             plant.actuate(u)
             tr.ctrl[i] = u  # before the step, as the compiled loop: a step MuJoCo warns about keeps its controls
+            if mocap is not None:
+                plant.d.mocap_pos.flat[:] = mocap[j]
             plant.step()
             if plant.warning_count() != warned:
                 return j, law, None
@@ -152,6 +168,7 @@ class CompiledSubsteps:
     def __call__(self, i0: int, n: int, h: float) -> tuple[int, float, str | None]:
         c = self.controller
         self._law.value = 0.0
+        mocap = obstacle_steps(self.plant, self.trace, i0, n, h)
         done = self._fn(
             *self._fixed,
             ctypes.c_int(n),
@@ -160,6 +177,8 @@ class CompiledSubsteps:
             _ptr(c.xbar),
             *self._buffers,
             *(ctypes.c_void_p(base + i0 * stride) for base, stride in self._outputs),
+            ctypes.c_void_p(None) if mocap is None else _ptr(mocap),
+            ctypes.c_int(0 if mocap is None else self.plant.m.nmocap),
             ctypes.byref(self._law),
         )
         if done < 0:

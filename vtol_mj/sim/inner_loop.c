@@ -27,11 +27,12 @@ static int warnings(const mjData* d) {
    states and unwrapped yaw kept across calls). geom_kind: 1 vehicle, 2 obstacle, else 0.
    Returns the number of steps done (fewer than n if step j raised a MuJoCo warning: j, that step
    not recorded, since MuJoCo may have reset the state), or -(j + 1) if Abar is singular before
-   step j (not taken; xbar then holds the state read, for the error message). */
+   step j (not taken; xbar then holds the state read, for the error message). mocap_in (n rows of
+   nmocap * 3, or NULL when nmocap is 0): the moving obstacles' mocap_pos for each step, written before it. */
 int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, double h, const double* v,
                   double* xbar, const unsigned char* geom_kind, double* w, long long* iw, double* t_out,
                   double* pose_out, double* qvel_out, double* ctrl_out, long long* contacts_out,
-                  double* law_time) {
+                  const double* mocap_in, int nmocap, double* law_time) {
   double out[VTOL_CTRL + VTOL_MAX_NU], hh = h;
   if (nu > VTOL_MAX_NU) return 0;
   const casadi_real* arg[5] = {d->qpos + qa, d->qvel + va, xbar, v, &hh};
@@ -48,6 +49,7 @@ int vtol_substeps(const mjModel* m, mjData* d, int qa, int va, int nu, int n, do
     for (int i = 0; i < nu; i++) d->ctrl[i] = out[VTOL_CTRL + i];
     *law_time += now() - t0;
     for (int i = 0; i < nu; i++) ctrl_out[nu * j + i] = d->ctrl[i];
+    if (nmocap > 0) memcpy(d->mocap_pos, mocap_in + 3 * nmocap * j, 3 * nmocap * sizeof(double));
     mj_step(m, d);
     if (warnings(d) != warned) return j;
     t_out[j] = d->time;

@@ -18,6 +18,8 @@ import numpy as np
 
 from .. import __version__
 from ..model.envelope import agility
+from ..model.motion import certain_collision
+from ..model.state import P, V
 from .plant import Plant
 from .scenario import Scenario
 from .trace import FALLBACK_KINDS, REJECTIONS, Trace
@@ -93,6 +95,7 @@ class Summary:
     outcome: Outcome
     reason: str | None
     stop_reason: str | None
+    warnings: list[str]
     min_center_clearance: float | None
     min_geometric_clearance: float | None
     contacts: int
@@ -137,6 +140,31 @@ class Summary:
         return d
 
 
+def unavoidable(sc: Scenario, plant: Plant, trace: Trace, accel: float) -> list[str]:
+    """What no controller could have avoided: for each moving obstacle, the first sample from whose true state
+    (centre of mass, velocity) a collision with it was certain for any acceleration within ``accel`` [m/s^2] (the
+    norm of the MPC's derived bound, vtol_mj.model.envelope), the obstacle grown by the vehicle's hull radius
+    (:func:`vtol_mj.model.motion.certain_collision`); one line each, none for static obstacles."""
+    if plant.motion is None or not len(trace.t):
+        return []
+    moving = plant.motion.moving
+    radius = plant.motion.radii + plant.scene.core_radius
+    window = float(np.sqrt(2.0 * radius.max() / accel))  # beyond it the reachable ball outgrows the sphere
+    out = []
+    certain = np.array(
+        [certain_collision(x[P], x[V], t, plant.motion, radius, accel, window, plant.timestep)
+         for t, x in zip(trace.t, trace.xbar)]
+    ) & moving  # fmt: skip
+    for j in np.flatnonzero(certain.any(axis=0)):
+        k = int(np.argmax(certain[:, j]))
+        out.append(
+            f"obstacles.{j} (up to {plant.motion.motions[j].max_speed():.3g} m/s) made a collision certain from "
+            f"t = {trace.t[k]:.3f} s: no acceleration within the vehicle's derived agility ({accel:.3g} m/s^2) "
+            "avoids it"
+        )
+    return out
+
+
 def summarize(
     sc: Scenario,
     plant: Plant,
@@ -159,8 +187,11 @@ def summarize(
     time_to_goal = None  # first time within tolerance and staying there until the end
     if reason is None and len(trace.t_physics) and final_error <= sc.goal.tolerance:
         time_to_goal = float(times[outside[-1] + 1]) if len(outside) else 0.0
-    min_center = float(plant.center_clearance(positions).min()) if o else None
-    min_geom = float(plant.min_geometric_clearance(poses).min()) if o else None
+    centres = None  # static obstacles: the scene's centres
+    if plant.motion is not None:
+        centres = np.concatenate([plant.obstacle_centres(np.zeros(1)), trace.obstacle_position])
+    min_center = float(plant.center_clearance(positions, centres).min()) if o else None
+    min_geom = float(plant.min_geometric_clearance(poses, centres).min()) if o else None
     lo, hi = plant.ctrl_range().T
     outside = (trace.ctrl < lo) | (trace.ctrl > hi)
     saturated = int(np.count_nonzero(np.any(outside, axis=1)))
@@ -172,6 +203,7 @@ def summarize(
     limit[~np.isfinite(limit)] = np.nan  # an unlimited actuator has no fraction of a limit (None, not 0)
     fraction = np.abs(applied).max(axis=0) / limit if len(applied) else np.full(len(lo), np.nan)
     bounds = agility(vehicle, c.acc_max, c.snap_max, c.yaw_acc_max)
+    warnings = unavoidable(sc, plant, trace, float(np.linalg.norm(bounds.acc_max)))
     stop_reason = reason
     errors = [k for k, e in enumerate(trace.error) if e]
     if errors:
@@ -214,6 +246,7 @@ def summarize(
         outcome=outcome,
         reason=reason,
         stop_reason=stop_reason,
+        warnings=warnings,
         min_center_clearance=min_center,
         min_geometric_clearance=min_geom,
         contacts=contact_steps,

@@ -14,6 +14,7 @@ import math
 import mujoco
 import numpy as np
 
+from ..model.motion import Obstacles
 from ..model.readout import com_positions, pose_to_state
 from .scene import Scene
 
@@ -24,7 +25,7 @@ class Plant:
     Steps with raw ``mujoco.mj_step`` (the scene's RK4 integrator) for speed.
     """
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, motion: Obstacles | None = None):
         self.scene = scene
         self.m, self.d = scene.model, scene.data
         free = [j for j in range(self.m.njnt) if self.m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
@@ -47,6 +48,13 @@ class Plant:
         self._obstacle_index = {int(g): i for i, g in enumerate(scene.obstacle_geoms)}
         self._centers = scene.spheres.centers
         self._radii = scene.spheres.radii
+        #: The obstacles' motions when some move (None: all static, the scene's centres).
+        self.motion = motion if motion is not None and motion.moving.any() else None
+        #: The moving obstacles (indices) and their mocap bodies (in ``mocap_pos``).
+        self.moving = np.flatnonzero(scene.mocap >= 0) if self.motion is not None else np.zeros(0, dtype=int)
+        self._mocap = scene.mocap[self.moving] if self.motion is not None else np.zeros(0, dtype=int)
+        if self.motion is not None and not np.array_equal(np.flatnonzero(self.motion.moving), self.moving):
+            raise ValueError("the scene's mocap obstacles are not the moving ones")
 
     @property
     def time(self) -> float:
@@ -133,6 +141,25 @@ class Plant:
         """How many MuJoCo warnings were raised so far (all kinds): a step that raises one changes it."""
         return int(self._warnings.sum())
 
+    # -- moving obstacles --------------------------------------------------------------------------
+    def obstacle_centres(self, times: np.ndarray) -> np.ndarray:
+        """Every obstacle's centre at ``times`` (m,): (m, o, 3) (static ones: the scene's centres)."""
+        times = np.asarray(times, dtype=float)
+        if self.motion is None:
+            return np.broadcast_to(self._centers, (*times.shape, *self._centers.shape)).copy()
+        return self.motion.centres(times)
+
+    def mocap_positions(self, centres: np.ndarray) -> np.ndarray:
+        """The ``mocap_pos`` rows (m, n_mocap * 3) that put the moving obstacles at ``centres`` (m, o, 3), C order."""
+        out = np.zeros((len(centres), self.m.nmocap, 3))
+        out[:, self._mocap] = centres[:, self.moving]
+        return np.ascontiguousarray(out.reshape(len(centres), -1))
+
+    def place_obstacles(self, centres: np.ndarray, data: mujoco.MjData | None = None) -> None:
+        """Put the moving obstacles at ``centres`` (o, 3) in ``data`` (default: the running simulation)."""
+        if len(self._mocap):
+            (self.d if data is None else data).mocap_pos[self._mocap] = centres[self.moving]
+
     # -- safety measurements ---------------------------------------------------------------------
     def obstacle_contacts(self) -> int:
         """Number of active MuJoCo contacts between a vehicle geom and an obstacle."""
@@ -147,37 +174,45 @@ class Plant:
                 n += 1
         return n
 
-    def center_clearance(self, positions: np.ndarray) -> np.ndarray:
-        """``||p - c|| - r`` (..., n_obstacles) [m] for positions (..., 3), real radii."""
-        return np.linalg.norm(positions[..., None, :] - self._centers, axis=-1) - self._radii
+    def center_clearance(self, positions: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
+        """``||p - c|| - r`` (..., n_obstacles) [m] for positions (..., 3), real radii; ``centres`` (..., o, 3):
+        the obstacles' centres at each position's time (default: the scene's)."""
+        c = self._centers if centres is None else centres
+        return np.linalg.norm(positions[..., None, :] - c, axis=-1) - self._radii
 
-    def geometric_clearance(self, pose: np.ndarray, obstacle: int) -> float:
+    def geometric_clearance(self, pose: np.ndarray, obstacle: int, centres: np.ndarray | None = None) -> float:
         """Signed distance [m] between the nearest vehicle collision geom and an obstacle with the
         vehicle at the free-joint pose ``pose`` (7,: the body frame's origin and attitude, as
-        :meth:`pose` and the trace hold it), from MuJoCo's ``mj_geomDistance`` (negative: penetration).
+        :meth:`pose` and the trace hold it), from MuJoCo's ``mj_geomDistance`` (negative: penetration);
+        ``centres`` (o, 3): where the obstacles are at that pose's time (a moving one's mocap body is put
+        there; default: the scene's centres).
 
         Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
         any recorded physics step without touching the running simulation.
         """
         qa = self._free_qpos
         self._scratch.qpos[qa : qa + 7] = pose
+        if centres is not None:
+            self.place_obstacles(centres, self._scratch)
         mujoco.mj_kinematics(self.m, self._scratch)
         og = int(self.scene.obstacle_geoms[obstacle])
         return min(mujoco.mj_geomDistance(self.m, self._scratch, g, og, 1e3, None) for g in self._vehicle_geoms)
 
-    def min_geometric_clearance(self, poses: np.ndarray) -> np.ndarray:
-        """Exact minimum over the free-joint poses (m, 7) of the geometric clearance, per obstacle (n_obs,).
+    def min_geometric_clearance(self, poses: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
+        """Exact minimum over the free-joint poses (m, 7) of the geometric clearance, per obstacle (n_obs,);
+        ``centres`` (m, o, 3): the obstacles' centres at each pose's time (default: the scene's).
 
         No vehicle point is farther than the bounding radius ``R_b`` from the centre of mass,
         so ``centre clearance - R_b`` bounds the geometric clearance from below. Poses are
         visited in increasing order of that bound and the search stops once the bound exceeds
         the best exact value found: the result equals the minimum over every pose.
         """
-        lower = self.center_clearance(self.com_positions(poses)) - self.scene.bounding_radius
+        lower = self.center_clearance(self.com_positions(poses), centres) - self.scene.bounding_radius
         out = np.full(self.scene.spheres.count, np.inf)
         for j in range(len(out)):
             for i in np.argsort(lower[:, j], kind="stable"):
                 if lower[i, j] >= out[j]:
                     break
-                out[j] = min(out[j], self.geometric_clearance(poses[i], j))
+                at = None if centres is None else centres[i]
+                out[j] = min(out[j], self.geometric_clearance(poses[i], j, at))
         return out

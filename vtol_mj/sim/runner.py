@@ -65,16 +65,16 @@ def log_failure(recorder) -> str:
     return f"disk full ({error})" if any(s in error for s in DISK_FULL) else f"{LOG_STOPPED} ({error})"
 
 
-#: Bytes of trace per physics step (time, pose, four controls, contacts, velocity) and per sample
-#: (control-rate fields besides the plan), for :func:`check_memory`.
-STEP_BYTES, SAMPLE_BYTES = 8 * (1 + 7 + 4 + 1 + 6), 8 * 80
+#: Bytes of trace per physics step (time, pose, four controls, contacts, velocity; and per obstacle, its centre)
+#: and per sample (control-rate fields besides the plan), for :func:`check_memory`.
+STEP_BYTES, STEP_OBSTACLE_BYTES, SAMPLE_BYTES = 8 * (1 + 7 + 4 + 1 + 6), 8 * 3, 8 * 80
 
 
 def trace_bytes(sc: Scenario) -> int:
     """What a run's trace takes in memory [bytes], from its duration, sample and physics rates."""
     n = sc.samples
     per_sample = SAMPLE_BYTES + 8 * (sc.controller.horizon + 1) * 3 + 8 * 5 * sc.spheres.count
-    return n * (per_sample + sc.substeps * STEP_BYTES)
+    return n * (per_sample + sc.substeps * (STEP_BYTES + STEP_OBSTACLE_BYTES * sc.spheres.count))
 
 
 def check_memory(sc: Scenario) -> None:
@@ -178,7 +178,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     sc, plant, controller = setup.scenario, setup.plant, setup.controller
     dist = sc.disturbance
     h, sub, o = plant.timestep, sc.substeps, sc.spheres.count
-    tr = Trace.empty(n, n * sub, o, controller.N, start_pose, setup.vehicle.com, plant.m.nu)
+    tr = Trace.empty(n, n * sub, o, controller.N, start_pose, setup.vehicle.com, plant.m.nu, sc.spheres.centers)
     velocity = np.full((n * sub, 6), np.nan)  # qvel after each physics step, for a delayed read
     substeps = substeps_for(plant, controller, tr, velocity, compiled=compiled)
     delay = dist.sensing_delay_steps
@@ -210,8 +210,9 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             mpc_time = time.perf_counter() - t_step
             pose = plant.pose()
             tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, z, controller.v
-            tr.center_clearance[k] = plant.center_clearance(xb_true[:3])
-            tr.geometric_clearance[k] = [plant.geometric_clearance(pose, j) for j in range(o)]
+            at = None if plant.motion is None else plant.obstacle_centres(np.array([plant.time]))[0]
+            tr.center_clearance[k] = plant.center_clearance(xb_true[:3], at)
+            tr.geometric_clearance[k] = [plant.geometric_clearance(pose, j, at) for j in range(o)]
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
             tr.used_slack[k], tr.budget_cut[k], tr.fallback[k] = plan.used_slack, plan.budget_cut, plan.fallback

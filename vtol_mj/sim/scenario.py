@@ -34,6 +34,7 @@ from pydantic import (
 from ..control import registry
 from ..control.options import NLP_SOLVER, FastPath, Method, libraries, method_name
 from ..model.envelope import Agility
+from ..model.motion import Motion, Obstacles
 from ..model.problem import MpcSettings
 from ..model.safety import Spheres
 from .errors import ScenarioError
@@ -109,9 +110,55 @@ class Goal(Pose):
     tolerance: Positive = 0.05
 
 
+#: Most knots of an obstacle's ``path``.
+MAX_PATH = 10_000
+#: A path knot ``[t, x, y, z]``: a finite time [s] and a position within :data:`ARENA`.
+Knot = Annotated[tuple[FiniteFloat, Coordinate, Coordinate, Coordinate], Field()]
+
+
 class Obstacle(_Section):
-    center: Vec3
+    """A sphere: static at ``center``; moving at a constant ``velocity`` [m/s] from ``center`` at t = 0; or along a
+    ``path`` of knots ``[t, x, y, z]`` (times strictly increasing, any sign; piecewise linear, held at its ends:
+    at its first point before the first time, at its last after the last time; one point: static there), given
+    instead of ``center`` (vtol_mj.model.motion; README: moving obstacles)."""
+
+    center: Vec3 | None = None
     radius: Radius
+    velocity: Vec3 | None = None
+    path: Annotated[list[Knot], Field(min_length=1, max_length=MAX_PATH)] | None = None
+
+    @model_validator(mode="after")
+    def _one_motion(self):
+        if self.path is not None:
+            if self.center is not None or self.velocity is not None:
+                raise ValueError("give center (and optionally velocity) or path, not both: a path gives the centre")
+            times = [k[0] for k in self.path]
+            bad = next((i for i in range(1, len(times)) if not times[i] > times[i - 1]), None)
+            if bad is not None:
+                raise ValueError(
+                    f"path times must increase strictly: knot {bad} at t = {times[bad]:g} s follows "
+                    f"t = {times[bad - 1]:g} s"
+                )
+        elif self.center is None:
+            raise ValueError("give center (and optionally velocity) or path")
+        return self
+
+    @property
+    def motion(self) -> Motion:
+        """Its centre over time (vtol_mj.model.motion.Motion)."""
+        if self.path is not None:
+            return Motion.path(self.path)
+        assert self.center is not None
+        if self.velocity is not None:
+            return Motion.constant_velocity(self.center, self.velocity)
+        return Motion.static(self.center)
+
+    @property
+    def start(self) -> tuple[float, float, float]:
+        """The centre at t = 0."""
+        if self.center is not None:
+            return self.center
+        return tuple(float(x) for x in self.motion.centre(0.0))  # type: ignore[return-value]
 
 
 #: The MPC's defaults (one set: the scenario's fields below take theirs from it).
@@ -153,6 +200,10 @@ class Controller(_Section):
     #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]);
     #: at most 1e3, so that the growth stays within the arena.
     noise_margin: Annotated[float, Strict(), Field(ge=0, le=1e3, allow_inf_nan=False)] = 0.0
+    #: What the controller knows of a moving obstacle's motion (vtol_mj.control.obstacles; README: moving
+    #: obstacles): ``known``, the scenario's trajectory over the horizon; ``constant-velocity``, the observed
+    #: centres moved on at the velocity estimated from the centres observed at the last samples.
+    obstacle_model: Literal["known", "constant-velocity"] = "known"
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. Default: the vehicle's
     #: bounding radius less its hull's (vtol_mj.sim.build.max_slack_for; README: the slack rule).
@@ -301,8 +352,21 @@ class Scenario(_Section):
             if any(not a <= p <= b for p, a, b in zip(pose.position, lo, hi)):
                 raise ValueError(f"{label}.position lies outside controller.position_min/position_max ({lo}, {hi})")
             for i, ob in enumerate(self.obstacles):
-                if math.dist(pose.position, ob.center) <= ob.radius:
-                    raise ValueError(f"{label}.position lies inside obstacles.{i}")
+                if math.dist(pose.position, ob.start) <= ob.radius:
+                    at = " at t = 0" if ob.motion.moving else ""
+                    raise ValueError(f"{label}.position lies inside obstacles.{i}{at}")
+        for i, ob in enumerate(self.obstacles):
+            motion = ob.motion
+            if not motion.moving:
+                continue
+            end = motion.centre(self.duration)
+            if ob.velocity is not None and np.abs(end).max() > ARENA:
+                raise ValueError(
+                    f"obstacles.{i}.velocity: the obstacle leaves the arena (|coordinate| <= {ARENA:g} m) "
+                    f"before duration ({self.duration:g} s)"
+                )
+            if math.dist(self.goal.position, end) <= ob.radius:
+                raise ValueError(f"goal.position lies inside obstacles.{i} at the run's end (t = {self.duration:g} s)")
         try:
             registry.check(self.controller.solver, self.source_dir or None)
         except ValueError as err:
@@ -311,11 +375,21 @@ class Scenario(_Section):
 
     @property
     def spheres(self) -> Spheres:
-        """The real obstacles as arrays."""
+        """The real obstacles as arrays (a moving one's centre at t = 0)."""
         return Spheres(
-            np.array([o.center for o in self.obstacles], dtype=float).reshape(-1, 3),
+            np.array([o.start for o in self.obstacles], dtype=float).reshape(-1, 3),
             np.array([o.radius for o in self.obstacles], dtype=float),
         )
+
+    @property
+    def motion(self) -> Obstacles:
+        """The real obstacles' motions (vtol_mj.model.motion.Obstacles)."""
+        return Obstacles(tuple(o.motion for o in self.obstacles), self.spheres.radii)
+
+    @property
+    def moving(self) -> bool:
+        """Whether any obstacle moves."""
+        return any(o.motion.moving for o in self.obstacles)
 
     @property
     def samples(self) -> int:

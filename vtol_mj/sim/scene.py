@@ -57,6 +57,8 @@ class Scene:
     core_radius: float  # radius about the CoM enclosing the collision geom nearest the CoM (the hull) [m]
     physics_settings: dict[str, Any] = field(default_factory=dict)  # what MuJoCo runs with, and who set it
     shapes: list[dict[str, Any]] = field(default_factory=list)  # the collision geoms in the body frame (drawing)
+    #: Per obstacle, the index of its mocap body in ``mocap_pos`` (a moving obstacle), -1 for a static one.
+    mocap: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
 #: A body's pose attributes in MJCF (its position and the five ways to give its orientation).
@@ -120,8 +122,12 @@ def compose(
     motor_tau: float = 0.0,
     density: float | None = None,
     viscosity: float | None = None,
+    moving: tuple[bool, ...] = (),
 ) -> Scene:
     """Arena + vehicle + sphere obstacles, compiled, and the vehicle identified.
+
+    An obstacle ``moving[i]`` (default: none) is a mocap body at its centre carrying its sphere geom: the plant
+    moves it (``mocap_pos``) at every physics step; a static one is a geom of the world body.
 
     Uses MuJoCo's RK4 integrator at ``timestep`` and gravity ``-GRAVITY e3``. ``motor_tau > 0``
     makes every actuator a first-order filter of its control (MJCF ``dyntype="filter"``). Raises
@@ -152,13 +158,17 @@ def compose(
         arena.worldbody.add(
             "geom", name="floor", type="plane", size=[0, 0, 0.05], pos=[0, 0, floor_height], rgba=[0.8, 0.8, 0.8, 1]
         )
+    moves = tuple(moving) + (False,) * (spheres.count - len(moving))
     for i, (c, r) in enumerate(zip(spheres.centers, spheres.radii)):
-        arena.worldbody.add(
+        parent, at = arena.worldbody, list(c)
+        if moves[i]:
+            parent, at = arena.worldbody.add("body", name=f"obstacle_{i}", mocap=True, pos=list(c)), [0.0, 0.0, 0.0]
+        parent.add(
             "geom",
             name=f"obstacle_{i}",
             type="sphere",
             size=[r],
-            pos=list(c),
+            pos=at,
             rgba=[0.85, 0.3, 0.2, 0.5],
             contype=1,
             conaffinity=1,
@@ -188,6 +198,8 @@ def compose(
     if len(vehicle_geoms) == 0:
         raise VehicleError(f"{label}: the vehicle has no collision geom (contype or conaffinity): clearance needs one")
     obstacle_geoms = np.array([m.geom(f"obstacle_{i}").id for i in range(spheres.count)], dtype=int)
+    mocap = np.array([m.body_mocapid[m.geom_bodyid[g]] if moves[i] else -1 for i, g in enumerate(obstacle_geoms)],
+                     dtype=int)  # fmt: skip
     com = np.asarray(vehicle.com)
     reach = {int(g): float(np.linalg.norm(d.geom_xpos[g] - com) + m.geom_rbound[g]) for g in vehicle_geoms}
     core = int(min(vehicle_geoms, key=lambda g: np.linalg.norm(d.geom_xpos[g] - com)))
@@ -204,7 +216,7 @@ def compose(
     settings = {"timestep": timestep, "integrator": "RK4", **fluid, "replaced_from_vehicle_file": replaced}
     return Scene(
         arena, m, physics.data.ptr, vehicle, vehicle_geoms, obstacle_geoms, spheres, max(reach.values()), root,
-        tuple(bodies), reach[core], settings, shapes,
+        tuple(bodies), reach[core], settings, shapes, mocap,
     )  # fmt: skip
 
 

@@ -39,7 +39,8 @@ class Trace:
     Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the vehicle
     body frame's origin and quaternion w x y z, the free joint's ``qpos``; :attr:`com_position` is the
     centre of mass's), ``ctrl`` (m, n_actuators: the controls written, before
-    MuJoCo clamps them), ``contacts`` (m: vehicle-obstacle contacts).
+    MuJoCo clamps them), ``contacts`` (m: vehicle-obstacle contacts), ``obstacle_position`` (m, n_obs, 3: each
+    obstacle's centre at the step's end, the pose's time; a static obstacle's is its centre).
     ``start_pose`` (7,) is the pose before the first step; ``com`` (3,) the centre of mass in the body frame.
     """
 
@@ -74,13 +75,24 @@ class Trace:
     pose: np.ndarray
     ctrl: np.ndarray
     contacts: np.ndarray
+    obstacle_position: np.ndarray
     start_pose: np.ndarray
     com: np.ndarray
 
     @classmethod
     def empty(
-        cls, n: int, m: int, n_obs: int, horizon: int, start_pose: np.ndarray, com: Any, n_ctrl: int = 4
+        cls,
+        n: int,
+        m: int,
+        n_obs: int,
+        horizon: int,
+        start_pose: np.ndarray,
+        com: Any,
+        n_ctrl: int = 4,
+        centres: np.ndarray | None = None,
     ) -> Trace:
+        """An unfilled trace; ``obstacle_position`` holds ``centres`` (n_obs, 3: the static centres) at every step."""
+
         def f(*shape):
             return np.full(shape, np.nan)
 
@@ -116,6 +128,9 @@ class Trace:
             pose=f(m, 7),
             ctrl=f(m, n_ctrl),
             contacts=np.zeros(m, int),
+            obstacle_position=np.broadcast_to(
+                np.zeros((n_obs, 3)) if centres is None else np.asarray(centres, dtype=float), (m, n_obs, 3)
+            ).copy(),
             start_pose=np.asarray(start_pose),
             com=np.asarray(com, dtype=float),
         )
@@ -127,7 +142,7 @@ class Trace:
             if name in ("start_pose", "com"):
                 out[name] = val
             else:
-                out[name] = val[:m] if name in ("t_physics", "pose", "ctrl", "contacts") else val[:n]
+                out[name] = val[:m] if name in PHYSICS_ARRAYS else val[:n]
         return Trace(**out)
 
     @property
@@ -146,6 +161,8 @@ class Trace:
         return com_positions(self.pose, self.com)
 
 
+#: The trace's physics-rate arrays (one row per physics step).
+PHYSICS_ARRAYS = ("t_physics", "pose", "ctrl", "contacts", "obstacle_position")
 #: The trace's arrays that measure the machine, not the run (wall times per sample [s]).
 TIMING_ARRAYS = ("solve_time", "qp_time", "step_time", "physics_time")
 #: What can replace a solver's plan, as the trace and the log hold it (vtol_mj.control.options.Fallback).
