@@ -293,6 +293,52 @@ def test_a_moving_obstacle_log_replays_with_its_positions(tmp_path):
 
 
 def test_the_bundled_moving_scenarios_load():
-    for name in ("crossing", "head-on", "overtaking"):
+    for name in ("moving-crossing", "moving-head-on", "moving-overtaking"):
         sc = load_scenario(name)
         assert sc.moving, name
+
+
+def test_the_falsification_signal_is_the_clearance_against_the_moving_sphere():
+    """``always (clearance > 0)`` of ``vtol-mj falsify`` is the summary's minimum against the moving geometry."""
+    from vtol_mj.sim.plant import Plant
+    from vtol_mj.sim.trace import Recorder
+    from vtol_mj.studies.spec import parse_spec, signals
+
+    class Grab(Recorder):
+        def begin(self, info):
+            self.scene = info["scene"]
+
+    sc = load_scenario("moving-crossing").model_copy(update={"duration": 2.5})
+    grab = Grab()
+    result = run(sc, recorder=grab)
+    times, sig = signals(Plant(grab.scene), result.trace, np.array(sc.goal.position))
+    assert parse_spec("always (clearance > 0)").robustness(times, sig, 0.002) == result.summary.min_geometric_clearance
+    assert parse_spec("always (center_clearance > 0)").robustness(times, sig, 0.002) == pytest.approx(
+        result.summary.min_center_clearance, abs=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    "obstacle, expected",
+    [
+        ("path = [[0, 1, 1, 1], [0, 2, 2, 2]]", "obstacles.0: path times must increase strictly"),
+        (
+            "center = [0.75, 0, 0]\nvelocity = [1, 0, 0]",
+            "start.position: the vehicle's collision geometry intersects obstacles.0 at t = 0",
+        ),  # fmt: skip
+    ],
+)
+def test_cli_refuses_a_bad_motion_in_one_line_and_writes_nothing(tmp_path, obstacle, expected):
+    import subprocess
+    import sys
+
+    (tmp_path / "s.toml").write_text(
+        "name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [5, 0, 0]\n"
+        f"[[obstacles]]\nradius = 0.5\n{obstacle}\n"
+    )
+    r = subprocess.run([sys.executable, "-m", "vtol_mj.cli", "run", "s.toml"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=300)  # fmt: skip
+    assert r.returncode == 2 and r.stdout == "" and "Traceback" not in r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith("vtol-mj: ") and expected in line, line
+    assert not (tmp_path / "logs").exists()

@@ -113,6 +113,7 @@ def _summary_lines(s: dict, written: list[Path]) -> list[str]:
                    f"{_fmt(s['real_time_factor'], 'x', 1)}"),
         ("written", _files(written)),
     ]  # fmt: skip
+    rows[2:2] = [("warning", w) for w in s.get("warnings", [])]  # after the clearance: what none could avoid
     head = f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else "")
     lines = _wrap(head, "", "  ")
     for label, text in rows:

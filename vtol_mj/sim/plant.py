@@ -50,9 +50,9 @@ class Plant:
         self._radii = scene.spheres.radii
         #: The obstacles' motions when some move (None: all static, the scene's centres).
         self.motion = motion if motion is not None and motion.moving.any() else None
-        #: The moving obstacles (indices) and their mocap bodies (in ``mocap_pos``).
-        self.moving = np.flatnonzero(scene.mocap >= 0) if self.motion is not None else np.zeros(0, dtype=int)
-        self._mocap = scene.mocap[self.moving] if self.motion is not None else np.zeros(0, dtype=int)
+        #: The moving obstacles (indices: the scene's mocap ones) and their mocap bodies (in ``mocap_pos``).
+        self.moving = np.flatnonzero(scene.mocap >= 0)
+        self._mocap = scene.mocap[self.moving]
         if self.motion is not None and not np.array_equal(np.flatnonzero(self.motion.moving), self.moving):
             raise ValueError("the scene's mocap obstacles are not the moving ones")
 

@@ -132,8 +132,10 @@ def run(
         start_pose = plant.pose().copy()
         for j in range(sc.spheres.count):
             if (g := plant.geometric_clearance(start_pose, j)) < 0:
+                at = " at t = 0" if j in plant.moving else ""
                 raise ScenarioError(
-                    f"start.position: the vehicle's collision geometry intersects obstacles.{j} (clearance {g:.3f} m)"
+                    f"start.position: the vehicle's collision geometry intersects obstacles.{j}{at} "
+                    f"(clearance {g:.3f} m)"
                 )
         if ready is not None:
             ready()
