@@ -220,7 +220,7 @@ def test_the_constant_velocity_model_estimates_from_what_it_observed():
     motion = Obstacles((Motion.path([[0, 0, 0, 0], [1, 1, 0, 0], [2, 1, 1, 0]]),), np.array([0.5]))
     f = ObstacleForecast(motion, np.array([0.9]), 0.1, 10, "constant-velocity")
     assert np.all(f.observe(0.0)[1] == 0)  # one observation: no velocity yet
-    for t in (0.1, 0.2, 0.3):
+    for t in (0.1, 0.2, 0.3, 0.3):  # (the same time twice adds nothing)
         centres, velocities, obstacles, constrained = f.observe(t)
     assert np.allclose(velocities, [[1, 0, 0]]) and np.allclose(centres, [[0.3, 0, 0]])
     assert np.allclose(constrained.centers[:, 0, 0], 0.3 + 0.1 * np.arange(11)) and np.all(constrained.radii == 0.9)
@@ -228,6 +228,7 @@ def test_the_constant_velocity_model_estimates_from_what_it_observed():
         _, velocities, _, _ = f.observe(t)
     assert 0.0 < velocities[0, 1] < 1.0 and 0.0 < velocities[0, 0] < 1.0
     assert np.allclose(ObstacleForecast(motion, np.array([0.9]), 0.1, 10, "known").observe(1.1)[1], [[0, 1, 0]])
+    assert np.all(f.observe(0.0)[1] == 0)  # time went back (a new run): the history starts again
 
 
 def test_a_users_controller_receives_the_moving_obstacles(tmp_path):
@@ -284,7 +285,13 @@ def test_a_moving_obstacle_log_replays_with_its_positions(tmp_path):
     assert np.array_equal(log.trace.obstacle_position, r.trace.obstacle_position)
     again = summary_from_log(log)
     assert again.min_geometric_clearance == r.summary.min_geometric_clearance
-    assert (tmp_path / "run.rrd").stat().st_size > 0
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(tmp_path / "run.rrd").store().stream():
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    n = r.summary.samples
+    assert rows["/world/obstacles"] == rows["/world/obstacles_constrained"] == rows["/world/plan"] == n  # moving
     from mcap.reader import make_reader
 
     with open(path, "rb") as f:

@@ -55,9 +55,10 @@ class ObstacleForecast:
             velocities = self.motion.velocities(t)
             stages = known_forecast(self.motion, t, self.delta, self.horizon)
         else:
-            if self._seen and t <= self._seen[-1][0]:
-                self._seen.clear()  # a new run from the start
-            self._seen.append((t, centres))
+            if self._seen and t < self._seen[-1][0]:
+                self._seen.clear()  # time went back: a new run from the start
+            if not self._seen or t > self._seen[-1][0]:  # (observed again at the same time: nothing new)
+                self._seen.append((t, centres))
             velocities = estimate_velocity(np.array([s[0] for s in self._seen]), np.array([s[1] for s in self._seen]))
             stages = constant_velocity_forecast(centres, velocities, self.delta, self.horizon)
         return centres, velocities, stagewise(stages, self.radii), stagewise(stages, self.constrained_radii)
