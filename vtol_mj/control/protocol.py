@@ -53,7 +53,8 @@ class Context:
     ctrl_range : ndarray (n, 2)
         The actuators' ranges as compiled into the MuJoCo model.
     obstacles : Spheres
-        The real obstacles.
+        The real obstacles (a moving one at its centre at t = 0; where it is and goes is in each
+        :class:`Observation`).
     """
 
     problem: MpcProblem
