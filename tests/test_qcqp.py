@@ -206,7 +206,7 @@ def test_the_exact_nlp_minimizes_the_cost():
     """The IPOPT problem's objective is :func:`cost` (slacks at zero), at random states and inputs."""
     import casadi as ca
 
-    from vtol_mj.control.qcqp import exact_nlp
+    from vtol_mj.control.qcqp import exact_nlp, sphere_parameters
 
     pr = problem("cbf")
     N, o = pr.horizon, pr.spheres.count
@@ -217,5 +217,6 @@ def test_the_exact_nlp_minimizes_the_cost():
     for _ in range(5):
         z, v, z_ref = rng.normal(size=(N + 1, 14)), rng.normal(0, 5, (N, 4)), goal_state(rng.normal(size=3), 0.1)
         x = np.concatenate([z[1:].ravel(), v.ravel(), np.zeros(n_slack)])
-        p = np.concatenate([z[0], z_ref, np.zeros(N * o), np.zeros(3 * N * o), np.zeros(N * o)])
+        p = np.concatenate([z[0], z_ref, np.zeros(N * o), np.zeros(3 * N * o), np.zeros(N * o),
+                            sphere_parameters(pr.spheres, N)])  # fmt: skip
         assert float(f(x, p)) == pytest.approx(cost(pr, z, v, z_ref), rel=1e-12)

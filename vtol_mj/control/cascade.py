@@ -55,6 +55,8 @@ class _Loop:
         self.v = np.zeros(4)
         #: Stages of the planner's plans (the horizon; 1 for a controller without one).
         self.N = stages
+        #: The constrained spheres of the last sample (:meth:`_constrained`): what its plan was checked against.
+        self.constrained = problem.spheres
 
     def read(self, x: np.ndarray) -> np.ndarray:
         """``xbar`` from the plant state ``x`` (yaw unwrapped near the last one) and the controller's
@@ -64,16 +66,25 @@ class _Loop:
 
     def observe(self, xb: np.ndarray, t: float, z: np.ndarray | None = None) -> Observation:
         """What a planner is given at a sample, from the measured ``xb`` (:meth:`measured`): the
-        measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles."""
+        measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles and the sample's
+        constrained spheres (:meth:`_constrained`)."""
+        z = self.dfl.Phi(xb) if z is None else z
+        self.constrained = self._constrained(t, z)
         return Observation(
             t=t,
             x=xb[XBAR_OF_X],
-            z=self.dfl.Phi(xb) if z is None else z,
+            z=z,
             z_ref=self.z_ref,
             goal=self.goal,
             obstacles=self.obstacles,
-            constrained=self.problem.spheres,
+            constrained=self.constrained,
         )
+
+    def _constrained(self, t: float, z: np.ndarray) -> Spheres:
+        """The constrained spheres of the sample at ``t`` (``z``: what the planner reads): every built-in backend,
+        the fallback chain and the checks take them from the observation. The problem's static spheres (the same
+        object each sample: a static run is computed as it always was)."""
+        return self.problem.spheres
 
     def measured(self, x_measured: np.ndarray) -> np.ndarray:
         """``xbar`` of a measured plant state (yaw unwrapped, the controller's thrust states), a new array."""
@@ -105,8 +116,8 @@ class Cascade(_Loop):
         return float(np.max(np.abs(self.dfl.Phi(xbar) - self._z_pred)))
 
     def terminal_cbf(self, plan: Plan) -> bool:
-        """Theorem 1's terminal CBF condition at the plan's last state."""
-        return terminal_cbf_holds(self.problem, plan.z[-1], self.z_ref)
+        """Theorem 1's terminal CBF condition at the plan's last state (against the sample's spheres)."""
+        return terminal_cbf_holds(self.problem, plan.z[-1], self.z_ref, self.constrained, len(plan.z) - 1)
 
     def actuation(self, pose: np.ndarray, qvel: np.ndarray, h: float) -> np.ndarray:
         """The DFL's physics-rate law on the true state (a reused buffer: thrust, u2, u3, u4); the

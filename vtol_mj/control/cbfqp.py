@@ -27,6 +27,21 @@ state bounds of :class:`~vtol_mj.model.problem.MpcProblem` are not constraints o
 plan reports their violation. ``psi_4 >= 0`` is imposed at the sample instants with ``v`` held
 in between: the guarantee above is the continuous-time one.
 
+**Moving obstacles, changing radii.** With the sample's constrained spheres stage-wise (an
+:class:`~vtol_mj.control.protocol.Observation` whose ``constrained`` has stages ``k = 0..N``), the filter
+reads stage 0's centres and radii and their rates over the first sample, ``c' = (c_1 - c_0) / delta``,
+``r' = (r_1 - r_0) / delta`` (:func:`sphere_motion`), and assumes both linear in time over the sample
+(``c'' = c''' = c'''' = 0``, ``r'' = 0``: piecewise-constant velocity). With ``d = p - c(t)``, ``d' = p' - c'``::
+
+    H     = |d|^2 - r^2
+    H'    = 2 d.d' - 2 r r'
+    H''   = 2 (d'.d' + d.p'') - 2 r'^2
+    H'''  = 2 (3 d'.p'' + d.p''')
+    H'''' = 2 (3 p''.p'' + 4 d'.p''' + d.s)
+
+(the static forms above with ``c' = 0``, ``r' = 0``; a static set keeps them, computed as before). Its plan's
+margins are the MPC's discrete ones against stages 0 and 1.
+
 **Head-on tie-break.** With start, obstacle centre and goal collinear, ``v_nom`` and ``grad H``
 are parallel: the filter only brakes along the line, and the vehicle stalls on the barrier in
 front of the obstacle (a saddle; measured on the paper's task: stuck for good on the line, 21 s
@@ -44,7 +59,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..model.plan import Plan, one_step_plan
-from ..model.problem import MpcProblem
+from ..model.problem import MpcProblem, sample_spheres
 from ..model.safety import TIE_BREAK_ANGLE, Spheres, barrier, tie_break_plane
 from ..model.state import N_V, Z_CHAIN, Z_POSITION
 from .solvers import QP_SOLVED, QpResult, osqp_setup, osqp_solve
@@ -63,28 +78,57 @@ def default_pole(problem: MpcProblem) -> float:
     return -math.log(1.0 - problem.gamma) / problem.delta
 
 
-def barrier_derivatives(z: np.ndarray, spheres: Spheres) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3)."""
+#: The motion of a sample's spheres over it: the centres' velocities (o, 3) [m/s], the radii's rates (o,) [m/s].
+Motion = tuple[np.ndarray, np.ndarray]
+
+
+def barrier_derivatives(
+    z: np.ndarray, spheres: Spheres, motion: Motion | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``H, H', H'', H'''`` (4, o) at ``z`` (14,), and ``H'''' = drift + grad . s``: drift (o,), grad (o, 3).
+
+    ``spheres`` static (one stage); ``motion``: the moving forms of the module docstring (None: at rest, the
+    static forms)."""
     p, p1, p2, p3 = z[Z_CHAIN]
     d = p - spheres.centers  # (o, 3)
-    H = np.stack([barrier(p, spheres), 2.0 * d @ p1, 2.0 * (p1 @ p1 + d @ p2), 2.0 * (3.0 * p1 @ p2 + d @ p3)])
-    drift = np.full(spheres.count, 2.0 * (3.0 * p2 @ p2 + 4.0 * p1 @ p3))
-    return H, drift, 2.0 * d
+    if motion is None:
+        H = np.stack([barrier(p, spheres), 2.0 * d @ p1, 2.0 * (p1 @ p1 + d @ p2), 2.0 * (3.0 * p1 @ p2 + d @ p3)])
+        drift = np.full(spheres.count, 2.0 * (3.0 * p2 @ p2 + 4.0 * p1 @ p3))
+        return H, drift, 2.0 * d
+    c_dot, r_dot = motion
+    d1, r = p1 - c_dot, spheres.radii  # d' (o, 3)
+    H1 = 2.0 * np.einsum("oi,oi->o", d, d1) - 2.0 * r * r_dot
+    H2 = 2.0 * (np.einsum("oi,oi->o", d1, d1) + d @ p2) - 2.0 * r_dot**2
+    H = np.stack([barrier(p, spheres), H1, H2, 2.0 * (3.0 * d1 @ p2 + d @ p3)])
+    return H, 2.0 * (3.0 * p2 @ p2 + 4.0 * d1 @ p3), 2.0 * d
 
 
-def hocbf_row(z: np.ndarray, spheres: Spheres, pole: float) -> tuple[np.ndarray, np.ndarray]:
+def sphere_motion(spheres: Spheres, delta: float) -> tuple[Spheres, Motion | None]:
+    """A sample's spheres as the filter reads them: stage 0's (static), and for stage-wise spheres their motion
+    over the first sample, ``c' = (c_1 - c_0) / delta``, ``r' = (r_1 - r_0) / delta`` (None for static ones)."""
+    now = spheres.at(0)
+    if not spheres.is_staged:
+        return now, None
+    nxt = spheres.at(1)
+    return now, ((nxt.centers - now.centers) / delta, (nxt.radii - now.radii) / delta)
+
+
+def hocbf_row(
+    z: np.ndarray, spheres: Spheres, pole: float, motion: Motion | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``psi_4 = grad . s + offset`` at ``z`` (14,): grad (o, 3) = 2 d and offset (o,).
 
-    ``offset = 2 (3 p''.p'' + 4 p'.p''') + 4a H''' + 6a^2 H'' + 4a^3 H' + a^4 H``.
+    ``offset = 2 (3 p''.p'' + 4 p'.p''') + 4a H''' + 6a^2 H'' + 4a^3 H' + a^4 H`` (with ``motion``, the
+    spheres' velocities and radius rates: ``d' = p' - c'`` for ``p'`` in the drift, :func:`barrier_derivatives`).
     """
-    H, drift, grad = barrier_derivatives(z, spheres)
+    H, drift, grad = barrier_derivatives(z, spheres, motion)
     weights = np.array([1.0, 4.0, 6.0, 4.0]) * pole ** np.arange(4, 0, -1)  # a^4, 4a^3, 6a^2, 4a on H..H'''
     return grad, drift + weights @ H
 
 
-def hocbf(z: np.ndarray, v: np.ndarray, spheres: Spheres, pole: float) -> np.ndarray:
+def hocbf(z: np.ndarray, v: np.ndarray, spheres: Spheres, pole: float, motion: Motion | None = None) -> np.ndarray:
     """``psi_4 = (d/dt + a)^4 H`` (o,) at ``z`` (14,) under the input ``v`` (4,)."""
-    grad, offset = hocbf_row(z, spheres, pole)
+    grad, offset = hocbf_row(z, spheres, pole, motion)
     return grad @ v[:3] + offset
 
 
@@ -182,21 +226,28 @@ class CbfQp:
             else None
         )
 
-    def nominal(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """``v_nom = clip(-K (z0 - z_ref), v_min, v_max)``, turned off a head-on course."""
+    def nominal(
+        self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None
+    ) -> np.ndarray:
+        """``v_nom = clip(-K (z0 - z_ref), v_min, v_max)``, turned off a head-on course (about the static
+        ``spheres``, None: ``problem.spheres``)."""
         pr = self.problem
         v = pr.terminal_law(z0, z_ref)
-        return tie_broken_nominal(v, z0[list(Z_POSITION)], pr.spheres, goal, pr.v_min, pr.v_max)
+        spheres = pr.spheres if spheres is None else spheres
+        return tie_broken_nominal(v, z0[list(Z_POSITION)], spheres, goal, pr.v_min, pr.v_max)
 
     def warm_start(self, plan: Plan | None) -> None:
         """Nothing to warm: each sample's QP stands alone."""
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """Filter the nominal input at the measured ``z0`` (14,) towards ``z_ref``; ``goal`` sets the tie-break."""
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
+        """Filter the nominal input at the measured ``z0`` (14,) towards ``z_ref``; ``goal`` sets the tie-break;
+        ``spheres``: the sample's (static, or stage-wise: stage 0 and its motion, the module docstring)."""
         t0 = time.perf_counter()
         pr, _o = self.problem, self.o
-        v_nom = self.nominal(z0, z_ref, goal)
-        grad, offset = hocbf_row(z0, pr.spheres, self.pole)
+        spheres = sample_spheres(pr, spheres)
+        now, motion = sphere_motion(spheres, pr.delta)
+        v_nom = self.nominal(z0, z_ref, goal, now)
+        grad, offset = hocbf_row(z0, now, self.pole, motion)
         scale = 1.0 / np.maximum(np.linalg.norm(grad, axis=1), 1e-9)
         coef, lower = grad * scale[:, None], self.backoff - offset * scale
         res = self.hard.solve(v_nom, coef, lower)
@@ -210,6 +261,7 @@ class CbfQp:
             pr,
             z0,
             v,
+            spheres,
             status=res.status,
             iterations=1,
             qp_iterations=int(qp_iters),

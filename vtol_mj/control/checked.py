@@ -11,6 +11,7 @@ import numpy as np
 
 from ..model.plan import Plan
 from ..model.problem import MpcProblem, meets_constraints
+from ..model.safety import Spheres
 from .options import Fallback, FastPath
 from .qcqp import QcqpMpc
 from .rti import INACTIVE, RtiMpc
@@ -48,14 +49,15 @@ class CheckedMpc:
         """Start the next solve from ``plan`` shifted by one sample."""
         self.fast.warm_start(plan)
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """The real-time iteration's plan if it passes the exact check, else the exact solve's (or a failed plan)."""
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
+        """The real-time iteration's plan if it passes the exact check, else the exact solve's (or a failed plan);
+        both against the sample's ``spheres`` (None: ``problem.spheres``)."""
         t0 = time.perf_counter()
         shifted_from = self.fast.previous
-        plan = self.fast.solve(z0, z_ref, goal)
+        plan = self.fast.solve(z0, z_ref, goal, spheres)
         if plan.ok and (
             plan.status == INACTIVE  # the relaxation's plan: the real-time iteration made this same check
-            or meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol)
+            or meets_constraints(self.problem, plan.z, plan.margin, self.fast.verify_tol, spheres)
             or (plan.used_slack and plan.status == "solved" and self.fast.certified_infeasible)
         ):
             plan.solve_time = time.perf_counter() - t0  # the check included
@@ -64,7 +66,7 @@ class CheckedMpc:
             return dataclasses.replace(plan, ok=False, status=f"{plan.status}; failed the exact check",
                                        solve_time=time.perf_counter() - t0)  # fmt: skip
         self.exact.warm_start(shifted_from)
-        exact = self.exact.solve(z0, z_ref, goal)
+        exact = self.exact.solve(z0, z_ref, goal, spheres)
         exact.fallback, exact.solve_time = Fallback.EXACT, time.perf_counter() - t0
         exact.qp_iterations, exact.qp_time = exact.qp_iterations + plan.qp_iterations, plan.qp_time
         self.fast.previous = exact

@@ -21,6 +21,10 @@ own deviation from the old prediction.
 4. ``hover`` — brake (:func:`brake_gain`: velocity, acceleration and jerk to zero, the yaw held) and
    hold. It is flown unchecked, as the last resort; its margins are logged.
 
+Every check is made against the sample's constrained spheres (``spheres`` of :meth:`FallbackChain.solve`, static
+or stage-wise: the braked stop, which starts one sample on, against stages 1.. of them, extended past the horizon
+at constant velocity, :meth:`~vtol_mj.model.safety.Spheres.window`).
+
 The fallback plan keeps the solver's ``ok`` and ``status`` (so ``failed_solves`` still counts the
 failure) and names its kind in ``fallback``. A backend that raises (a solver library's error) is
 a failed solve like any other: its status names the error, and the chain flies.
@@ -38,8 +42,8 @@ import numpy as np
 import scipy.linalg
 
 from ..model.plan import Plan
-from ..model.problem import MpcProblem, exact_violation, meets_constraints
-from ..model.safety import constraint_margin
+from ..model.problem import MpcProblem, exact_violation, meets_constraints, sample_spheres
+from ..model.safety import Spheres, constraint_margin
 from ..model.state import Z_CHAIN, Z_OUTPUT, Z_POSITION
 from .options import Fallback, Rejection
 
@@ -48,14 +52,16 @@ P = list(Z_POSITION)
 
 class MpcBackend(Protocol):
     """What the chain wraps (the built-in MPCs, the CBF-QP filter, a user's ``"v"`` controller): plans of ``N``
-    stages for ``problem``, warm-started from the plan that was flown."""
+    stages for ``problem``, warm-started from the plan that was flown. ``solve`` takes the sample's constrained
+    ``spheres`` (static or stage-wise) when they are not the problem's own (a backend written for static runs,
+    taking three arguments, is called with three while they are)."""
 
     problem: MpcProblem
     N: int
 
     def warm_start(self, plan: Plan | None) -> None: ...
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan: ...
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan: ...
 
 
 #: The braking check runs until the braking law's slowest mode has decayed to this fraction.
@@ -111,9 +117,11 @@ def braked(problem: MpcProblem, z0: np.ndarray, gain: np.ndarray, samples: int) 
     return rollout(problem, z0, np.zeros((0, problem.B.shape[1])), at_rest(z0), samples, gain)
 
 
-def clear(problem: MpcProblem, z: np.ndarray) -> bool:
-    """Whether a path stays out of every constrained sphere (``H(p_k) >= 0``) and within the state bounds."""
-    return meets_constraints(problem, z, constraint_margin(z[:, P], problem.spheres, "ed", problem.gamma))
+def clear(problem: MpcProblem, z: np.ndarray, spheres: Spheres | None = None) -> bool:
+    """Whether a path ``z_0..z_n`` stays out of every constrained sphere (``H(p_k, t_k) >= 0``) and within the state
+    bounds (``spheres``: the path's, stage ``k`` for ``z_k``; None: ``problem.spheres``)."""
+    spheres = problem.spheres if spheres is None else spheres
+    return meets_constraints(problem, z, constraint_margin(z[:, P], spheres, "ed", problem.gamma), spheres=spheres)
 
 
 class FallbackChain:
@@ -141,15 +149,22 @@ class FallbackChain:
             return Rejection.FAILED_SOLVE
         return Rejection.TOO_MUCH_SLACK if float(plan.slack.max(initial=0.0)) > self.max_slack else Rejection.NONE
 
-    def safe(self, z: np.ndarray) -> bool:
-        """A candidate's check: its path clear, and the stop from its first sample on clear too."""
-        return clear(self.problem, z) and clear(self.problem, braked(self.problem, z[1], self._brake, self._stop)[0])
+    def safe(self, z: np.ndarray, spheres: Spheres | None = None) -> bool:
+        """A candidate's check: its path clear, and the stop from its first sample on clear too (against the
+        sample's ``spheres``; the stop from stage 1 on)."""
+        pr = self.problem
+        spheres = pr.spheres if spheres is None else spheres
+        return clear(pr, z, spheres) and clear(pr, (stop := braked(pr, z[1], self._brake, self._stop)[0]),
+                                               spheres.window(1, len(stop) + 1))  # fmt: skip
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """The solver's plan, or the first acceptable link of the chain."""
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
+        """The solver's plan, or the first acceptable link of the chain; ``spheres``: the sample's constrained
+        spheres (None: ``problem.spheres``; the backend is called without them while they are those)."""
         t0 = time.perf_counter()
+        spheres = sample_spheres(self.problem, spheres)
+        given = None if spheres is self.problem.spheres else spheres
         try:
-            plan = self.mpc.solve(z0, z_ref, goal)
+            plan = self.mpc.solve(z0, z_ref, goal) if given is None else self.mpc.solve(z0, z_ref, goal, given)
         except Exception as err:
             status = f"solver error ({type(err).__name__}: {err})"
             nan = np.full((self.N, self.problem.B.shape[1]), np.nan)
@@ -169,9 +184,10 @@ class FallbackChain:
             candidates.append((Fallback.SHIFTED, self._accepted.v[self._age :], z_ref))
         candidates.append((Fallback.LQR, np.zeros((0, 4)), z_ref))
         rolled = ((name, *rollout(pr, z0, v_head, target, n)) for name, v_head, target in candidates)
-        kind, z, v = next((c for c in rolled if self.safe(c[1])), (Fallback.HOVER, *braked(pr, z0, self._brake, n)))
+        kind, z, v = next((c for c in rolled if self.safe(c[1], spheres)),
+                           (Fallback.HOVER, *braked(pr, z0, self._brake, n)))  # fmt: skip
         z, v = z[: self.N + 1], v[: self.N]  # the planner's own stages are what is flown and logged
-        margin, violation = exact_violation(pr, z)
+        margin, violation = exact_violation(pr, z, spheres=spheres)
         fallback = Plan(
             v,
             np.zeros_like(margin),

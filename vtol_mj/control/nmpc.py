@@ -35,7 +35,8 @@ The tilt bound 1.2 rad (69 deg) keeps the prediction away from the ZYX Euler sin
 ``|theta| = pi/2`` (``W(eta)^-1`` has ``1 / cos(theta)``); it stands in for the linear MPC's
 acceleration bound, which has no state here (``problem.bounded`` beyond x, y, z, psi is ignored).
 
-As :class:`~vtol_mj.control.qcqp.QcqpMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` as
+As :class:`~vtol_mj.control.qcqp.QcqpMpc`: the NLP is built once, with ``(x_0, p_goal, psi_goal, Qf)`` and the
+sample's constrained spheres (stage-wise centres and radii, :func:`~vtol_mj.control.qcqp.sphere_parameters`) as
 parameters; each solve is first attempted hard (slacks pinned at 0), and only if that fails with
 the slacks free; it is warm started from the previous solution shifted by one sample (the last
 stage extended by one more RK4 step under the last input), primal and dual, with
@@ -64,11 +65,12 @@ import scipy.linalg
 
 from ..model.dynamics import rigid_body
 from ..model.plan import Plan, shift_stages
-from ..model.problem import MpcProblem
-from ..model.safety import barrier, condition, constraint_margin, scaled_margin
+from ..model.problem import MpcProblem, sample_spheres
+from ..model.safety import Spheres, barrier, condition, constraint_margin, scaled_margin
 from ..model.state import N_U, N_X
 from ..model.vehicle import GRAVITY, Vehicle
 from .options import NLP_SOLVER, NLP_SOLVERS
+from .qcqp import sphere_parameters, symbolic_spheres
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
 #: IPOPT's ``nlp_scaling_max_gradient``: the fatrop variant scales its objective as IPOPT does by default.
@@ -244,6 +246,8 @@ class Nmpc:
         x0, p_goal, psi_goal = ca.SX.sym("x0", N_X), ca.SX.sym("p_goal", 3), ca.SX.sym("psi_goal")
         P = ca.SX.sym("P", N_X, N_X)
         X, U, s = ca.SX.sym("X", N_X, N), ca.SX.sym("U", N_U, N), ca.SX.sym("s", N * o)
+        c_sym, r_sym = ca.SX.sym("c", (N + 1) * o * 3), ca.SX.sym("r", (N + 1) * o)
+        spheres = symbolic_spheres(c_sym, r_sym, N + 1, o)  # the sample's, stages 0..N: NLP parameters
         x_ref = ca.vertcat(p_goal, 0, 0, psi_goal, ca.SX.zeros(6))
         E, D = X - ca.repmat(x_ref, 1, N), U - ca.repmat(ca.DM(self.u_hover), 1, N)
         cost = (
@@ -255,9 +259,9 @@ class Nmpc:
         shot = self.step.map(N)(ca.horzcat(x0, X[:, :-1]), U)  # RK4(x_k, u_k), k = 0..N-1
         dynamics = X - shot
         path = np.array([[x0[i] for i in range(3)]] + [[X[i, k] for i in range(3)] for k in range(N)], dtype=object)
-        H = barrier(path, problem.spheres)  # (N+1, o) of SX: p_0..p_N
+        H = barrier(path, spheres)  # (N+1, o) of SX: H(p_k, t_k), k = 0..N
         rows = [
-            scaled_margin(condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma), problem.spheres.radii[j])
+            scaled_margin(condition(H[k + 1, j], H[k, j], problem.safety, problem.gamma), spheres.radii[k + 1, j])
             + s[k * o + j]
             for k in range(N)
             for j in range(o)
@@ -273,7 +277,7 @@ class Nmpc:
         if nlp_solver == "ipopt":
             nlp = {
                 "x": ca.vertcat(ca.vec(X), ca.vec(U), s),
-                "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P)),
+                "p": ca.vertcat(x0, p_goal, psi_goal, ca.vec(P), c_sym, r_sym),
                 "f": cost,
                 "g": ca.vertcat(ca.vec(dynamics), *rows),
             }
@@ -283,7 +287,7 @@ class Nmpc:
             # The same expressions in stage order, x_0 a variable (pinned to the measurement by its bounds). Row
             # k couples p_k and p_{k+1}; fatrop's stage k sees only (x_k, u_k, s_k): p_{k+1} = RK4(x_k, u_k) there.
             staged = [ca.substitute(ca.vertcat(*rows[k * o : (k + 1) * o]), X[:, k], shot[:, k]) for k in range(N)]
-            z, p = ca.vertcat(x0, ca.vec(X), ca.vec(U), s), ca.vertcat(p_goal, psi_goal, ca.vec(P))
+            z, p = ca.vertcat(x0, ca.vec(X), ca.vec(U), s), ca.vertcat(p_goal, psi_goal, ca.vec(P), c_sym, r_sym)
             g = ca.vertcat(ca.vec(dynamics), *(staged if o else []))
             options = dict(tol=tol, max_iter=max_iter, **(fatrop_options or {}))
             # Two solvers of fixed structure: CasADi rebuilds its fatrop solver when the split into equalities and
@@ -320,20 +324,23 @@ class Nmpc:
         last = np.asarray(self.step(x[-1], u[-1])).ravel()
         return np.vstack([x[2:], last]), np.vstack([u[1:], u[-1:]])
 
-    def solve(self, x0: np.ndarray, goal_position: np.ndarray, goal_yaw: float) -> Plan:
-        """Solve from the measured state ``x0`` (12,) towards ``goal_position`` (3,), ``goal_yaw`` (continuous)."""
+    def solve(self, x0: np.ndarray, goal_position: np.ndarray, goal_yaw: float, spheres: Spheres | None = None) -> Plan:
+        """Solve from the measured state ``x0`` (12,) towards ``goal_position`` (3,), ``goal_yaw`` (continuous),
+        keeping out of the sample's ``spheres`` (static or stage-wise, NLP parameters; None: ``problem.spheres``)."""
         t0 = time.perf_counter()
         pr, N, o = self.problem, self.N, self.o
+        spheres = sample_spheres(pr, spheres)
         x0 = np.asarray(x0, dtype=float)
         x_guess, u_guess = self._guess(x0)
-        params = np.concatenate([x0, goal_position, [goal_yaw], self.terminal_weight(goal_yaw).ravel()])
+        params = np.concatenate([x0, goal_position, [goal_yaw], self.terminal_weight(goal_yaw).ravel(),
+                                 sphere_parameters(spheres, N)])  # fmt: skip
         w0 = np.concatenate([x_guess.ravel(), u_guess.ravel(), np.zeros(N * o)])
         sol, stats = self._call(w0, params, soft=False)
         iterations, used_slack = int(stats["iter_count"]), not self._solved(stats)
         if used_slack:
             path = np.vstack([x0, x_guess])[:, :3]
-            margin = constraint_margin(path, pr.spheres, pr.safety, pr.gamma)
-            s0 = np.maximum(scaled_margin(-margin, pr.spheres.radii), 0.0)
+            margin = constraint_margin(path, spheres, pr.safety, pr.gamma)
+            s0 = np.maximum(scaled_margin(-margin, spheres.row_radii(N)), 0.0)
             sol, stats = self._call(np.concatenate([w0[: N * (N_X + N_U)], s0.ravel()]), params, soft=True)
             iterations += int(stats["iter_count"])
         w = np.asarray(sol["x"]).ravel()
@@ -349,7 +356,7 @@ class Nmpc:
         else:  # keep the shifted plan, clipped to the input bounds
             u, slack, self._multipliers = np.clip(u_guess, *self.ctrl_range.T), np.zeros((N, o)), {}
         x = self.rollout(x0, u)
-        margin = constraint_margin(x[:, :3], pr.spheres, pr.safety, pr.gamma)
+        margin = constraint_margin(x[:, :3], spheres, pr.safety, pr.gamma)
         out = x[1:, list(X_OUTPUT)]
         bound_violation = np.maximum(pr.z_lo[:4] - out, out - pr.z_hi[:4])
         violation = max(0.0, float(np.max(-margin, initial=0.0)), float(np.max(bound_violation, initial=0.0)))

@@ -82,7 +82,15 @@ class Observation:
         The goal position [m].
     obstacles, constrained : Spheres
         The real obstacles, and the same enlarged by the vehicle's bounding radius (what a
-        constraint must keep the centre of mass out of).
+        constraint must keep the centre of mass out of) — the constrained spheres of *this* sample:
+        every built-in controller reads its obstacles from here, and so may yours. In a static
+        scenario ``constrained`` is static, centres (o, 3) and radii (o,), the same each sample (what
+        controllers written before stage-wise spheres expect). Only when the scenario asks for it (a
+        tightening that changes with the estimate, ``controller.tightening = "covariance"``, or moving
+        obstacles) is it **stage-wise** over the horizon: centres (N+1, o, 3) and radii (N+1, o), stage
+        ``k`` at time ``t + k delta`` (``constrained.is_staged``; ``constrained.at(k)`` gives stage
+        ``k``'s static spheres, ``Spheres.staged(N)`` any set in the stage-wise form). The number of
+        obstacles ``o`` is fixed for a run.
     """
 
     t: float

@@ -23,7 +23,8 @@ of 4N general rows), is faster cold (8.5 against 12 ms median) and as fast warm 
 builds in 0.1 s instead of 0.5 s. IPOPT is a Newton method: the ``delta^4 / 24`` entries of
 ``B_d`` that make the sparse form hard for a first-order QP method (OSQP's ADMM) do not hurt it.
 
-The NLP is built once, with ``z_0`` and ``z_ref`` as parameters. Each solve is warm started
+The NLP is built once, with ``z_0``, ``z_ref`` and the sample's constrained spheres (stage-wise centres and
+radii, a static set broadcast to every stage: :func:`sphere_parameters`) as parameters. Each solve is warm started
 from the previous solution shifted by one sample, primal and dual (IPOPT's
 ``warm_start_init_point`` with ``mu_init = 1e-6``), the slacks at the guess's own violation:
 about half the iterations of a cold start (2-5 against 7-11 on the paper's sequence).
@@ -45,8 +46,15 @@ import numpy as np
 import scipy.linalg
 
 from ..model.plan import Plan, shift, shift_stages
-from ..model.problem import MpcProblem, exact_violation, predict, prediction_matrices, terminal_constraints
-from ..model.safety import barrier, condition, linearize_barrier, scaled_margin, tie_broken_points
+from ..model.problem import (
+    MpcProblem,
+    exact_violation,
+    predict,
+    prediction_matrices,
+    sample_spheres,
+    terminal_constraints,
+)
+from ..model.safety import Spheres, barrier, condition, linearize_barrier, scaled_margin, tie_broken_points
 from ..model.state import N_V, N_Z, Z_POSITION
 from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 
@@ -54,8 +62,10 @@ from .solvers import IPOPT_SOLVED, ipopt_solver, ipopt_stats
 def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     """The NLP over ``w = (z_1..z_N, v_0..v_{N-1}, s_safe, s_bound, s_terminal)``.
 
-    Parameters ``(z_0, z_ref, W, G, h0)``: ``W`` (N*o) selects, per safety row, the exact
-    ``H(p_{k+1})`` (0) or its expansion ``G . p_{k+1} + h0`` about the tie-broken point (1; see
+    Parameters ``(z_0, z_ref, W, G, h0, c, r)``: ``c`` ((N+1) o 3) and ``r`` ((N+1) o) the constrained spheres'
+    centres and radii at stages 0..N (:func:`sphere_parameters`), row ``(k, j)`` reading
+    ``H(p_{k+1}, t_{k+1})`` and ``H(p_k, t_k)`` and scaled by ``2 r_{k+1, j}``; ``W`` (N*o) selects, per safety
+    row, the exact ``H(p_{k+1})`` (0) or its expansion ``G . p_{k+1} + h0`` about the tie-broken point (1; see
     :func:`~vtol_mj.model.safety.tie_broken_points`), a conservative row used only for head-on
     encounters. Returns CasADi's NLP dict and the bounds ``lbx, ubx, lbg, ubg``. Rows of ``g``:
     dynamics (= 0); scaled safety rows + slack (>= 0); bounded states +/- slack; terminal rows
@@ -68,6 +78,8 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     nt = len(T)
     z0, z_ref = ca.SX.sym("z0", N_Z), ca.SX.sym("z_ref", N_Z)
     W, G, h0 = ca.SX.sym("W", N * o), ca.SX.sym("G", N * o * 3), ca.SX.sym("h0", N * o)
+    c_sym, r_sym = ca.SX.sym("c", (N + 1) * o * 3), ca.SX.sym("r", (N + 1) * o)
+    spheres = symbolic_spheres(c_sym, r_sym, N + 1, o)
     Z, V = ca.SX.sym("Z", N_Z, N), ca.SX.sym("V", N_V, N)
     s_safe, s_bound, s_term = ca.SX.sym("s", N * o), ca.SX.sym("s_b", N * nb), ca.SX.sym("s_t", nt)
     dynamics = Z - ca.mtimes(ca.DM(pr.A), ca.horzcat(z0, Z[:, :-1])) - ca.mtimes(ca.DM(pr.B), V)
@@ -82,14 +94,14 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
     path = np.array([[z0[i] for i in Z_POSITION]] + [[Z[i, k] for i in Z_POSITION] for k in range(N)], dtype=object)
     rows = []
     if o:
-        H = barrier(path, pr.spheres)  # (N+1, o) of SX
+        H = barrier(path, spheres)  # (N+1, o) of SX: H(p_k, t_k)
         for k in range(N):
             for j in range(o):
                 r = k * o + j
                 lin = sum(G[3 * r + i] * path[k + 1, i] for i in range(3)) + h0[r]
                 H_next = W[r] * lin + (1 - W[r]) * H[k + 1, j]
                 row = condition(H_next, H[k, j], pr.safety, pr.gamma)
-                rows.append(scaled_margin(row, pr.spheres.radii[j]) + s_safe[r])
+                rows.append(scaled_margin(row, spheres.radii[k + 1, j]) + s_safe[r])
     bounded = ca.vertcat(*[Z[i, k] for k in range(N) for i in pr.bounded])
     g_term = ca.mtimes(ca.DM(T), Z[:, -1]) - ca.mtimes(ca.DM(C), z_ref) if nt else ca.SX(0, 1)
     g = ca.vertcat(ca.vec(dynamics), *rows, bounded + s_bound, bounded - s_bound, g_term + s_term, g_term - s_term)
@@ -103,8 +115,23 @@ def exact_nlp(problem: MpcProblem) -> tuple[dict, dict]:
             [np.zeros(N * N_Z), np.full(N * o, inf), np.full(N * nb, inf), hi_b, np.full(nt, inf), t_hi]
         ),
     )
-    nlp = {"x": ca.vertcat(ca.vec(Z), ca.vec(V), slacks), "p": ca.vertcat(z0, z_ref, W, G, h0), "f": cost, "g": g}
+    nlp = {"x": ca.vertcat(ca.vec(Z), ca.vec(V), slacks), "p": ca.vertcat(z0, z_ref, W, G, h0, c_sym, r_sym), "f": cost,
+           "g": g}  # fmt: skip
     return nlp, bounds
+
+
+def symbolic_spheres(c: ca.SX, r: ca.SX, stages: int, o: int) -> Spheres:
+    """Stage-wise :class:`~vtol_mj.model.safety.Spheres` of CasADi symbols: centres (stages, o, 3) from the
+    row-major vector ``c``, radii (stages, o) from ``r`` (what :func:`sphere_parameters` fills)."""
+    centers = np.array([c[i] for i in range(stages * o * 3)], dtype=object).reshape(stages, o, 3)
+    return Spheres(centers, np.array([r[i] for i in range(stages * o)], dtype=object).reshape(stages, o))
+
+
+def sphere_parameters(spheres: Spheres, N: int) -> np.ndarray:
+    """The NLP parameters of a sample's spheres: the stage-wise centres (N+1, o, 3) then radii (N+1, o), row-major
+    (:meth:`~vtol_mj.model.safety.Spheres.staged`: a static set broadcast)."""
+    staged = spheres.staged(N)
+    return np.concatenate([staged.centers.ravel(), staged.radii.ravel()])
 
 
 class QcqpMpc:
@@ -153,19 +180,23 @@ class QcqpMpc:
         """States ``z_0..z_N`` (N+1, 14) under inputs ``v`` (N, 4): ``Phi_N z_0 + Gamma V``."""
         return predict(self.Phi_N, self.Gamma, z0, v)
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,); ``goal`` sets the
-        head-on tie-break, as in :class:`~vtol_mj.control.rti.RtiMpc`."""
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
+        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,), keeping out of the sample's ``spheres``
+        (static or stage-wise; None: ``problem.spheres``); ``goal`` sets the head-on tie-break, as in
+        :class:`~vtol_mj.control.rti.RtiMpc`."""
         t0 = time.perf_counter()
         pr, N, o = self.problem, self.N, self.o
+        spheres = sample_spheres(pr, spheres)
+        ahead = spheres.window(1, N + 1)  # the spheres of stages 1..N, the rows' H(p_{k+1}, t_{k+1})
         v_guess = shift(self.previous, pr, z_ref)[1] if self.previous is not None else np.zeros((N, N_V))
         z_guess = self.predict(z0, v_guess)
-        s_guess = np.maximum(scaled_margin(-exact_violation(pr, z_guess)[0], pr.spheres.radii), 0.0)
+        margin_guess = exact_violation(pr, z_guess, spheres=spheres)[0]
+        s_guess = np.maximum(scaled_margin(-margin_guess, spheres.row_radii(N)), 0.0)
         p_guess = z_guess[1:, list(Z_POSITION)]
-        pts = tie_broken_points(p_guess, pr.spheres, goal)  # (N, o, 3)
+        pts = tie_broken_points(p_guess, ahead, goal)  # (N, o, 3)
         turned = np.any(pts != p_guess[:, None, :], axis=2).astype(float)
-        G, h0 = linearize_barrier(pts, pr.spheres)
-        params = np.concatenate([z0, z_ref, turned.ravel(), G.ravel(), h0.ravel()])
+        G, h0 = linearize_barrier(pts, ahead)
+        params = np.concatenate([z0, z_ref, turned.ravel(), G.ravel(), h0.ravel(), sphere_parameters(spheres, N)])
         # As RtiMpc: the hard problem first (slacks pinned at 0); only if it is infeasible, the
         # softened one, so slack is used exactly when the constraints cannot be met.
         x0 = np.concatenate([z_guess[1:].ravel(), v_guess.ravel(), np.zeros(N * o + self._n_extra)])
@@ -196,7 +227,7 @@ class QcqpMpc:
             v, slack, ok, self._multipliers = v_guess, np.zeros((N, o)), False, {}
             terminal_slack = 0.0
         z = self.predict(z0, v)
-        margin, violation = exact_violation(pr, z)
+        margin, violation = exact_violation(pr, z, spheres=spheres)
         status, elapsed = stats["return_status"], time.perf_counter() - t0
         plan = Plan(v, slack, margin, violation, status, 1, iterations, elapsed, ok, z=z, terminal_slack=terminal_slack)
         self.previous = plan

@@ -288,13 +288,14 @@ class UserChain:
     def warm_start(self, plan: Plan | None) -> None:
         """Nothing to warm."""
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
         t0 = time.perf_counter()
         v, error, trace = self.call(self.obs)  # type: ignore[arg-type]
         return one_step_plan(
             self.problem,
             z0,
             v,
+            spheres,
             status="controller error" if error else "user",
             iterations=0,
             qp_iterations=0,
@@ -312,7 +313,7 @@ def _user_direct(controller, problem: MpcProblem, size: int):
         t0 = time.perf_counter()
         u, error, trace = call(obs)
         x = np.vstack([obs.x, obs.x])  # no prediction: the measured state, held
-        margin = constraint_margin(x[:, :3], problem.spheres, problem.safety, problem.gamma)
+        margin = constraint_margin(x[:, :3], obs.constrained, problem.safety, problem.gamma)
         return Plan(u[None, :], np.zeros_like(margin), margin, 0.0, "controller error" if error else "user",
                     0, 0, time.perf_counter() - t0, not error, x=x, error=error, traceback=trace)  # fmt: skip
 
@@ -362,15 +363,15 @@ def controller_for(
         nmpc = DIRECT[name](vehicle, problem, ctrl_range, nlp_solver)
         return Direct(
             dfl,
-            lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW]),
+            lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW], obs.constrained),
             ctrl_range=ctrl_range,
             stages=nmpc.N,
             **common,
         )
     if name in BACKENDS:
         chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
-        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, estimator=estimator,
-                       **common)  # fmt: skip
+        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained), stages=chain.N,
+                       estimator=estimator, **common)  # fmt: skip
     user = build_user(name, Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles), search_dir, trust_code)
     if user.output == "u":
         return Direct(dfl, _user_direct(user, problem, vehicle.n_actuators), ctrl_range=ctrl_range, stages=1, **common)
@@ -379,6 +380,6 @@ def controller_for(
 
     def planner(obs: Observation) -> Plan:
         backend.obs = obs
-        return chain.solve(obs.z, obs.z_ref, obs.goal)
+        return chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained)
 
     return Cascade(dfl, planner, stages=chain.N, estimator=estimator, **common)

@@ -18,9 +18,10 @@ from ..model.problem import (
     meets_constraints,
     predict,
     prediction_matrices,
+    sample_spheres,
     terminal_constraints,
 )
-from ..model.safety import TieBreak, barrier, constraint_margin, linearize_barrier
+from ..model.safety import Spheres, TieBreak, barrier, constraint_margin, linearize_barrier
 from ..model.state import N_V, N_Z, Z_POSITION
 from .options import TIME_BUDGET, FastPath
 from .qp import QP_CLASSES
@@ -65,6 +66,11 @@ class RtiMpc:
     past ``options.time_budget``, or when the solve has spent ``qp_budget`` QP iterations over all
     its QPs. Three QP problems (relaxation, hard, soft) are set up once; iterations update values
     only, warm-started from the previous iterate (the shifted plan at the first).
+
+    Each solve takes the sample's constrained ``spheres`` (static or stage-wise,
+    :class:`~vtol_mj.model.safety.Spheres`; None: ``problem.spheres``, whose obstacle count it must keep):
+    stage ``k``'s rows are linearized against stage ``k``'s spheres. The head-on tie-break is cached per goal
+    and spheres (:meth:`_tie_break`): a static run computes it once.
     """
 
     def __init__(
@@ -139,35 +145,42 @@ class RtiMpc:
         z_free = self.Phi_N @ z0 if z_free is None else z_free
         return self._GtQ @ (z_free.ravel() - self._reference(z_ref).tiled)
 
-    def _tie_break(self, goal: np.ndarray) -> TieBreak:
-        """The head-on tie-break for ``goal`` (computed once per goal)."""
-        if self._tie is None or self._tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes():
-            self._tie = TieBreak(self.problem.spheres, goal)
+    def _tie_break(self, goal: np.ndarray, spheres: Spheres | None = None) -> TieBreak:
+        """The head-on tie-break for ``goal`` about the spheres of stages 1..N (computed once per goal and spheres:
+        kept while they are the same object or equal, :meth:`~vtol_mj.model.safety.Spheres.same`)."""
+        ahead = (self.problem.spheres if spheres is None else spheres).window(1, self.N + 1)
+        if (self._tie is None or self._tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes()
+                or not ahead.same(self._tie.spheres)):  # fmt: skip
+            self._tie = TieBreak(ahead, goal)
         return self._tie
 
-    def _linearize(self, p_free: np.ndarray, p_bar: np.ndarray, tie: TieBreak) -> tuple[np.ndarray, np.ndarray]:
+    def _linearize(
+        self, p_free: np.ndarray, p_bar: np.ndarray, tie: TieBreak, spheres: Spheres | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Safety rows expanded about the path ``p_bar`` (N+1, 3): coefficients (pattern order) and lower bounds.
 
         ``p_free`` (N+1, 3) is the path under ``V = 0`` (``p_0`` measured). Each row reads
         ``a . p_{k+1} + b . p_k >= c`` with ``p_{k+1} = p_free_{k+1} + sum_i beta_{k,i} v_i``
         (:attr:`_beta`), divided by ``|a| = 2 |p_bar - c|`` so that margins are in metres. Its
         coefficient on axis ``a`` of ``v_i`` is ``a_a beta_{k,i} + b_a beta_{k-1,i}``: a broadcast,
-        no matrix product.
+        no matrix product. Stage-wise ``spheres``: ``H(p_{k+1}, t_{k+1})`` about stage ``k+1``'s spheres,
+        ``H(p_k, t_k)`` about stage ``k``'s (``tie`` made for stages 1..N, :meth:`_tie_break`).
         """
         pr, N, o = self.problem, self.N, self.o
+        spheres = pr.spheres if spheres is None else spheres
         if o == 0:
             return np.zeros(0), np.zeros(0)
         # H(p_{k+1}) is expanded about the tie-broken points: conservative for any point. The
         # concave -(1 - gamma) H(p_k) is expanded about the plan itself, so that the rows are exact
         # at a fixed point of the iteration.
-        g, h0 = linearize_barrier(tie.points(p_bar[1:]), pr.spheres)  # (N, o, 3), (N, o)
+        g, h0 = linearize_barrier(tie.points(p_bar[1:]), spheres.window(1, N + 1))  # (N, o, 3), (N, o)
         scale = 1.0 / np.maximum(np.linalg.norm(g, axis=2), 1e-6)
         lower = -h0 - (g @ p_free[1:, :, None])[..., 0]
         coef = (g * scale[..., None])[:, :, None, :] * self._beta[:, None, :, None]  # (N, o, N, 3)
         if pr.safety == "cbf":
             decay = 1.0 - pr.gamma
-            lower[0] += decay * barrier(p_free[0], pr.spheres)  # p_0 is measured: H(p_0) is exact
-            g_k, h0_k = linearize_barrier(np.repeat(p_bar[1:N, None, :], o, axis=1), pr.spheres)
+            lower[0] += decay * barrier(p_free[0], spheres.at(0))  # p_0 is measured: H(p_0) is exact
+            g_k, h0_k = linearize_barrier(np.repeat(p_bar[1:N, None, :], o, axis=1), spheres.window(1, N))
             lower[1:] += decay * (h0_k + (g_k @ p_free[1:N, :, None])[..., 0])
             coef[1:] -= (decay * g_k * scale[1:, :, None])[:, :, None, :] * self._beta[:-1, None, :, None]
         return coef.ravel()[self._safe_flat], (lower * scale).ravel()
@@ -193,11 +206,13 @@ class RtiMpc:
         """Linearize the next solve about ``plan`` shifted by one sample."""
         self.previous = plan
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
-        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,)."""
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
+        """Solve the MPC from the measured ``z0`` towards ``z_ref`` (14,), keeping out of the sample's
+        ``spheres`` (None: ``problem.spheres``)."""
         t0 = time.perf_counter()
         pr, N, m = self.problem, self.N, N_V
-        tie = self._tie_break(goal)
+        spheres = sample_spheres(pr, spheres)
+        tie = self._tie_break(goal, spheres)
         z_free = self.Phi_N @ z0
         p_free = np.empty((N + 1, 3))
         p_free[0], p_free[1:] = z0[P], z_free[:, P]
@@ -223,11 +238,11 @@ class RtiMpc:
             if res.status == "solved":
                 v = res.x.reshape(N, m)
                 p = self.positions(p_free, v)
-                margin = constraint_margin(p, pr.spheres, pr.safety, pr.gamma)
+                margin = constraint_margin(p, spheres, pr.safety, pr.gamma)
                 if margin.min() >= 0.0 and not tie.turns(p[1:]).any():
                     z = predict(self.Phi_N, self.Gamma, z0, v, z_free)
                     _, violation = exact_violation(pr, z, margin)
-                    if meets_constraints(pr, z, margin, self.verify_tol):
+                    if meets_constraints(pr, z, margin, self.verify_tol, spheres):
                         elapsed = time.perf_counter() - t0
                         plan = Plan(v, slack, margin, violation, INACTIVE, 0, int(qp_iters), elapsed, True, z=z,
                                     qp_time=self.qp_time)  # fmt: skip
@@ -242,7 +257,7 @@ class RtiMpc:
                 status += f" {TIME_BUDGET}"  # the next iteration would not end within the budget
                 it, cut = it - 1, True
                 break
-            coef, lower = self._linearize(p_free, p_bar, tie)
+            coef, lower = self._linearize(p_free, p_bar, tie, spheres)
             left = min(self.max_qp_iter, self.qp_budget - qp_iters)
             if left < 1:  # the sample's QP budget is spent
                 break
@@ -274,7 +289,7 @@ class RtiMpc:
         if v is None:  # no QP solved: keep the shifted plan
             v = v_bar
         z = predict(self.Phi_N, self.Gamma, z0, v, z_free)
-        margin, violation = exact_violation(pr, z)
+        margin, violation = exact_violation(pr, z, spheres=spheres)
         elapsed = time.perf_counter() - t0
         plan = Plan(v, slack, margin, violation, status, it, int(qp_iters), elapsed, ok, z=z,
                     terminal_slack=terminal_slack, budget_cut=cut, qp_time=self.qp_time)  # fmt: skip

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .problem import MpcProblem, exact_violation
+from .safety import Spheres
 from .state import N_X, N_Z, Z_POSITION
 
 
@@ -95,11 +96,13 @@ def shift(plan: Plan, problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.ndarra
     return z, v
 
 
-def one_step_plan(problem: MpcProblem, z0: np.ndarray, v: np.ndarray, **fields) -> Plan:
+def one_step_plan(problem: MpcProblem, z0: np.ndarray, v: np.ndarray, spheres: Spheres | None = None,
+                  **fields) -> Plan:  # fmt: skip
     """The plan of a controller that gives one input ``v`` (4,) and no horizon (the CBF-QP filter, a
-    user's ``"v"`` controller): ``z = [z_0, A_d z_0 + B_d v]`` with its exact margins."""
+    user's ``"v"`` controller): ``z = [z_0, A_d z_0 + B_d v]`` with its exact margins (against the sample's
+    ``spheres``, stages 0 and 1 if stage-wise; None: ``problem.spheres``)."""
     z = np.vstack([z0, problem.A @ z0 + problem.B @ v])
-    margin, violation = exact_violation(problem, z)
+    margin, violation = exact_violation(problem, z, spheres=spheres)
     return Plan(v[None, :], np.zeros_like(margin), margin, violation, z=z, **fields)
 
 

@@ -79,7 +79,10 @@ class MpcProblem:
         CBF decay ``0 < gamma <= 1`` (eq. 46).
     spheres : Spheres
         Obstacles as constrained: radii already inflated by the vehicle's bounding radius
-        when ``inflate`` is on.
+        when ``inflate`` is on. The default and the shape (the number of obstacles ``o`` is fixed for a run):
+        each sample's spheres, static or stage-wise (:class:`~vtol_mj.model.safety.Spheres`), come with its
+        :class:`~vtol_mj.control.protocol.Observation` (``constrained``), and every backend and check takes
+        them from there (``spheres=`` of the functions below; None: these).
     slack_penalty : float
         Weight of the slack on a safety row when the constraints cannot be met.
     delta : float
@@ -150,11 +153,28 @@ def terminal_constraints(problem: MpcProblem, z_ref: np.ndarray) -> tuple[np.nda
     return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
 
 
-def terminal_cbf_holds(problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray) -> bool:
-    """Theorem 1's terminal condition ``H(A_K-step of z_N) >= (1 - gamma) H(z_N)`` for every obstacle."""
+def terminal_cbf_holds(
+    problem: MpcProblem, z_N: np.ndarray, z_ref: np.ndarray, spheres: Spheres | None = None, stage: int | None = None
+) -> bool:
+    """Theorem 1's terminal condition ``H(A_K-step of z_N) >= (1 - gamma) H(z_N)`` for every obstacle.
+
+    ``spheres``: the sample's (None: ``problem.spheres``); stage-wise ones are read at ``z_N``'s ``stage``
+    (default the horizon) and the next, ``H(p_{N+1}, t_{N+1}) >= (1 - gamma) H(p_N, t_N)``."""
+    spheres = problem.spheres if spheres is None else spheres
+    stage = problem.horizon if stage is None else stage
     path = np.empty((2, 3))
     path[0], path[1] = z_N[POSITION], (problem.A_K @ (z_N - z_ref) + z_ref)[POSITION]
-    return bool(np.all(constraint_margin(path, problem.spheres, "cbf", problem.gamma) >= -1e-9))
+    return bool(np.all(constraint_margin(path, spheres.window(stage, stage + 2), "cbf", problem.gamma) >= -1e-9))
+
+
+def sample_spheres(problem: MpcProblem, spheres: Spheres | None) -> Spheres:
+    """A sample's constrained spheres: ``spheres`` (static or stage-wise), checked to hold the problem's number of
+    obstacles, or ``problem.spheres`` where None."""
+    if spheres is None:
+        return problem.spheres
+    if spheres.count != problem.spheres.count:
+        raise ValueError(f"the sample's spheres hold {spheres.count} obstacles, the problem {problem.spheres.count}")
+    return spheres
 
 
 def lqr_terminal(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,25 +281,34 @@ def cost(problem: MpcProblem, z: np.ndarray, v: np.ndarray, z_ref: np.ndarray) -
     )
 
 
-def exact_violation(problem: MpcProblem, z: np.ndarray, margin: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+def exact_violation(
+    problem: MpcProblem, z: np.ndarray, margin: np.ndarray | None = None, spheres: Spheres | None = None
+) -> tuple[np.ndarray, float]:
     """Exact safety margins (N, n_obs) of a plan and its worst violation of safety and bounds
-    (``margin``, if given, is the plan's :func:`~vtol_mj.model.safety.constraint_margin`)."""
+    (``margin``, if given, is the plan's :func:`~vtol_mj.model.safety.constraint_margin`; ``spheres``: the
+    sample's, static or stage-wise, None: ``problem.spheres``)."""
     if margin is None:
-        margin = constraint_margin(z[:, POSITION], problem.spheres, problem.safety, problem.gamma)
+        spheres = problem.spheres if spheres is None else spheres
+        margin = constraint_margin(z[:, POSITION], spheres, problem.safety, problem.gamma)
     bounded = z[1:, problem.bounded_index]
     worst = max(0.0, -float(margin.min(initial=0.0)), float((problem.z_lo - bounded).max()),
                 float((bounded - problem.z_hi).max()))  # fmt: skip
     return margin, worst
 
 
-def meets_constraints(problem: MpcProblem, z: np.ndarray, margin: np.ndarray, tol: float | None = None) -> bool:
+def meets_constraints(
+    problem: MpcProblem, z: np.ndarray, margin: np.ndarray, tol: float | None = None, spheres: Spheres | None = None
+) -> bool:
     """Whether a plan meets the QCQP's constraints within ``tol`` (:data:`VERIFY_TOL`).
 
-    Safety rows scaled as the solvers pose them, ``margin_kj / (2 r_j) >= -tol`` [m]; bounds
-    relative, ``violation <= tol * max(1, |bound|)`` (the QP libraries' own tolerances are relative too).
+    Safety rows scaled as the solvers pose them, ``margin_kj / (2 r_j) >= -tol`` [m] (stage-wise
+    ``spheres``: ``r_j`` of stage ``k+1``, :meth:`~vtol_mj.model.safety.Spheres.row_radii`; None:
+    ``problem.spheres``); bounds relative, ``violation <= tol * max(1, |bound|)`` (the QP libraries' own
+    tolerances are relative too).
     """
     tol = VERIFY_TOL if tol is None else tol
-    if scaled_margin(margin, problem.spheres.radii).min(initial=0.0) < -tol:
+    spheres = problem.spheres if spheres is None else spheres
+    if scaled_margin(margin, spheres.row_radii(len(margin))).min(initial=0.0) < -tol:
         return False
     bounded = z[1:, problem.bounded_index]
     scale_lo, scale_hi = problem.bound_scale
