@@ -94,3 +94,129 @@ def test_with_noise_the_filter_lowers_the_error_of_z0(clean_run):
 def test_the_filter_needs_a_cascade():
     with pytest.raises(vtol_mj.ScenarioError, match="estimator.kind"):
         vtol_mj.run(_scenario(estimator={"kind": "kalman"}, controller={"solver": "nmpc"}), duration=0.1)
+
+
+def test_the_chance_margin_is_the_gaussian_quantile():
+    """``q(1 - risk) sqrt(n' P n)`` with ``q = scipy.stats.norm.ppf``; the direction-free form is the largest."""
+    from scipy.stats import norm
+
+    from vtol_mj.control.estimator import chance_margin
+
+    P = np.diag([0.04, 0.01, 0.0025])
+    for risk in (1e-3, 0.02, 0.3):
+        q = norm.ppf(1 - risk)
+        assert chance_margin(P, risk) == pytest.approx(q * 0.2, rel=1e-12)
+        assert chance_margin(P, risk, np.array([0.0, 0.0, 1.0])) == pytest.approx(q * 0.05, rel=1e-12)
+    rng = np.random.default_rng(2)
+    n = rng.normal(size=(50, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert np.all(chance_margin(P, 0.01, n) <= chance_margin(P, 0.01) * (1 + 1e-12))
+
+
+def test_the_propagated_covariance_is_the_time_update():
+    from vtol_mj.control.estimator import kalman_predict, propagated_position_covariance
+    from vtol_mj.model.state import Z_POSITION
+
+    pr = problem_for(load_scenario(PAPER))
+    rng = np.random.default_rng(4)
+    L = rng.normal(size=(14, 14))
+    P, W = L @ L.T, pr.B @ np.diag([1.0, 2.0, 3.0, 4.0]) @ pr.B.T
+    out = propagated_position_covariance(P, pr.A, W, 6)
+    pos = list(Z_POSITION)
+    for k in range(7):
+        np.testing.assert_allclose(out[k], P[np.ix_(pos, pos)], rtol=1e-12, atol=1e-12)
+        P = kalman_predict(np.zeros(14), P, pr.A, pr.B, np.zeros(4), W)[1]
+
+
+def test_the_chance_margin_holds_on_a_monte_carlo_of_the_filter():
+    """20000 linear-Gaussian chains filtered by ``kalman_predict`` / ``kalman_update`` (the filter's own model:
+    process noise ``B_d diag(process_std^2) B_d'``, measurement noise on the rows it reads) for 30 samples, then
+    predicted open loop 0, 5 and 20 samples ahead: the fraction of runs whose true position lies beyond the
+    directional margin along a fixed unit ``n`` is ``risk`` within 4 binomial standard deviations (0.02 +/- 0.004),
+    and beyond the direction-free margin (the one flown) at most that."""
+    from vtol_mj.control.estimator import chance_margin, kalman_predict, propagated_position_covariance
+    from vtol_mj.model.state import Z_POSITION
+
+    pr = problem_for(load_scenario(PAPER))
+    A, B, M, risk, N = pr.A, pr.B, 20000, 0.02, 20
+    rng = np.random.default_rng(11)
+    std = np.array([1.0, 1.0, 1.0, 1.0])
+    W = B @ np.diag(std**2) @ B.T
+    R = np.diag(np.tile([0.05, 0.02], 4))  # position, velocity (x, y, z), yaw, yaw rate: the rows it reads
+    P = np.eye(14) * 0.1
+    z_hat = np.zeros((14, M))
+    z = z_hat + np.sqrt(0.1) * rng.standard_normal((14, M))
+    zero = np.zeros((4, M))
+
+    def step(z):
+        return A @ z + B @ (std[:, None] * rng.standard_normal((4, M)))
+
+    for _ in range(30):
+        z = step(z)
+        z_hat, P = kalman_predict(z_hat, P, A, B, zero, W)
+        y = z[MEASURED] + np.linalg.cholesky(R) @ rng.standard_normal((len(MEASURED), M))
+        z_hat, P = kalman_update(z_hat, P, y, R, MEASURED)
+    P_pos = propagated_position_covariance(P, A, W, N)
+    n = np.array([0.6, -0.8, 0.0])
+    tol = 4 * np.sqrt(risk * (1 - risk) / M)
+    pos = list(Z_POSITION)
+    for k in range(N + 1):
+        if k in (0, 5, 20):
+            beyond = n @ (z[pos] - z_hat[pos])
+            assert abs(np.mean(beyond > chance_margin(P_pos[k], risk, n)) - risk) <= tol, k
+            assert np.mean(beyond > chance_margin(P_pos[k], risk)) <= risk + tol, k
+        z, z_hat = step(z), A @ z_hat
+
+
+def test_the_covariance_tightening_needs_the_filter():
+    with pytest.raises(vtol_mj.ScenarioError, match="controller.tightening: 'covariance' tightens by the Kalman"):
+        _scenario(controller={"tightening": "covariance"})
+    with pytest.raises(vtol_mj.ScenarioError, match="controller.risk"):
+        _scenario(controller={"risk": 0.5}, estimator={"kind": "kalman"})
+
+
+def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
+    """paper-chance.toml, 2 s: a user's ``"v"`` controller is given stage-wise constrained spheres whose radii grow
+    along the horizon and shrink from sample to sample as the estimate settles; in the static scenario it is given
+    the problem's static spheres."""
+    import sys
+    import textwrap
+
+    (tmp_path / "spy.py").write_text(
+        textwrap.dedent("""
+        import numpy as np
+
+        SEEN = []
+
+        class Spy:
+            output = "v"
+
+            def __init__(self, context):
+                self.K, self.problem = context.problem.K, context.problem
+
+            def __call__(self, obs):
+                SEEN.append(obs.constrained)
+                return np.clip(-self.K @ (obs.z - obs.z_ref), self.problem.v_min, self.problem.v_max)
+        """)
+    )
+    chance = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper-chance.toml")
+    seen = {}
+    for name, sc in (("chance", chance), ("static", _scenario())):
+        data = sc.model_dump(mode="python")
+        data["controller"]["solver"] = "spy:Spy"
+        r = vtol_mj.run(from_dict(data, "t", "", str(tmp_path)), duration=2.0, trust_code=True)
+        spy = sys.modules[f"vtol_mj_user.{(tmp_path / 'spy.py').resolve()}"]  # as the registry loads it
+        seen[name] = list(spy.SEEN)
+        spy.SEEN.clear()
+        assert r.summary.samples == 40
+    static = seen["static"]
+    assert all(not s.is_staged for s in static) and all(s is static[0] for s in static)
+    staged = seen["chance"]
+    horizon = chance.controller.horizon
+    assert all(s.is_staged and s.radii.shape == (horizon + 1, 1) and s.centers.shape == (horizon + 1, 1, 3)
+               for s in staged)  # fmt: skip
+    grow = np.array([s.radii[:, 0] for s in staged])  # (samples, stages)
+    assert np.all(np.diff(grow, axis=1) >= 0)  # the margin grows along the horizon
+    assert grow[-1, 0] < grow[1, 0] and grow[-1, -1] < grow[1, -1]  # and shrinks as the estimate settles
+    base = problem_for(chance).spheres.radii[0]
+    assert grow.min() > base

@@ -57,6 +57,9 @@ def test_paper_scenario_is_the_papers_task():
         (("controller", "dt"), 0.051, "controller.dt"),
         (("noise", "variance"), -0.1, "noise.variance"),
         (("controller", "max_slack"), 0.0, "controller.max_slack"),
+        (("controller", "tightening"), "chance", "controller.tightening"),
+        (("controller", "tightening"), "covariance", "controller.tightening: 'covariance' tightens by the Kalman"),
+        (("controller", "risk"), 0.0, "controller.risk"),
         (("controller", "max_slack"), float("nan"), "controller.max_slack"),
         (("obstacles", 0, "radius"), 0.0, "obstacles.0.radius"),
         (("obstacles", 0, "center"), [1, 2], "obstacles.0.center"),
@@ -102,6 +105,11 @@ def _cli(*args, cwd):
         (
             "name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [5, 0, 0]\n"
             "[[obstacles]]\ncenter = [1.1, 0, 0]\nradius = 1.0\n",
+            [],
+        ),
+        (
+            "name = 'x'\nduration = 1\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [1, 0, 0]\n"
+            "[controller]\ntightening = 'covariance'\n",
             [],
         ),
     ],

@@ -82,8 +82,8 @@ def test_static_spheres_staged_and_back():
     staged = s.staged(4)
     assert not s.is_staged and staged.is_staged and staged.count == s.count == 2
     assert staged.centers.shape == (5, 2, 3) and staged.radii.shape == (5, 2)
-    assert s.at(3) is s and s.window(1, 9) is s and s.same(s) and s.same(staged.at(2))
-    assert not s.same(staged) and not s.same(None)
+    assert s.at(3) is s and s.window(1, 9) is s and s.same_centers(s) and s.same_centers(staged.at(2))
+    assert not s.same_centers(staged) and not s.same_centers(None)
     path = np.random.default_rng(1).normal(0, 3, (5, 3))
     np.testing.assert_array_equal(constraint_margin(path, staged, "cbf", 0.1), constraint_margin(path, s, "cbf", 0.1))
     # Past its last stage a stage-wise set moves on at its last velocity, its radius held.
@@ -218,7 +218,8 @@ def test_nmpc_reads_stage_wise_spheres(nlp_solver):
 
 
 def test_the_fast_path_keeps_its_tie_break_while_the_spheres_stay():
-    """The head-on tie-break is recomputed when the sample's spheres change, kept while they are the same."""
+    """The head-on tie-break is recomputed when the sample's centres change, kept while they are the same (a new
+    object with equal centres, or only the radii changed)."""
     N = 10
     pr = problem("cbf", horizon=N)
     mpc = RtiMpc(pr)
@@ -232,5 +233,9 @@ def test_the_fast_path_keeps_its_tie_break_while_the_spheres_stay():
     kept = mpc._tie
     mpc.solve(NEAR, ORIGIN, ORIGIN[P], moving(pr.spheres, N, [1.0, 1.0, 0.0]))  # equal, a new object
     assert mpc._tie is kept
+    mpc.solve(NEAR, ORIGIN, ORIGIN[P], moving(pr.spheres, N, [1.0, 1.0, 0.0], growth=0.01))  # radii only
+    assert mpc._tie is kept
+    mpc.solve(NEAR, ORIGIN, ORIGIN[P], moving(pr.spheres, N, [1.0, 0.9, 0.0]))
+    assert mpc._tie is not kept
     with pytest.raises(ValueError, match="hold 2 obstacles, the problem 1"):
         mpc.solve(NEAR, ORIGIN, ORIGIN[P], Spheres(np.zeros((2, 3)), np.ones(2)))

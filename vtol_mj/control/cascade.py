@@ -22,7 +22,7 @@ from ..model.problem import MpcProblem, terminal_cbf_holds
 from ..model.readout import extend_state, unwrap
 from ..model.safety import Spheres
 from ..model.state import N_XBAR, PSI, XBAR_OF_X, ZETA, ZETA_DOT, goal_state
-from .estimator import ChainKalman
+from .estimator import ChainKalman, CovarianceTightening
 from .protocol import Observation
 
 Planner = Callable[[Observation], Plan]
@@ -57,6 +57,8 @@ class _Loop:
         self.N = stages
         #: The constrained spheres of the last sample (:meth:`_constrained`): what its plan was checked against.
         self.constrained = problem.spheres
+        #: The covariance tightening of the constrained spheres (the cascade with a Kalman filter), or None.
+        self.tightening: CovarianceTightening | None = None
 
     def read(self, x: np.ndarray) -> np.ndarray:
         """``xbar`` from the plant state ``x`` (yaw unwrapped near the last one) and the controller's
@@ -83,8 +85,12 @@ class _Loop:
     def _constrained(self, t: float, z: np.ndarray) -> Spheres:
         """The constrained spheres of the sample at ``t`` (``z``: what the planner reads): every built-in backend,
         the fallback chain and the checks take them from the observation. The problem's static spheres (the same
-        object each sample: a static run is computed as it always was)."""
-        return self.problem.spheres
+        object each sample: a static run is computed as it always was); with the covariance tightening, those
+        stage-wise over the horizon, stage ``k``'s radii grown by the chance margin of the filter's posterior
+        propagated ``k`` stages (:class:`~vtol_mj.control.estimator.CovarianceTightening`)."""
+        if self.tightening is None:
+            return self.problem.spheres
+        return self.tightening.spheres(self.problem.spheres)
 
     def measured(self, x_measured: np.ndarray) -> np.ndarray:
         """``xbar`` of a measured plant state (yaw unwrapped, the controller's thrust states), a new array."""
@@ -96,9 +102,11 @@ class Cascade(_Loop):
     ``estimator`` (:class:`~vtol_mj.control.estimator.ChainKalman`) the planner reads its estimate of
     ``z`` instead of the measured one."""
 
-    def __init__(self, *args, estimator: ChainKalman | None = None, **kwargs):
+    def __init__(
+        self, *args, estimator: ChainKalman | None = None, tightening: CovarianceTightening | None = None, **kwargs
+    ):
         super().__init__(*args, **kwargs)
-        self.estimator = estimator
+        self.estimator, self.tightening = estimator, tightening
         self._z_pred: np.ndarray | None = None
 
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:

@@ -24,13 +24,22 @@ zeta_dot`` are the controller's own and exact. ``Sigma_w = diag(process_std^2)``
 the chain does not model (the physics step, disturbances), as an unmodelled snap [m/s^4] and yaw
 acceleration [rad/s^2] held over the sample. The filter starts at the first measurement's ``Phi``
 with its full unscented covariance.
+
+**Chance constraint** (``controller.tightening = "covariance"``, :class:`CovarianceTightening`): the filter's
+posterior covariance ``P`` of ``z``, propagated ``k`` stages along the chain with the filter's process noise
+(:func:`propagated_position_covariance`), bounds the error of the position predicted ``k`` samples ahead; each
+constrained radius at stage ``k`` grows by ``q(1 - risk) sqrt(lambda_max(P_pos,k))`` (:func:`chance_margin`), so that
+the true position stays out of the sphere with probability at least ``1 - risk`` per obstacle and stage, the margin
+shrinking as the estimate settles.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.special import ndtri
 
 from ..model.dfl import DFL
+from ..model.safety import Spheres
 from ..model.state import XBAR_OF_X, Z_POSITION, Z_YAW
 
 #: The coordinates of z the filter reads: position and velocity of each chain, yaw and yaw rate.
@@ -107,3 +116,62 @@ class ChainKalman:
             z, P = kalman_predict(self.z, self.P, self.A, self.B, v_held, self.W)
             self.z, self.P = kalman_update(z, P, y[MEASURED], R[np.ix_(MEASURED, MEASURED)], MEASURED)
         return self.z.copy()
+
+
+def propagated_position_covariance(P: np.ndarray, A: np.ndarray, W: np.ndarray, N: int) -> np.ndarray:
+    """The position blocks ``P_pos,k`` (N+1, 3, 3) of the filter's covariance propagated ``k = 0..N`` stages
+    along the chain: ``P_0 = P``, ``P_{k+1} = A P_k A' + W`` (the time update of :func:`kalman_predict`, no
+    measurement): the covariance of the error of the open-loop prediction ``k`` samples ahead."""
+    pos = list(Z_POSITION)
+    out = np.empty((N + 1, 3, 3))
+    Pk = P
+    for k in range(N + 1):
+        out[k] = Pk[np.ix_(pos, pos)]
+        if k < N:
+            Pk = A @ Pk @ A.T + W
+    return out
+
+
+def chance_margin(P_pos: np.ndarray, risk: float, normal: np.ndarray | None = None) -> np.ndarray:
+    """The chance-constraint margin ``q(1 - risk) sqrt(n' P_pos n)`` [m] of position covariances ``P_pos`` (..., 3, 3).
+
+    ``q`` is the one-sided Gaussian quantile, ``scipy.stats.norm.ppf(1 - risk)`` (evaluated as
+    ``scipy.special.ndtri``, the function it calls, without its argument checks). For a Gaussian position error
+    ``e ~ N(0, P_pos)`` and a unit direction ``n``, ``Pr(n . e > margin) = risk``. Given ``normal`` (..., 3, unit
+    vectors), that directional margin; without it, the direction-free bound ``q sqrt(lambda_max(P_pos))`` (``n' P n
+    <= lambda_max`` for every unit ``n``: at least the directional margin, so ``Pr <= risk`` in every direction).
+
+    Keeping an estimated position ``p_hat`` at ``|p_hat - c| >= r + margin`` then keeps the true position out of the
+    sphere ``(c, r)`` with probability at least ``1 - risk``: the sphere lies in the half-space ``n . (p - c) < r``,
+    ``n`` the unit normal from ``c`` to ``p_hat``, and a true position in it has ``n . (p_hat - p) > margin``.
+    """
+    q = float(ndtri(1.0 - risk))
+    if normal is None:
+        spread = np.linalg.eigvalsh(P_pos)[..., -1]
+    else:
+        spread = np.einsum("...i,...ij,...j->...", normal, P_pos, normal)
+    return q * np.sqrt(np.maximum(spread, 0.0))
+
+
+class CovarianceTightening:
+    """The chance constraint of ``controller.tightening = "covariance"``: at each sample the constrained radius of
+    every obstacle at stage ``k`` grows by ``q(1 - risk) sqrt(lambda_max(P_pos,k))`` (:func:`chance_margin` of
+    :func:`propagated_position_covariance` of the filter's posterior ``P``), stages ``0..N``. With ``propagate``
+    off (``controller.propagate = false``), every stage grows by stage 0's margin, the posterior's own: the bound
+    of the position each sample will *measure* then, rather than of the open-loop prediction."""
+
+    def __init__(self, estimator: ChainKalman, horizon: int, risk: float, propagate: bool = True):
+        self.estimator, self.N, self.risk, self.propagate = estimator, horizon, risk, propagate
+
+    def margins(self) -> np.ndarray:
+        """The margins (N+1,) [m] of the filter's current posterior (zeros before its first estimate)."""
+        kf = self.estimator
+        if kf.P is None:
+            return np.zeros(self.N + 1)
+        P_pos = propagated_position_covariance(kf.P, kf.A, kf.W, self.N if self.propagate else 0)
+        return np.broadcast_to(chance_margin(P_pos, self.risk), (self.N + 1,))
+
+    def spheres(self, base: Spheres) -> Spheres:
+        """``base`` (static) stage-wise over stages 0..N, each stage's radii grown by its margin."""
+        staged = base.staged(self.N)
+        return Spheres(staged.centers, staged.radii + self.margins()[:, None])

@@ -35,7 +35,7 @@ from .protocol import Context, Observation
 if TYPE_CHECKING:
     from ..model.dfl import DFL
     from .cascade import Cascade, Direct
-    from .estimator import ChainKalman
+    from .estimator import ChainKalman, CovarianceTightening
     from .fallback import MpcBackend
     from .nmpc import Nmpc
 
@@ -348,11 +348,13 @@ def controller_for(
     search_dir: str | Path | None = None,
     fast_path: FastPath | None = None,
     estimator: ChainKalman | None = None,
+    tightening: CovarianceTightening | None = None,
     nlp_solver: str = NLP_SOLVER,
     trust_code: bool | None = None,
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's
-    planner reads instead of the measured ``z`` (a direct controller reads the measured state)."""
+    planner reads instead of the measured ``z`` (a direct controller reads the measured state); ``tightening``:
+    the cascade's covariance tightening of the constrained spheres (None: static)."""
     from .cascade import Cascade, Direct
     from .fallback import FallbackChain
 
@@ -371,7 +373,7 @@ def controller_for(
     if name in BACKENDS:
         chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
         return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained), stages=chain.N,
-                       estimator=estimator, **common)  # fmt: skip
+                       estimator=estimator, tightening=tightening, **common)  # fmt: skip
     user = build_user(name, Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles), search_dir, trust_code)
     if user.output == "u":
         return Direct(dfl, _user_direct(user, problem, vehicle.n_actuators), ctrl_range=ctrl_range, stages=1, **common)
@@ -382,4 +384,4 @@ def controller_for(
         backend.obs = obs
         return chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained)
 
-    return Cascade(dfl, planner, stages=chain.N, estimator=estimator, **common)
+    return Cascade(dfl, planner, stages=chain.N, estimator=estimator, tightening=tightening, **common)

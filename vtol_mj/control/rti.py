@@ -146,11 +146,13 @@ class RtiMpc:
         return self._GtQ @ (z_free.ravel() - self._reference(z_ref).tiled)
 
     def _tie_break(self, goal: np.ndarray, spheres: Spheres | None = None) -> TieBreak:
-        """The head-on tie-break for ``goal`` about the spheres of stages 1..N (computed once per goal and spheres:
-        kept while they are the same object or equal, :meth:`~vtol_mj.model.safety.Spheres.same`)."""
+        """The head-on tie-break for ``goal`` about the spheres of stages 1..N (computed once per goal and centres:
+        kept while the spheres are the same object or their centres equal; it does not depend on the radii, which
+        the covariance tightening changes every sample)."""
         ahead = (self.problem.spheres if spheres is None else spheres).window(1, self.N + 1)
-        if (self._tie is None or self._tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes()
-                or not ahead.same(self._tie.spheres)):  # fmt: skip
+        tie = self._tie
+        if (tie is None or tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes()
+                or not ahead.same_centers(tie.spheres)):  # fmt: skip
             self._tie = TieBreak(ahead, goal)
         return self._tie
 

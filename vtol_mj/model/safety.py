@@ -99,14 +99,14 @@ class Spheres:
         ``p_{k+1}``, so stage ``k+1``'s radius, (rows, o); static spheres: their radii (o,)."""
         return self.window(1, rows + 1).radii
 
-    def same(self, other: Spheres | None) -> bool:
-        """Whether ``other`` is these spheres: the same object, or equal shapes and values."""
+    def same_centers(self, other: Spheres | None) -> bool:
+        """Whether ``other`` has these centres: the same object, or centres of equal shape and values (what the
+        head-on tie-break depends on, :class:`TieBreak`)."""
         if other is self:
             return True
         return (
             other is not None
-            and np.shape(other.radii) == np.shape(self.radii)
-            and np.array_equal(other.radii, self.radii)
+            and np.shape(other.centers) == np.shape(self.centers)
             and np.array_equal(other.centers, self.centers)
         )
 

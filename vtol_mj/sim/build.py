@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from ..control.cascade import Cascade, Direct
-from ..control.estimator import ChainKalman
+from ..control.estimator import ChainKalman, CovarianceTightening
 from ..control.registry import controller_for
 from ..model.dfl import DFL
 from ..model.envelope import Agility, agility
@@ -122,6 +122,14 @@ def estimator_for(sc: Scenario, problem: MpcProblem, dfl: DFL) -> ChainKalman | 
     return ChainKalman(dfl, problem.A, problem.B, sc.noise.variances(), np.array(sc.estimator.process_std))
 
 
+def tightening_for(sc: Scenario, problem: MpcProblem, estimator: ChainKalman | None) -> CovarianceTightening | None:
+    """The covariance tightening (``controller.tightening = "covariance"``, the chance constraint on the filter's
+    posterior) over the problem's horizon, or None (static spheres)."""
+    if sc.controller.tightening != "covariance" or estimator is None:
+        return None
+    return CovarianceTightening(estimator, problem.horizon, sc.controller.risk, sc.controller.propagate)
+
+
 @dataclass(eq=False)
 class Setup:
     """Everything a run is built from."""
@@ -145,6 +153,7 @@ def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
     plant.scale_inertia(1.0 + dist.mass_error_percent / 100.0, 1.0 + dist.inertia_error_percent / 100.0)
     inflation, constrained = constrained_spheres(sc, scene)
     problem = build_problem(sc.controller.mpc_settings(agility_for(sc, vehicle)), constrained)
+    estimator = estimator_for(sc, problem, dfl_for(vehicle))
     try:
         controller = controller_for(
             sc.controller.solver,
@@ -159,7 +168,8 @@ def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
             max_slack=max_slack_for(sc, scene),
             search_dir=sc.source_dir or None,
             fast_path=sc.controller.fast_path(),
-            estimator=estimator_for(sc, problem, dfl_for(vehicle)),
+            estimator=estimator,
+            tightening=tightening_for(sc, problem, estimator),
             nlp_solver=sc.controller.nlp_solver,
             trust_code=trust_code,
         )

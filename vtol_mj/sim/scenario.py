@@ -153,6 +153,18 @@ class Controller(_Section):
     #: on top of the vehicle's bounding radius (sigma_position: the largest position noise, [noise]);
     #: at most 1e3, so that the growth stays within the arena.
     noise_margin: Annotated[float, Strict(), Field(ge=0, le=1e3, allow_inf_nan=False)] = 0.0
+    #: How the constrained spheres are tightened against the estimate's error: "static" (by noise_margin alone,
+    #: the same every sample), or "covariance" — a chance constraint from the Kalman filter's posterior covariance
+    #: (needs [estimator] kind = "kalman"): at each sample every radius at stage k grows by
+    #: q(1 - risk) sqrt(lambda_max(P_pos,k)) on top of the static inflation (vtol_mj.control.estimator;
+    #: README: the chance constraint).
+    tightening: Literal["static", "covariance"] = "static"
+    #: The covariance tightening's probability that the true position lies beyond its margin, per obstacle and
+    #: stage (0 < risk < 0.5).
+    risk: Annotated[float, Strict(), Field(gt=0, lt=0.5, allow_inf_nan=False)] = 1e-3
+    #: The covariance tightening propagates the posterior k stages along the chain (the filter's time update, its
+    #: process noise) for stage k's margin (true), or grows every stage by the posterior's own margin (false).
+    propagate: Bool = True
     #: Largest slack [m] a plan may use on a scaled safety row before the fallback chain replaces
     #: it (vtol_mj.control.fallback); inf = only failed solves fall back. Default: the vehicle's
     #: bounding radius less its hull's (vtol_mj.sim.build.max_slack_for; README: the slack rule).
@@ -303,6 +315,11 @@ class Scenario(_Section):
             for i, ob in enumerate(self.obstacles):
                 if math.dist(pose.position, ob.center) <= ob.radius:
                     raise ValueError(f"{label}.position lies inside obstacles.{i}")
+        if c.tightening == "covariance" and self.estimator.kind == "none":
+            raise ValueError(
+                "controller.tightening: 'covariance' tightens by the Kalman filter's posterior covariance: "
+                'give [estimator] kind = "kalman"'
+            )
         try:
             registry.check(self.controller.solver, self.source_dir or None)
         except ValueError as err:
