@@ -153,8 +153,8 @@ class RtiMpc:
         tie = self._tie
         if (tie is None or tie.goal.tobytes() != np.asarray(goal, dtype=float).tobytes()
                 or not ahead.same_centers(tie.spheres)):  # fmt: skip
-            self._tie = TieBreak(ahead, goal)
-        return self._tie
+            self._tie = tie = TieBreak(ahead, goal)
+        return tie
 
     def _linearize(
         self, p_free: np.ndarray, p_bar: np.ndarray, tie: TieBreak, spheres: Spheres | None = None
