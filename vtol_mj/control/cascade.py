@@ -22,7 +22,7 @@ from ..model.problem import MpcProblem, terminal_cbf_holds
 from ..model.readout import extend_state, unwrap
 from ..model.safety import Spheres
 from ..model.state import N_XBAR, PSI, XBAR_OF_X, ZETA, ZETA_DOT, goal_state
-from .estimator import ChainKalman
+from .estimator import ChainKalman, CovarianceTightening
 from .obstacles import ObstacleForecast
 from .protocol import Observation
 
@@ -59,6 +59,10 @@ class _Loop:
         #: The moving obstacles' forecast (vtol_mj.control.obstacles), set where some obstacle moves; None: static.
         self.forecast: ObstacleForecast | None = None
         self._still = np.zeros((obstacles.count, 3))
+        #: The constrained spheres of the last sample (:meth:`_obstacles_at`): what its plan was checked against.
+        self.constrained = problem.spheres
+        #: The covariance tightening of the constrained spheres (the cascade with a Kalman filter), or None.
+        self.tightening: CovarianceTightening | None = None
 
     def read(self, x: np.ndarray) -> np.ndarray:
         """``xbar`` from the plant state ``x`` (yaw unwrapped near the last one) and the controller's
@@ -68,8 +72,9 @@ class _Loop:
 
     def observe(self, xb: np.ndarray, t: float, z: np.ndarray | None = None) -> Observation:
         """What a planner is given at a sample, from the measured ``xb`` (:meth:`measured`): the
-        measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles."""
-        positions, velocities, obstacles, constrained = self._obstacles_at(t)
+        measured state, its ``z`` (or the given ``z``: an estimate), the goal, the obstacles and the sample's
+        constrained spheres (:meth:`_obstacles_at`)."""
+        positions, velocities, obstacles, self.constrained = self._obstacles_at(t)
         return Observation(
             t=t,
             x=xb[XBAR_OF_X],
@@ -77,17 +82,26 @@ class _Loop:
             z_ref=self.z_ref,
             goal=self.goal,
             obstacles=obstacles,
-            constrained=constrained,
+            constrained=self.constrained,
             obstacle_positions=positions,
             obstacle_velocities=velocities,
         )
 
     def _obstacles_at(self, t: float) -> tuple[np.ndarray, np.ndarray, Spheres, Spheres]:
-        """Observed centres (o, 3), velocities (o, 3), the real and the constrained spheres at ``t``: static ones as
-        they are; with a moving obstacle, stage-wise over the horizon (:class:`ObstacleForecast`)."""
+        """Observed centres (o, 3), velocities (o, 3), the real and the constrained spheres of the sample at ``t``:
+        every built-in backend, the fallback chain and the checks take them from the observation. Static obstacles
+        as they are (the same objects each sample: a static run is computed as it always was); with a moving
+        obstacle, stage-wise over the horizon (:class:`ObstacleForecast`); with the covariance tightening, the
+        constrained ones stage-wise, stage ``k``'s radii grown by the chance margin of the filter's posterior
+        propagated ``k`` stages (:class:`~vtol_mj.control.estimator.CovarianceTightening`)."""
         if self.forecast is None:
-            return self.obstacles.centers, self._still, self.obstacles, self.problem.spheres
-        return self.forecast.observe(t)
+            found = self.obstacles.centers, self._still, self.obstacles, self.problem.spheres
+        else:
+            found = self.forecast.observe(t)
+        if self.tightening is None:
+            return found
+        positions, velocities, obstacles, constrained = found
+        return positions, velocities, obstacles, self.tightening.spheres(constrained)
 
     def measured(self, x_measured: np.ndarray) -> np.ndarray:
         """``xbar`` of a measured plant state (yaw unwrapped, the controller's thrust states), a new array."""
@@ -99,9 +113,11 @@ class Cascade(_Loop):
     ``estimator`` (:class:`~vtol_mj.control.estimator.ChainKalman`) the planner reads its estimate of
     ``z`` instead of the measured one."""
 
-    def __init__(self, *args, estimator: ChainKalman | None = None, **kwargs):
+    def __init__(
+        self, *args, estimator: ChainKalman | None = None, tightening: CovarianceTightening | None = None, **kwargs
+    ):
         super().__init__(*args, **kwargs)
-        self.estimator = estimator
+        self.estimator, self.tightening = estimator, tightening
         self._z_pred: np.ndarray | None = None
 
     def sample(self, x_measured: np.ndarray, t: float) -> tuple[np.ndarray, Plan]:
@@ -119,8 +135,8 @@ class Cascade(_Loop):
         return float(np.max(np.abs(self.dfl.Phi(xbar) - self._z_pred)))
 
     def terminal_cbf(self, plan: Plan) -> bool:
-        """Theorem 1's terminal CBF condition at the plan's last state."""
-        return terminal_cbf_holds(self.problem, plan.z[-1], self.z_ref)
+        """Theorem 1's terminal CBF condition at the plan's last state (against the sample's spheres)."""
+        return terminal_cbf_holds(self.problem, plan.z[-1], self.z_ref, self.constrained, len(plan.z) - 1)
 
     def actuation(self, pose: np.ndarray, qvel: np.ndarray, h: float) -> np.ndarray:
         """The DFL's physics-rate law on the true state (a reused buffer: thrust, u2, u3, u4); the

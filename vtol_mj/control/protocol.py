@@ -83,11 +83,18 @@ class Observation:
         The goal position [m].
     obstacles, constrained : Spheres
         The real obstacles, and the same enlarged by the vehicle's bounding radius (what a
-        constraint must keep the centre of mass out of). Static obstacles: centres (o, 3), radii (o,).
-        When some obstacle moves, stage-wise: centres (N+1, o, 3) and radii (N+1, o), stage ``k`` the
-        forecast at ``t + k * delta`` (``context.problem``'s horizon and sample time) by
-        ``controller.obstacle_model`` (:mod:`vtol_mj.control.obstacles`: the scenario's trajectory, ``known``,
-        or the observed centres moved on at the estimated velocity, ``constant-velocity``).
+        constraint must keep the centre of mass out of) — the constrained spheres of *this* sample:
+        every built-in controller reads its obstacles from here, and so may yours. In a static
+        scenario they are static, centres (o, 3) and radii (o,), the same each sample (what
+        controllers written before stage-wise spheres expect). Only when the scenario asks for it is
+        ``constrained`` **stage-wise** over the horizon: centres (N+1, o, 3) and radii (N+1, o), stage
+        ``k`` at time ``t + k delta`` (``context.problem``'s horizon and sample time;
+        ``constrained.is_staged``; ``constrained.at(k)`` gives stage ``k``'s static spheres,
+        ``Spheres.staged(N)`` any set in the stage-wise form): a moving obstacle (``obstacles`` too, the
+        forecast by ``controller.obstacle_model``, :mod:`vtol_mj.control.obstacles`: the scenario's
+        trajectory, ``known``, or the observed centres moved on at the estimated velocity,
+        ``constant-velocity``), or a tightening that changes with the estimate
+        (``controller.tightening = "covariance"``). The number of obstacles ``o`` is fixed for a run.
     obstacle_positions : ndarray (o, 3)
         The obstacles' centres observed at ``t`` [m] (static ones: their centres).
     obstacle_velocities : ndarray (o, 3)

@@ -35,7 +35,7 @@ from .protocol import Context, Observation
 if TYPE_CHECKING:
     from ..model.dfl import DFL
     from .cascade import Cascade, Direct
-    from .estimator import ChainKalman
+    from .estimator import ChainKalman, CovarianceTightening
     from .fallback import MpcBackend
     from .nmpc import Nmpc
 
@@ -289,13 +289,14 @@ class UserChain:
     def warm_start(self, plan: Plan | None) -> None:
         """Nothing to warm."""
 
-    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray) -> Plan:
+    def solve(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None = None) -> Plan:
         t0 = time.perf_counter()
         v, error, trace = self.call(self.obs)  # type: ignore[arg-type]
         return one_step_plan(
             self.problem,
             z0,
             v,
+            spheres,
             status="controller error" if error else "user",
             iterations=0,
             qp_iterations=0,
@@ -313,7 +314,7 @@ def _user_direct(controller, problem: MpcProblem, size: int):
         t0 = time.perf_counter()
         u, error, trace = call(obs)
         x = np.vstack([obs.x, obs.x])  # no prediction: the measured state, held
-        margin = constraint_margin(x[:, :3], problem.spheres, problem.safety, problem.gamma)
+        margin = constraint_margin(x[:, :3], obs.constrained, problem.safety, problem.gamma)
         return Plan(u[None, :], np.zeros_like(margin), margin, 0.0, "controller error" if error else "user",
                     0, 0, time.perf_counter() - t0, not error, x=x, error=error, traceback=trace)  # fmt: skip
 
@@ -348,11 +349,13 @@ def controller_for(
     search_dir: str | Path | None = None,
     fast_path: FastPath | None = None,
     estimator: ChainKalman | None = None,
+    tightening: CovarianceTightening | None = None,
     nlp_solver: str = NLP_SOLVER,
     trust_code: bool | None = None,
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's
-    planner reads instead of the measured ``z`` (a direct controller reads the measured state)."""
+    planner reads instead of the measured ``z`` (a direct controller reads the measured state); ``tightening``:
+    the cascade's covariance tightening of the constrained spheres (None: static)."""
     from .cascade import Cascade, Direct
     from .fallback import FallbackChain
 
@@ -363,15 +366,15 @@ def controller_for(
         nmpc = DIRECT[name](vehicle, problem, ctrl_range, nlp_solver)
         return Direct(
             dfl,
-            lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW]),
+            lambda obs: nmpc.solve(obs.x, obs.goal, obs.z_ref[Z_YAW], obs.constrained),
             ctrl_range=ctrl_range,
             stages=nmpc.N,
             **common,
         )
     if name in BACKENDS:
         chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
-        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal), stages=chain.N, estimator=estimator,
-                       **common)  # fmt: skip
+        return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained), stages=chain.N,
+                       estimator=estimator, tightening=tightening, **common)  # fmt: skip
     user = build_user(name, Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles), search_dir, trust_code)
     if user.output == "u":
         return Direct(dfl, _user_direct(user, problem, vehicle.n_actuators), ctrl_range=ctrl_range, stages=1, **common)
@@ -380,6 +383,6 @@ def controller_for(
 
     def planner(obs: Observation) -> Plan:
         backend.obs = obs
-        return chain.solve(obs.z, obs.z_ref, obs.goal)
+        return chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained)
 
-    return Cascade(dfl, planner, stages=chain.N, estimator=estimator, **common)
+    return Cascade(dfl, planner, stages=chain.N, estimator=estimator, tightening=tightening, **common)
