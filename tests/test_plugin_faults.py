@@ -228,7 +228,9 @@ def test_the_chain_checks_a_one_sample_controller_over_the_horizon_and_its_stop(
     assert plan.rejected == "controller error" and plan.fallback == "hover" and len(plan.v) == 1
     one_step = FallbackChain(UserChain(Failing(), pr))
     one_step.check_horizon = 1  # the old check: one sample ahead, no stop
-    one_step.safe = lambda z: bool(np.all(np.linalg.norm(z[:, [0, 4, 8]] - [3.5, 3.5, 0], axis=1) >= 1.42))
+    one_step.safe = lambda z, spheres=None: bool(
+        np.all(np.linalg.norm(z[:, [0, 4, 8]] - [3.5, 3.5, 0], axis=1) >= 1.42)
+    )
     assert one_step.solve(z0, origin, origin[[0, 4, 8]]).fallback == "lqr"  # what flew into the sphere
 
 

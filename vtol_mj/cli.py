@@ -903,7 +903,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_cmd_check)
     f = sub.add_parser("falsify", help="search a scenario's [falsify] space for the worst case of its STL spec")
     f.add_argument("scenario", help="scenario TOML file with a [falsify] table, or a bundled one (paper-falsify, "
-                                 "paper-pointmass-falsify, paper-robust-falsify)")  # fmt: skip
+                                 "paper-pointmass-falsify, paper-robust-falsify, paper-chance-falsify)")  # fmt: skip
     f.add_argument("--budget", type=int, required=True, help="simulations to spend")
     f.add_argument("--optimizer", default="tpe", help="random, cma or tpe (default tpe)")
     f.add_argument("--space", help="a TOML file with spec and space (instead of the scenario's [falsify] table)")
