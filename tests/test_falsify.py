@@ -177,9 +177,9 @@ def test_best_toml_of_a_users_controller_flies_from_anywhere(tmp_path, monkeypat
     # the controller module sits beside the searched scenario, not beside best.toml: best.toml names its folder
     project = tmp_path / "project"
     project.mkdir()
-    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", project / "mine.py")
-    text = _scenario(tmp_path, duration=0.5).read_text().replace('solver = "rti"', 'solver = "mine:WaypointLqr"')
-    assert 'solver = "mine:WaypointLqr"' in text
+    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", project / "mine_best.py")
+    text = _scenario(tmp_path, duration=0.5).read_text().replace('solver = "rti"', 'solver = "mine_best:WaypointLqr"')
+    assert 'solver = "mine_best:WaypointLqr"' in text
     (project / "case.toml").write_text(text)
     monkeypatch.setenv("VTOL_MJ_TRUST_CODE", "1")
     one = _go(falsify.load_problem(project / "case.toml"), tmp_path / "out", optimizer="random", budget=1)

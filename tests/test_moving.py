@@ -4,6 +4,7 @@ the clearance against where they really are, the observation a controller gets, 
 import json
 import pickle
 import textwrap
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -23,6 +24,31 @@ HOVER = {"name": "pass", "duration": 6.0, "start": {"position": [0, 0, 0]}, "goa
 
 def _hover(**obstacle):
     return from_dict({**HOVER, "obstacles": [{"radius": 0.5, **obstacle}]})
+
+
+#: A vehicle held where it is (hover thrust, a PD on attitude and height) that ignores the obstacles: the built-in
+#: controllers see a moving sphere coming and dodge it, and these tests are of the plant's geometry.
+HOLD = """
+import numpy as np
+
+class Hold:
+    output = "u"
+
+    def __init__(self, context):
+        self.m, self.to_ctrl = context.vehicle.mass, context.vehicle.to_ctrl
+
+    def __call__(self, obs):
+        x = obs.x
+        thrust = self.m * (9.81 - 4.0 * x[2] - 3.0 * x[8])
+        return self.to_ctrl(np.array([thrust, *(-(20.0 * x[3:6] + 5.0 * x[9:12]))]))
+"""
+
+
+def _held(folder: Path, **obstacle):
+    """:func:`_hover` with the vehicle held by :data:`HOLD` (its module written into ``folder``)."""
+    (folder / "hold_still.py").write_text(HOLD)
+    data = {**HOVER, "obstacles": [{"radius": 0.5, **obstacle}], "controller": {"solver": "hold_still:Hold"}}
+    return from_dict(data, source_dir=str(folder))
 
 
 def _with_obstacle(**obstacle):
@@ -138,20 +164,20 @@ def _point_to_geom(m: mujoco.MjModel, d: mujoco.MjData, g: int, point: np.ndarra
     raise AssertionError(f"geom type {kind}")
 
 
-def test_a_moving_sphere_past_a_hovering_vehicle_is_measured_where_it_is():
+def test_a_moving_sphere_past_a_hovering_vehicle_is_measured_where_it_is(tmp_path):
     """A sphere at 1 m/s just above a hovering vehicle: at every physics step, the mocap body is where the motion
     has it, and the recomputed clearance (mj_geomDistance against the recorded centres) is the analytic
     ``min over the vehicle's geoms of |c(t) - geom| - r``; the Python loop flies the same bits."""
-    sc = _hover(center=[-3.0, 0.0, 0.6], velocity=[1.0, 0.0, 0.0])
-    r = run(sc)
-    py = run(sc, compiled=False)
+    sc = _held(tmp_path, center=[-3.0, 0.0, 0.6], velocity=[1.0, 0.0, 0.0])
+    r = run(sc, trust_code=True)
+    py = run(sc, compiled=False, trust_code=True)
     for name in ("pose", "ctrl", "contacts", "t_physics", "obstacle_position", "geometric_clearance"):
         assert np.array_equal(getattr(r.trace, name), getattr(py.trace, name)), name
     assert r.summary.min_geometric_clearance == py.summary.min_geometric_clearance
     tr = r.trace
     analytic_centres = np.array([-3.0, 0.0, 0.6]) + tr.t_physics[:, None] * [1.0, 0.0, 0.0]
     assert np.allclose(tr.obstacle_position[:, 0], analytic_centres, atol=1e-12)
-    setup = build(sc)
+    setup = build(sc, trust_code=True)
     plant, m = setup.plant, setup.plant.m
     d = mujoco.MjData(m)
     qa = int(m.jnt_qposadr[plant.free_joint])
@@ -169,14 +195,14 @@ def test_a_moving_sphere_past_a_hovering_vehicle_is_measured_where_it_is():
     assert r.summary.min_geometric_clearance < 0.5 * np.min(tr.geometric_clearance[:20])  # it came and went
 
 
-def test_a_moving_sphere_strikes_the_vehicle_in_mujoco():
+def test_a_moving_sphere_strikes_the_vehicle_in_mujoco(tmp_path):
     """Through the vehicle: MuJoCo's own contacts (the mocap sphere moved before each step) begin the step
     after the recomputed clearance first turns negative (a step's contacts are of its start state)."""
-    sc = _hover(center=[-2.0, 0.0, 0.3], velocity=[1.0, 0.0, 0.0])
-    r = run(sc)
+    sc = _held(tmp_path, center=[-2.0, 0.0, 0.3], velocity=[1.0, 0.0, 0.0])
+    r = run(sc, trust_code=True)
     tr = r.trace
     assert r.summary.outcome == "collided" and r.summary.contacts > 0
-    plant = build(sc).plant
+    plant = build(sc, trust_code=True).plant
     first_contact = int(np.argmax(tr.contacts > 0))
     clearance = [plant.geometric_clearance(tr.pose[i], 0, tr.obstacle_position[i]) for i in range(first_contact + 1)]
     first_negative = int(np.argmax(np.array(clearance) < 0))

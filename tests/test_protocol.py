@@ -108,11 +108,11 @@ def test_module_dir_names_the_folder_of_the_controller_module(tmp_path):
     """``controller.module_dir`` (relative to the scenario's folder) is where ``module:Class`` is looked for."""
     (tmp_path / "ctrl").mkdir()
     (tmp_path / "runs").mkdir()
-    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", tmp_path / "ctrl" / "mine.py")
+    shutil.copy(ROOT / "scenarios" / "waypoint_lqr.py", tmp_path / "ctrl" / "mine_md.py")
     text = ('name = "md"\nduration = 0.5\n[start]\nposition = [0, 0, 0]\n[goal]\nposition = [0.2, 0, 0]\n'
-            '[controller]\nsolver = "mine:WaypointLqr"\n')  # fmt: skip
+            '[controller]\nsolver = "mine_md:WaypointLqr"\n')  # fmt: skip
     (tmp_path / "runs" / "t.toml").write_text(text)  # without it: beside the scenario, where there is none
-    with pytest.raises(ScenarioError, match=rf"no mine.py or mine/__init__.py in {tmp_path}/runs"):
+    with pytest.raises(ScenarioError, match=rf"no mine_md.py or mine_md/__init__.py in {tmp_path}/runs"):
         load_scenario(tmp_path / "runs" / "t.toml")
     (tmp_path / "runs" / "s.toml").write_text(text + 'module_dir = "../ctrl"\n')
     sc = load_scenario(tmp_path / "runs" / "s.toml")

@@ -76,5 +76,5 @@ def test_a_run_keeps_its_qp_and_physics_times_and_its_log_holds_them(tmp_path):
     record = {name: getattr(tr, name)[0] for name, _ in FLOATS if name not in ("qp_time", "physics_time")}
     record.update({name: kind(getattr(tr, name)[0]) for name, kind in FIELDS})
     columns.add({**record, "physics_ctrl": np.zeros((1, 4)), "physics_contacts": [0]})  # a log before the fields
-    old = columns.trace(np.zeros(1), np.zeros((1, 7)), np.zeros(0), np.zeros(7), np.zeros(3))
+    old = columns.trace(np.zeros(1), np.zeros((1, 7)), np.zeros(0), np.zeros(7), np.zeros(3), np.zeros((1, 1, 3)))
     assert np.isnan(old.qp_time).all() and np.isnan(old.physics_time).all()
