@@ -107,10 +107,11 @@ def test_a_controller_module_beside_a_case_needs_trust_code(tmp_path, capsys, mo
 
 
 def test_the_project_suite_is_the_old_matrix():
-    """13 cases in the goldens' order, the four slow ones and the two sample paths as tests/golden.py had them."""
+    """The 13 cases of tests/golden.py (the four slow ones and the two sample paths as it had them), then the three
+    moving-obstacle cases, in the goldens' order."""
     suite = check.load_suite(ROOT / "tests" / "golden" / "clearance.toml")
     goldens = json.loads((ROOT / "tests" / "golden" / "clearance.json").read_text())
-    assert [c.name for c in suite.cases] == list(goldens) and len(goldens) == 13
+    assert [c.name for c in suite.cases] == list(goldens) and len(goldens) == 16
     assert {c.name for c in suite.cases if c.slow} == {"paper-cbf-qcqp", "paper-ed-qcqp", "paper-cbf-noise-s1-rti",
                                                       "paper-robust-s1-rti"}  # fmt: skip
     assert {c.name for c in suite.cases if c.kind == "sample-path"} == {"paper-cbf-noise-s1-rti", "paper-robust-s1-rti"}

@@ -2,6 +2,7 @@
 the clearance against where they really are, the observation a controller gets, the recording and the limits."""
 
 import json
+import math
 import pickle
 import textwrap
 from pathlib import Path
@@ -97,6 +98,11 @@ def test_motions_of_the_fields():
     sc = from_dict(_with_obstacle(path=[[-1, 3, 3, 0], [1, 4, 4, 0]]))
     assert sc.moving and np.allclose(sc.spheres.centers, [[3.5, 3.5, 0]])  # the centre at t = 0 (times may be < 0)
     assert not from_dict(_with_obstacle(center=[3.5, 3.5, 0], velocity=[0, 0, 0])).moving
+    # a moving sphere on the goal at t = 0 may fly (the vehicle is not there yet); a standing one may not
+    on_goal = from_dict(_with_obstacle(center=[0.5, 0, 0], velocity=[0.5, 0.5, 0]))
+    assert math.dist(on_goal.goal.position, on_goal.spheres.centers[0]) < 1.0
+    with pytest.raises(ScenarioError, match="goal.position lies inside obstacles.0"):
+        from_dict(_with_obstacle(center=[0.5, 0, 0]))
     assert not from_dict(_with_obstacle(path=[[4, 3.5, 3.5, 0], [5, 3.5, 3.5, 0]])).moving
     # The configuration (what a log keeps) validates again as the same scenario.
     again = from_dict(json.loads(json.dumps(sc.config())))

@@ -368,6 +368,8 @@ class Scenario(_Section):
             if any(not a <= p <= b for p, a, b in zip(pose.position, lo, hi)):
                 raise ValueError(f"{label}.position lies outside controller.position_min/position_max ({lo}, {hi})")
             for i, ob in enumerate(self.obstacles):
+                if label == "goal" and ob.motion.moving:  # where a moving one is at the run's end: below
+                    continue
                 if math.dist(pose.position, ob.start) <= ob.radius:
                     at = " at t = 0" if ob.motion.moving else ""
                     raise ValueError(f"{label}.position lies inside obstacles.{i}{at}")
