@@ -10,6 +10,7 @@ import math
 import subprocess
 import sys
 
+import pytest
 from conftest import BASE_SCENARIO
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -140,3 +141,13 @@ def test_cli_never_tracebacks_on_malformed_files_and_arguments(tmp_path_factory,
         assert len(r.stderr.strip().splitlines()) == 1 and not (d / "logs").exists()
     else:  # the noise happened to be a valid scenario: it ran
         assert r.returncode in (0, 1)
+
+
+def test_an_unknown_key_names_the_closest_and_keeps_the_line_short():
+    # the controller section has 30 keys: the message names the close one and counts what it does not list
+    data = {"name": "x", "duration": 1.0, "start": {"position": [0, 0, 0]}, "goal": {"position": [1, 0, 0]}}
+    with pytest.raises(ScenarioError) as info:
+        from_dict({**data, "controller": {"gamam": 0.1}}, "m.toml")
+    message = str(info.value)
+    assert message.startswith("m.toml: controller.gamam: unknown key; did you mean 'gamma'? (allowed: safety, solver,")
+    assert message.endswith(" more)") and len(message) < 300, message

@@ -465,15 +465,30 @@ def _field_names(model: type[BaseModel], loc: tuple) -> list[str]:
     return [n for n in model.model_fields if n not in ("source_text", "source_dir")]
 
 
+#: The longest list of allowed keys an unknown key's message spells out [characters]; the rest are counted.
+ALLOWED_CHARS = 160
+
+
+def unknown_key(key: str, names: list[str]) -> str:
+    """The message for an unknown ``key`` where ``names`` are allowed: the closest name, if one is close, and the
+    allowed names, as many as fit :data:`ALLOWED_CHARS` (then ``... and N more``), so that the line stays short."""
+    hint = difflib.get_close_matches(key, names, n=1)
+    shown: list[str] = []
+    for name in names:
+        if len(", ".join([*shown, name])) > ALLOWED_CHARS:
+            break
+        shown.append(name)
+    more = f", ... and {len(names) - len(shown)} more" if len(shown) < len(names) else ""
+    return f"unknown key{'; did you mean ' + repr(hint[0]) + '?' if hint else ''} (allowed: {', '.join(shown)}{more})"
+
+
 def _one_line(err: ValidationError, origin: str) -> str:
     errors = sorted(err.errors(), key=lambda e: e["type"] != "extra_forbidden")
     e = errors[0]
     loc = tuple(e["loc"])
     field = ".".join(str(p) for p in loc)
     if e["type"] == "extra_forbidden":
-        names = _field_names(Scenario, loc)
-        hint = difflib.get_close_matches(str(loc[-1]), names, n=1)
-        msg = f"unknown key{'; did you mean ' + repr(hint[0]) + '?' if hint else ''} (allowed: {', '.join(names)})"
+        msg = unknown_key(str(loc[-1]), _field_names(Scenario, loc))
     else:
         msg = e["msg"].replace("Value error, ", "")
         if e["type"] == "missing":

@@ -27,7 +27,6 @@ for another scenario is stale, not a regression), written atomically (:func:`vto
 
 from __future__ import annotations
 
-import difflib
 import fnmatch
 import math
 import os
@@ -52,6 +51,7 @@ from ..sim.scenario import (
     Text,
     load_scenario,
     scenario_path,
+    unknown_key,
 )
 from . import executor, sweep
 from .sweep import FAILED, Verdict
@@ -161,9 +161,7 @@ def _one_line(err: ValidationError, origin: str) -> str:
     where = ".".join(str(p) for p in loc)
     if e["type"] == "extra_forbidden":
         model = CaseEntry if loc and loc[0] == "case" and len(loc) > 2 else SuiteFile
-        names = list(model.model_fields)
-        hint = difflib.get_close_matches(str(loc[-1]), names, n=1)
-        msg = f"unknown key{'; did you mean ' + repr(hint[0]) + '?' if hint else ''} (allowed: {', '.join(names)})"
+        msg = unknown_key(str(loc[-1]), list(model.model_fields))
     elif e["type"] == "missing":
         msg = "required field is missing"
     else:
