@@ -156,6 +156,29 @@ def test_a_controller_that_fails_in_flight_is_braked_clear_of_the_obstacle(proje
     assert s.fallback_kinds["hover"] > 0
 
 
+def test_a_failing_controller_that_leads_to_a_collision_says_so(project):
+    """A sphere crossing at 1 m/s, an LQR to the goal that raises from t = 0.5 s on: the fallback chain flies its
+    LQR link and holds, which no moving sphere respects (85 contact steps, measured); the outcome names the
+    controller's failure, the reason also the collision it led to (it named only the failure)."""
+    (project / "boom.py").write_text(textwrap.dedent("""
+        class Boom:
+            output = "v"
+
+            def __init__(self, context):
+                self.problem = context.problem
+
+            def __call__(self, obs):
+                if obs.t >= 0.5:
+                    raise ValueError("boom")
+                return self.problem.terminal_law(obs.z, obs.z_ref)
+        """))  # fmt: skip
+    (project / "crossing.toml").write_text((ROOT / "scenarios" / "moving-crossing.toml").read_text())
+    sc = vtol_mj.sim.scenario.with_overrides(load_scenario(project / "crossing.toml"), solver="boom:Boom")
+    s = vtol_mj.run(sc, trust_code=True).summary
+    assert s.outcome == "controller_error" and s.contacts > 0
+    assert f"; collided ({s.contacts} contact steps, geometric clearance {s.min_geometric_clearance:.3f} m)" in s.reason
+
+
 @pytest.mark.parametrize(
     "what, named",
     [("None", "returned None instead of 4 numbers"), ("Text", "returned a str instead of 4 numbers"),

@@ -206,15 +206,19 @@ def summarize(
     warnings = unavoidable(sc, plant, trace, float(np.linalg.norm(bounds.acc_max)))
     stop_reason = reason
     errors = [k for k, e in enumerate(trace.error) if e]
+    collided = contact_steps > 0 or (min_geom is not None and min_geom < 0)
     if errors:
         first = errors[0]
         failed = (f"the controller failed at {len(errors)} of {len(trace.t)} samples, first at t = "
                   f"{trace.t[first]:.3f} s: {trace.error[first]}")  # fmt: skip
+        if collided:  # the outcome names the controller's failure; the reason says what it led to
+            depth = "" if min_geom is None else f", geometric clearance {min_geom:.3f} m"
+            failed += f"; collided ({contact_steps} contact steps{depth})"
         reason = failed if reason is None else f"{failed}; {reason}"
         outcome = Outcome.CONTROLLER_ERROR
     elif reason is not None:
         outcome = Outcome.ABORTED
-    elif contact_steps > 0 or (min_geom is not None and min_geom < 0):
+    elif collided:
         outcome = Outcome.COLLIDED
     elif time_to_goal is not None:
         outcome = Outcome.REACHED
