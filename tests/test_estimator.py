@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import vtol_mj
-from vtol_mj.control.estimator import MEASURED, ChainKalman, kalman_update, unscented
+from vtol_mj.control.estimator import MEASURED, ChainKalman, SigmaPoints, kalman_update, moments, unscented
 from vtol_mj.model.state import XBAR_OF_X
 from vtol_mj.sim.build import dfl_for, problem_for, scene_for
 from vtol_mj.sim.scenario import from_dict, load_scenario
@@ -41,6 +41,24 @@ def test_the_unscented_transform_is_exact_for_a_quadratic():
     mean, cov = unscented(lambda p: np.array([p @ M @ p]), x, np.arange(3), sigma)
     assert mean[0] == pytest.approx(x @ M @ x + np.trace(M @ np.diag(sigma**2)), rel=1e-12)
     assert cov.shape == (1, 1) and cov[0, 0] > 0
+
+
+def test_the_sigma_points_and_their_moments_are_the_formulas_bit_for_bit():
+    """:class:`SigmaPoints` (offsets made once) gives ``x +- sqrt(n) sigma_j e_j`` exactly, and :func:`moments`
+    the mean and covariance as written (NumPy's mean, ``d' d / 2n``): the filter's numbers are these formulas'."""
+    rng = np.random.default_rng(2)
+    x, sigma = rng.normal(size=14), rng.uniform(0.01, 0.5, len(XBAR_OF_X))
+    n = len(XBAR_OF_X)
+    expected = np.repeat(x[None], 2 * n, axis=0)
+    for j, i in enumerate(XBAR_OF_X):
+        expected[j, i] = x[i] + np.sqrt(n) * sigma[j]
+        expected[n + j, i] = x[i] - np.sqrt(n) * sigma[j]
+    points = SigmaPoints(XBAR_OF_X, sigma).at(x)
+    assert np.array_equal(points, expected)
+    y = rng.normal(size=(2 * n, 14))
+    mean, cov = moments(y)
+    assert np.array_equal(mean, y.mean(axis=0))
+    assert np.array_equal(cov, (y - y.mean(axis=0)).T @ (y - y.mean(axis=0)) / (2 * n))
 
 
 def test_the_update_is_the_textbook_one_on_the_measured_rows():

@@ -9,7 +9,16 @@ import scipy.sparse as sp
 from vtol_mj.control.options import FastPath
 from vtol_mj.control.rti import RtiMpc
 from vtol_mj.model.dfl import linear_equivalent
-from vtol_mj.model.problem import MpcSettings, build_problem, cost, discretize, terminal_cbf_holds, terminal_constraints
+from vtol_mj.model.problem import (
+    POSITION,
+    POSITION_SLICE,
+    MpcSettings,
+    build_problem,
+    cost,
+    discretize,
+    terminal_cbf_holds,
+    terminal_constraints,
+)
 from vtol_mj.model.safety import Spheres, TieBreak, barrier, constraint_margin, linearize_barrier, tie_broken_points
 from vtol_mj.model.state import Z_POSITION, goal_state
 
@@ -106,6 +115,19 @@ def test_terminal_cbf_condition():
     toward = goal_state([3.5 + 1.5, 3.5, 0], 0)
     toward[1] = -8.0  # 8 m/s straight at the sphere, 1.5 m from its centre
     assert not terminal_cbf_holds(pr, toward, goal_state([-10, 3.5, 0], 0))
+    # As written: H(p_{N+1}) >= (1 - gamma) H(p_N), p_{N+1} the position of A_K (z_N - z_ref) + z_ref, at random
+    # states on both sides of it (the check reads the position rows of A_K only, and z_N's positions as a slice).
+    assert z_ref[POSITION_SLICE].tolist() == z_ref[POSITION].tolist()
+    rng, c, r, seen = np.random.default_rng(5), pr.spheres.centers, pr.spheres.radii, set()
+    for _ in range(300):
+        zN = goal_state(rng.uniform(0, 7, 3) * [1, 1, 0.2], 0)
+        zN[[1, 5, 9]] = rng.normal(scale=4.0, size=3)
+        H0 = np.sum((zN[POSITION] - c) ** 2, axis=1) - r**2
+        H1 = np.sum(((pr.A_K @ (zN - z_ref) + z_ref)[POSITION] - c) ** 2, axis=1) - r**2
+        expected = bool(np.all(H1 - (1 - pr.gamma) * H0 >= -1e-9))
+        assert terminal_cbf_holds(pr, zN, z_ref) == expected
+        seen.add(expected)
+    assert seen == {True, False}
 
 
 def test_condensed_prediction_matches_recursion():

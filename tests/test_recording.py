@@ -196,6 +196,24 @@ def test_the_writer_runs_this_package_from_a_folder_holding_another(tmp_path):
     assert len(read_log(tmp_path / "D" / "run.mcap").trace.t) == result.summary.samples == 4
 
 
+def test_a_writer_started_before_its_folder_writes_only_once_the_run_begins(tmp_path):
+    """``vtol-mj run`` starts the writer before it knows the run's folder (so that Rerun's import overlaps the
+    run's own): closed before the run began it leaves no file and no process; named a folder with ``open`` it
+    records the run there; a run that begins with no folder named is refused."""
+    idle = McapRecorder(None)
+    idle.close()
+    assert idle._proc.returncode is not None and idle.error is None and not list(tmp_path.iterdir())
+    with pytest.raises(ValueError, match="open"):
+        vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=0.1, recorder=(unnamed := McapRecorder(None, rrd=False)))
+    unnamed.close()
+    recorder = McapRecorder(None, rrd=False)
+    recorder.open(tmp_path / "D")
+    (tmp_path / "D").mkdir()
+    result = vtol_mj.run(vtol_mj.load_scenario(PAPER), duration=0.2, recorder=recorder)
+    assert recorder.error is None, recorder.error
+    assert len(read_log(tmp_path / "D" / "run.mcap").trace.t) == result.summary.samples == 4
+
+
 def test_replay_of_a_bad_file_is_one_line(tmp_path):
     bad = tmp_path / "x.mcap"
     bad.write_bytes(b"not an mcap")

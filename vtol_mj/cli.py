@@ -231,6 +231,20 @@ class _StopOnSignal:
 
 
 def _cmd_run(args) -> int:
+    from .io.writer import McapRecorder
+
+    # The log writer starts first, before the scenario module imports MuJoCo, CasADi and SciPy (0.6 s of CPU): its
+    # own imports (Rerun's, 0.4 s) overlap them, so that it keeps up with the run instead of catching up after it.
+    # It writes nothing until the run begins (bad input below ends it with no file).
+    recorder = McapRecorder(None, rrd=not args.no_rrd)
+    try:
+        return _claim_and_run(args, recorder)
+    finally:
+        recorder.close()
+
+
+def _claim_and_run(args, recorder) -> int:
+    """``vtol-mj run`` from its scenario to its exit code, recording through the started ``recorder``."""
     from .sim.scenario import OVERRIDES, ScenarioError, load_scenario, with_overrides
 
     try:
@@ -253,7 +267,8 @@ def _cmd_run(args) -> int:
             print(f"vtol-mj: --out: {err}", file=sys.stderr)
             return 2
         try:
-            return _fly_run(args, scenario, folder, staging, stop)
+            recorder.open(staging)
+            return _fly_run(args, scenario, folder, recorder, stop)
         except OutDirError as err:  # the commit failed: the files stay where the run wrote them
             print(f"vtol-mj: --out: {err}", file=sys.stderr)
             return 1
@@ -265,16 +280,13 @@ def _cmd_run(args) -> int:
         stop.restore()
 
 
-def _fly_run(args, scenario, folder, staging: Path, stop: _StopOnSignal) -> int:
-    """The run proper of ``vtol-mj run``, into the claimed folder's staging copy."""
+def _fly_run(args, scenario, folder, recorder, stop: _StopOnSignal) -> int:
+    """The run proper of ``vtol-mj run``, into the claimed folder's staging copy (the ``recorder``'s folder)."""
     from .io.channels import write_json
-    from .io.writer import McapRecorder
     from .sim.metrics import Outcome
     from .sim.scenario import ScenarioError
 
-    out = folder.path
-    # Start the log writer before importing MuJoCo, CasADi and the QP libraries: its own imports overlap ours.
-    recorder = McapRecorder(staging, rrd=not args.no_rrd)
+    out, staging = folder.path, recorder.directory
     from tqdm import tqdm
 
     from .sim.runner import run

@@ -65,20 +65,31 @@ def kalman_update(z: np.ndarray, P: np.ndarray, y: np.ndarray, R: np.ndarray, ro
     return z + K @ (y - z[rows]), I_KS @ P @ I_KS.T + K @ R @ K.T
 
 
+class SigmaPoints:
+    """The symmetric unscented transform's ``2 n`` points ``x +- sqrt(n) sigma_j e_j`` (rows) for the ``n``
+    entries ``noisy`` of ``x``, their offsets made once (:meth:`at` for each ``x``)."""
+
+    def __init__(self, noisy: np.ndarray, sigma: np.ndarray):
+        n = len(noisy)
+        spread = np.sqrt(n) * np.asarray(sigma, dtype=float)
+        self._rows, self._cols = np.arange(2 * n), np.concatenate([noisy, noisy])
+        self._offsets = np.concatenate([spread, -spread])  # x - s is x + (-s), exactly
+
+    def at(self, x: np.ndarray) -> np.ndarray:
+        points = np.repeat(x[None, :], len(self._rows), axis=0)
+        points[self._rows, self._cols] += self._offsets
+        return points
+
+
 def sigma_points(x: np.ndarray, noisy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """The symmetric unscented transform's ``2 n`` points ``x +- sqrt(n) sigma_j e_j`` (rows) for the ``n``
-    entries ``noisy`` of ``x``."""
-    n = len(noisy)
-    points = np.repeat(x[None, :], 2 * n, axis=0)
-    spread = np.sqrt(n) * sigma
-    points[np.arange(n), noisy] += spread
-    points[n + np.arange(n), noisy] -= spread
-    return points
+    entries ``noisy`` of ``x`` (:class:`SigmaPoints`)."""
+    return SigmaPoints(noisy, sigma).at(x)
 
 
 def moments(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean and covariance of the values ``y`` (2n, k) of :func:`sigma_points`, weights ``1 / 2n``."""
-    mean = y.mean(axis=0)
+    mean = np.add.reduce(y, axis=0) / len(y)  # what y.mean(axis=0) computes, without its dispatch
     d = y - mean
     return mean, d.T @ d / len(y)
 
@@ -96,6 +107,9 @@ class ChainKalman:
     def __init__(self, dfl: DFL, A: np.ndarray, B: np.ndarray, noise_variances: np.ndarray, process_std: np.ndarray):
         self.dfl, self.A, self.B = dfl, A, B
         self._sigma_x = np.sqrt(np.asarray(noise_variances, dtype=float))
+        self._points = SigmaPoints(XBAR_OF_X, self._sigma_x)
+        self._floor = RESOLUTION**2 * np.eye(len(A))
+        self._measured = np.ix_(MEASURED, MEASURED)
         self.W = B @ np.diag(np.asarray(process_std, dtype=float) ** 2) @ B.T
         self.z: np.ndarray | None = None
         self.P: np.ndarray | None = None
@@ -103,8 +117,8 @@ class ChainKalman:
     def covariance(self, xbar: np.ndarray) -> np.ndarray:
         """Covariance (14, 14) of ``Phi`` at the measured ``xbar`` under the feedback noise, plus the
         :data:`RESOLUTION` floor."""
-        _, R = moments(self.dfl.Phi_points(sigma_points(xbar, XBAR_OF_X, self._sigma_x)))  # unscented(Phi, ...)
-        return R + RESOLUTION**2 * np.eye(len(R))
+        _, R = moments(self.dfl.Phi_points(self._points.at(xbar)))  # unscented(Phi, ...)
+        return R + self._floor
 
     def estimate(self, xbar_measured: np.ndarray, v_held: np.ndarray) -> np.ndarray:
         """The estimate of ``z`` at this sample from the measured ``xbar`` and the input held since
@@ -114,7 +128,7 @@ class ChainKalman:
             self.z, self.P = y, R
         else:
             z, P = kalman_predict(self.z, self.P, self.A, self.B, v_held, self.W)
-            self.z, self.P = kalman_update(z, P, y[MEASURED], R[np.ix_(MEASURED, MEASURED)], MEASURED)
+            self.z, self.P = kalman_update(z, P, y[MEASURED], R[self._measured], MEASURED)
         return self.z.copy()
 
 

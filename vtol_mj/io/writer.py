@@ -179,21 +179,22 @@ _PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])
 #: The writer process's program: the package from :data:`_PACKAGE_ROOT`, then :func:`_writer_main`.
 _WRITER = (
     "import sys; sys.path.insert(0, sys.argv.pop(1)); from vtol_mj.io.writer import _writer_main; "
-    "_writer_main(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None)"
+    "_writer_main(sys.argv[1] == 'rrd')"
 )
 
 
-def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
-    """Writer process: the MCAP from the stream on stdin, and the .rrd from the same records.
+def _writer_main(rrd_wanted: bool) -> None:
+    """Writer process: the MCAP from the stream on stdin, and (``rrd_wanted``) the .rrd from the same records.
 
-    Messages are pickled ``(kind, payload)`` pairs: ``begin``, ``sample`` ..., ``end``. The
-    recording is opened at ``begin`` (its modules imported at the writer's start, :func:`_preload`)
-    and finished from the collected samples at the end. The outcome (an error string or None)
-    is pickled to stdout when both files are done.
+    Messages are pickled ``(kind, payload)`` pairs: ``begin`` (which names the files: ``paths``), ``sample`` ...,
+    ``end``. Nothing is written before ``begin``: a writer started early and ended without it leaves no file. The
+    recording is opened at ``begin`` (its modules imported at the writer's start, :func:`_preload`) and finished
+    from the collected samples at the end. The outcome (an error string or None) is pickled to stdout when both
+    files are done.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when to stop; we always finalize
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    _preload(rrd_path is not None)
+    _preload(rrd_wanted)
     stream = sys.stdin.buffer
     f: _McapFile | None = None
     rrd: RrdFile | None = None
@@ -212,6 +213,7 @@ def _writer_main(mcap_path: str, rrd_path: str | None) -> None:
                 break
             if kind == "begin":
                 begin = payload
+                mcap_path, rrd_path = payload["paths"]
                 f = _McapFile(Path(mcap_path), payload)
                 if rrd_path is not None:
                     try:
@@ -276,17 +278,25 @@ class McapRecorder(Recorder):
     kept and sent at the next sample (a feeder thread instead cost the loop 15 %, measured: its
     wake-ups hand the GIL back and forth every sample). A failing writer never stops the run:
     the error is kept in :attr:`error`.
+
+    ``directory`` None starts the writer before the run's folder is known (the CLI starts it first thing, so that its
+    imports overlap the run's own: the writer then keeps up with the run instead of catching up after it); name the
+    folder with :meth:`open` before the run begins. A writer closed before the run began writes nothing.
     """
 
-    def __init__(self, directory: str | Path, *, rrd: bool = True):
-        self.directory = Path(directory)
-        self.mcap_path = self.directory / "run.mcap"
-        self.rrd_path = self.directory / "run.rrd" if rrd else None
+    directory: Path | None
+    mcap_path: Path | None
+    rrd_path: Path | None
+
+    def __init__(self, directory: str | Path | None, *, rrd: bool = True):
+        self.rrd = rrd
+        self.directory = self.mcap_path = self.rrd_path = None
+        if directory is not None:
+            self.open(directory)
         self.recording_id = str(uuid.uuid4())
         self.error: str | None = None
-        cmd = [sys.executable, "-P", "-c", _WRITER, _PACKAGE_ROOT, str(self.mcap_path)]
-        if rrd:
-            cmd.append(str(self.rrd_path))
+        self._begun = False
+        cmd = [sys.executable, "-P", "-c", _WRITER, _PACKAGE_ROOT, "rrd" if rrd else "mcap"]
         # One BLAS thread: the writer does no linear algebra, and NumPy's thread pool start-up is CPU
         # taken from the run.
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -303,6 +313,12 @@ class McapRecorder(Recorder):
         os.set_blocking(self._fd, False)
         self._backlog = bytearray()
         self._packing: tuple | None = None
+
+    def open(self, directory: str | Path) -> None:
+        """The folder the files go into (``run.mcap``, ``run.rrd``), before the run begins."""
+        self.directory = Path(directory)
+        self.mcap_path = self.directory / "run.mcap"
+        self.rrd_path = self.directory / "run.rrd" if self.rrd else None
 
     def _push(self) -> None:
         """Write as much of the backlog as the pipe takes now."""
@@ -357,7 +373,11 @@ class McapRecorder(Recorder):
                 "threads": json.dumps(info.get("threads", [])),
             },
         }
-        self._send("begin", {"metadata": meta, "event": plain(event)})
+        if self.mcap_path is None:
+            raise ValueError("McapRecorder: no folder to record into (open(directory) before the run begins)")
+        paths = [str(self.mcap_path), None if self.rrd_path is None else str(self.rrd_path)]
+        self._begun = True
+        self._send("begin", {"metadata": meta, "event": plain(event), "paths": paths})
 
     def _layout(self, trace: Trace) -> tuple:
         """The trace's arrays in packing order (:data:`~vtol_mj.io.channels.FLOATS`, the physics columns,
@@ -396,6 +416,10 @@ class McapRecorder(Recorder):
     def close(self) -> None:
         """Send what is left, then wait for the writer to finish both files (once)."""
         if self._proc.returncode is not None:
+            return
+        if not self._begun:  # nothing to finalize: no file was opened (the writer may still be importing)
+            self._proc.kill()
+            self._proc.communicate()
             return
         try:
             os.set_blocking(self._fd, True)

@@ -33,6 +33,8 @@ from .state import N_V, N_Z, RELATIVE_DEGREE, Z_OUTPUT, Z_POSITION
 VERIFY_TOL = 1e-4
 #: The position coordinates of ``z`` (x, y, z), as an index.
 POSITION = list(Z_POSITION)
+#: The same as a slice (a view, where an index copies).
+POSITION_SLICE = slice(Z_POSITION[0], Z_POSITION[-1] + 1, Z_POSITION[1] - Z_POSITION[0])
 
 
 def discretize(A: np.ndarray, B: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +128,11 @@ class MpcProblem:
         """Closed loop of the terminal law ``v = -K (z - z_ref)``: ``A_d - B_d K``."""
         return self.A - self.B @ self.K
 
+    @cached_property
+    def A_K_position(self) -> np.ndarray:
+        """The position rows (3, 14) of :attr:`A_K`."""
+        return np.ascontiguousarray(self.A_K[POSITION])
+
     def terminal_law(self, z: np.ndarray, z_ref: np.ndarray, gain: np.ndarray | None = None) -> np.ndarray:
         """The terminal LQR law ``v = clip(-K (z - z_ref), v_min, v_max)`` (4,) at ``z`` (14,)
         (``gain`` in place of ``K`` if given)."""
@@ -163,8 +170,9 @@ def terminal_cbf_holds(
     spheres = problem.spheres if spheres is None else spheres
     stage = problem.horizon if stage is None else stage
     path = np.empty((2, 3))
-    path[0], path[1] = z_N[POSITION], (problem.A_K @ (z_N - z_ref) + z_ref)[POSITION]
-    return bool(np.all(constraint_margin(path, spheres.window(stage, stage + 2), "cbf", problem.gamma) >= -1e-9))
+    path[0], path[1] = z_N[POSITION_SLICE], problem.A_K_position @ (z_N - z_ref) + z_ref[POSITION_SLICE]
+    margin = constraint_margin(path, spheres.window(stage, stage + 2), "cbf", problem.gamma)
+    return bool(margin.min(initial=np.inf) >= -1e-9)
 
 
 def sample_spheres(problem: MpcProblem, spheres: Spheres | None) -> Spheres:
