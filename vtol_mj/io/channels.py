@@ -262,20 +262,27 @@ FIELDS = (("ok", bool), ("used_slack", bool), ("terminal_cbf", bool), ("status",
           ("budget_cut", bool))  # fmt: skip
 
 
-def unpack(packed: tuple, o: int, nu: int) -> dict[str, Any]:
-    """The record of one sample from :meth:`McapRecorder.sample`'s packed form (``o`` obstacles, ``nu`` actuators):
-    the float64 bytes of the :data:`FLOATS`, of the physics steps' rows (time, pose, controls, contacts) and of the
-    plan's positions, then the sample index and the :data:`FIELDS`."""
-    floats, physics, plan = (np.frombuffer(b, dtype=np.float64) for b in packed[:3])
-    physics, plan = physics.reshape(-1, 1 + 7 + nu + 1), plan.reshape(-1, 3)
-    k, *fields = packed[3]
-    rec: dict[str, Any] = {"k": k}
-    at = 0
-    for name, width in FLOATS:
-        n = o if width == "o" else int(width)
-        rec[name] = floats[at] if width == 1 else floats[at : at + n]
-        at += n
-    rec.update(zip((name for name, _ in FIELDS), fields))
-    rec.update(plan=plan, physics_t=physics[:, 0], physics_pose=physics[:, 1:8], physics_ctrl=physics[:, 8:-1],
-               physics_contacts=physics[:, -1].astype(int))  # fmt: skip
-    return rec
+def unpack(packed: tuple, o: int, nu: int) -> list[dict[str, Any]]:
+    """The records of a batch of samples from :meth:`McapRecorder.sample`'s packed form (``o`` obstacles, ``nu``
+    actuators): the float64 bytes of the samples' :data:`FLOATS` rows, of their physics steps' rows (time, pose,
+    controls, contacts) and of their plans' positions, each sample's number of physics steps, then each sample's
+    index and :data:`FIELDS`."""
+    floats, physics, plans = (np.frombuffer(b, dtype=np.float64) for b in packed[:3])
+    counts, flags = packed[3], packed[4]
+    floats, physics = floats.reshape(len(counts), -1), physics.reshape(-1, 1 + 7 + nu + 1)
+    plans = plans.reshape(len(counts), -1, 3)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
+    out = []
+    for row, plan, (k, *fields), a, b in zip(floats, plans, flags, bounds[:-1], bounds[1:]):
+        rec: dict[str, Any] = {"k": k}
+        at = 0
+        for name, width in FLOATS:
+            n = o if width == "o" else int(width)
+            rec[name] = row[at] if width == 1 else row[at : at + n]
+            at += n
+        rec.update(zip((name for name, _ in FIELDS), fields))
+        steps = physics[a:b]
+        rec.update(plan=plan, physics_t=steps[:, 0], physics_pose=steps[:, 1:8], physics_ctrl=steps[:, 8:-1],
+                   physics_contacts=steps[:, -1].astype(int))  # fmt: skip
+        out.append(rec)
+    return out
