@@ -7,6 +7,8 @@ import pytest
 
 import vtol_mj
 from vtol_mj.control.estimator import MEASURED, ChainKalman, SigmaPoints, kalman_update, moments, unscented
+from vtol_mj.io.reader import read_log
+from vtol_mj.io.writer import McapRecorder
 from vtol_mj.model.state import XBAR_OF_X
 from vtol_mj.sim.build import dfl_for, problem_for, scene_for
 from vtol_mj.sim.scenario import from_dict, load_scenario
@@ -219,14 +221,18 @@ def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
     )
     chance = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper-chance.toml")
     seen = {}
+    traces = {}
     for name, sc in (("chance", chance), ("static", _scenario())):
         data = sc.model_dump(mode="python")
         data["controller"]["solver"] = "spy:Spy"
-        r = vtol_mj.run(from_dict(data, "t", "", str(tmp_path)), duration=2.0, trust_code=True)
+        (tmp_path / name).mkdir()
+        recorder = McapRecorder(tmp_path / name)
+        r = vtol_mj.run(from_dict(data, "t", "", str(tmp_path)), duration=2.0, trust_code=True, recorder=recorder)
         spy = sys.modules[f"vtol_mj_user.{(tmp_path / 'spy.py').resolve()}"]  # as the registry loads it
         seen[name] = list(spy.SEEN)
         spy.SEEN.clear()
         assert r.summary.samples == 40
+        traces[name] = (r.trace, read_log(tmp_path / name / "run.mcap"))
     static = seen["static"]
     assert all(not s.is_staged for s in static) and all(s is static[0] for s in static)
     staged = seen["chance"]
@@ -238,3 +244,24 @@ def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
     assert grow[-1, 0] < grow[1, 0] and grow[-1, -1] < grow[1, -1]  # and shrinks as the estimate settles
     base = problem_for(chance).spheres.radii[0]
     assert grow.min() > base
+    # The trace and the log say which radius each sample was constrained at (stage 0), not the static one: the
+    # chance run's, sample by sample as given; the static run's, the inflated radius; both read back as recorded,
+    # and the log's scene draws the chance run's spheres again where their radii moved.
+    for trace, log in traces.values():
+        np.testing.assert_array_equal(log.trace.constrained_radius, trace.constrained_radius)
+    np.testing.assert_array_equal(traces["chance"][0].constrained_radius[:, 0], grow[:, 0])
+    np.testing.assert_array_equal(traces["static"][0].constrained_radius, np.full((40, 1), base))
+    scenes = {name: _count(tmp_path / name / "run.mcap", "/scene/obstacles") for name in traces}
+    assert scenes["static"] == 1 and scenes["chance"] == 1 + len(np.unique(grow[:, 0]))
+    from rerun.chunk import RrdReader  # and the recording: the constrained spheres at every sample, or once
+
+    for name, rows in (("static", 1), ("chance", 40)):
+        store = RrdReader(tmp_path / name / "run.rrd").store().stream()
+        assert sum(c.num_rows for c in store if c.entity_path == "/world/obstacles_constrained") == rows, name
+
+
+def _count(path: Path, topic: str) -> int:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return sum(1 for _, channel, _ in make_reader(f).iter_messages() if channel.topic == topic)

@@ -115,6 +115,11 @@ CONTROL_SCHEMA = {
         "geometric_clearance": {"type": "array", "items": {"type": "number"}, "description": "per obstacle [m]"},
         "margin": {"type": "array", "items": {"type": "number"}, "description": "first-stage safety margin [m^2]"},
         "slack": {"type": "array", "items": {"type": "number"}, "description": "max slack over the horizon [m]"},
+        "constrained_radius": {
+            "type": "array",
+            "items": {"type": "number"},
+            "description": "per obstacle, the radius constrained at the sample's stage 0 (inflation, chance) [m]",
+        },
         "violation": {"type": "number"},
         "prediction_error": {"type": ["number", "null"]},
         "ok": {"type": "boolean"},
@@ -253,7 +258,11 @@ FLOATS = (
     ("qp_time", 1),
     ("step_time", 1),
     ("physics_time", 1),
+    ("constrained_radius", "o"),
 )
+#: Per-obstacle :data:`FLOATS` added since logs were first written, read from an older log as the begin record's
+#: field named here (``constrained_radius``: the static ``constrained_radii``).
+ADDED_FLOATS = {"constrained_radius": "constrained_radii"}
 
 
 #: Control-rate fields that are not floats, in packing order, with the type each is logged as.

@@ -28,7 +28,18 @@ import orjson
 
 from ..control.options import TIME_BUDGET
 from ..sim.trace import Trace
-from .channels import CONTROL, FIELDS, FLOATS, OBSTACLES, PLAN, POSE, RUN, obstacle_motion, obstacle_positions
+from .channels import (
+    ADDED_FLOATS,
+    CONTROL,
+    FIELDS,
+    FLOATS,
+    OBSTACLES,
+    PLAN,
+    POSE,
+    RUN,
+    obstacle_motion,
+    obstacle_positions,
+)
 
 if TYPE_CHECKING:
     from ..sim.metrics import Summary
@@ -215,6 +226,9 @@ def _control(data: bytes, o: int, nu: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name, width in FLOATS:
         n = o if width == "o" else int(width)
+        if name in ADDED_FLOATS and rec.get(name) is None:  # an older log: Columns reads the begin record's
+            out[name] = None
+            continue
         out[name] = _floats(rec.get(name), name, ()) if width == 1 else _floats(rec.get(name), name, (n,))
     for name, kind in FIELDS:
         if name == "fallback" and isinstance(rec.get(name), bool):  # logs before the fallback chain
@@ -420,7 +434,7 @@ class _Reading:
                     self.begin = _begin(ev)
                 except _Bad as err:
                     raise _Bad(f"begin record: {err}") from None
-                self.columns = Columns(len(ev["obstacle_radii"]), len(ev["ctrl_range"]))
+                self.columns = Columns(len(ev["obstacle_radii"]), len(ev["ctrl_range"]), self.begin)
             elif ev.get("event") == "end" and self.begin is not None and self.end is None:
                 self.end = _end(ev)
             else:
@@ -526,8 +540,11 @@ class Columns:
     """A trace's control-rate columns and physics-rate controls and contacts, filled one control record
     at a time (a record as the writer logs it: :func:`vtol_mj.io.channels.unpack`), 8 bytes a number."""
 
-    def __init__(self, o: int, nu: int):
+    def __init__(self, o: int, nu: int, begin: dict | None = None):
         self.o, self.nu, self.n = o, nu, 0
+        #: What a record without an :data:`ADDED_FLOATS` field reads as: the begin record's field.
+        self.added = {name: np.asarray((begin or {}).get(field, np.full(o, np.nan)), dtype=float)
+                      for name, field in ADDED_FLOATS.items()}  # fmt: skip
         self.floats = {name: array("d") for name, _ in FLOATS}
         self.flags: dict[str, list] = {name: [] for name, _ in FIELDS if name not in ("iterations", "qp_iterations")}
         self.counts = {name: array("q") for name in ("iterations", "qp_iterations")}
@@ -538,6 +555,8 @@ class Columns:
         :data:`ADDED` says)."""
         for name, _ in FLOATS:
             value = record.get(name)
+            if value is None and name in self.added:
+                value = self.added[name]
             self.floats[name].frombytes(np.asarray(np.nan if value is None else value, dtype=float).tobytes())
         for name in self.flags:
             value = _fallback(record) if name == "fallback" else record.get(name, _missing(record, name))
@@ -588,7 +607,7 @@ def trace_of_records(
     begin: dict, records: list[dict], t_phys: np.ndarray, poses: np.ndarray, plans: np.ndarray
 ) -> Trace:
     """A :class:`Trace` from the logged records, poses and planned paths."""
-    columns = Columns(len(begin["obstacle_radii"]), len(begin["ctrl_range"]))
+    columns = Columns(len(begin["obstacle_radii"]), len(begin["ctrl_range"]), begin)
     for record in records:
         columns.add(record)
     m = len(columns.contacts)

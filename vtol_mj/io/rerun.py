@@ -141,7 +141,7 @@ class RrdFile:
         )
         self.motion, self.inflated = obstacle_motion(b), inflated
         if len(self.radii) and self.motion is None:  # moving spheres are logged at every sample (finish)
-            self._spheres(self.centers, static=True)
+            self._solid(self.centers, static=True)
         rec.log("world/goal", rr.Points3D([b["goal"]], radii=0.08, colors=[51, 204, 77], labels=["goal"]), static=True)
         rec.log(
             "world/start",
@@ -150,15 +150,19 @@ class RrdFile:
         )
         self.shapes = log_shapes(rec, "world/vehicle/body", b.get("vehicle_shapes", []))
 
-    def _spheres(self, centers: np.ndarray, static: bool = False) -> None:
-        """The obstacles and their constrained spheres at ``centers`` (o, 3)."""
+    def _solid(self, centers: np.ndarray, static: bool = False) -> None:
+        """The obstacles at ``centers`` (o, 3)."""
         import rerun as rr
 
-        rec = self.rec
         solid = rr.Ellipsoids3D(centers=centers, radii=self.radii, colors=[217, 77, 51, 220], fill_mode="solid")
-        rec.log("world/obstacles", solid, static=static)
-        constrained = rr.Ellipsoids3D(centers=centers, radii=self.inflated, colors=[217, 77, 51, 90])
-        rec.log("world/obstacles_constrained", constrained, static=static)
+        self.rec.log("world/obstacles", solid, static=static)
+
+    def _constrained(self, centers: np.ndarray, radii: np.ndarray, static: bool = False) -> None:
+        """The constrained spheres at ``centers`` (o, 3), of ``radii`` (o,)."""
+        import rerun as rr
+
+        constrained = rr.Ellipsoids3D(centers=centers, radii=radii, colors=[217, 77, 51, 90])
+        self.rec.log("world/obstacles_constrained", constrained, static=static)
 
     def finish(self, trace: Trace) -> None:
         """Log the trace as columns under the blueprint fitted to it, close the recording and move it
@@ -177,10 +181,18 @@ class RrdFile:
             columns=rr.Transform3D.columns(translation=poses[:, :3], quaternion=poses[:, [4, 5, 6, 3]]),
         )
         n = len(tr.t)
-        if self.motion is not None:  # the spheres where they are at each sample
-            for t in tr.t:
+        # The constrained spheres: static, or at each sample where the obstacles move or the covariance tightening
+        # moved the radii (the sample's stage 0).
+        varying = bool(n) and not (tr.constrained_radius == self.inflated).all()
+        if len(self.radii) and self.motion is None and not varying:
+            self._constrained(self.centers, self.inflated, static=True)
+        elif len(self.radii):
+            for t, radii in zip(tr.t, tr.constrained_radius):
                 rec.set_time("sim_time", duration=float(t))
-                self._spheres(self.motion.centres(float(t)))
+                centres = self.centers if self.motion is None else self.motion.centres(float(t))
+                if self.motion is not None:
+                    self._solid(centres)
+                self._constrained(centres, radii)
         if n:
             samples = [rr.TimeColumn("sim_time", duration=tr.t)]
             rec.send_columns(

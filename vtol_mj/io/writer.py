@@ -99,7 +99,9 @@ class _McapFile:
         self._json(RUN, 0.0, {"event": "begin", **begin["event"]})
         self._motion = obstacle_motion(begin["event"])
         self._begin = begin["event"]
-        self._obstacles(begin["event"], np.asarray(begin["event"]["obstacle_centers"], dtype=float).reshape(-1, 3), 0.0)
+        self._centres = np.asarray(begin["event"]["obstacle_centers"], dtype=float).reshape(-1, 3)
+        self._drawn = np.asarray(begin["event"]["constrained_radii"], dtype=float)  # the constrained radii drawn last
+        self._obstacles(begin["event"], self._centres, 0.0, self._drawn)
 
     def _add(self, topic: str, t: float, data: bytes) -> None:
         ns = to_ns(t)
@@ -110,14 +112,14 @@ class _McapFile:
         self._add(topic, t, orjson.dumps(record, option=orjson.OPT_SERIALIZE_NUMPY, default=tolist))
         return record
 
-    def _obstacles(self, ev: dict, centres: np.ndarray, t: float) -> None:
-        """The scene at ``t``: the spheres at ``centres`` (o, 3), the start and the goal (the same entity id: a
-        later update replaces it)."""
+    def _obstacles(self, ev: dict, centres: np.ndarray, t: float, constrained: np.ndarray) -> None:
+        """The scene at ``t``: the spheres at ``centres`` (o, 3), their ``constrained`` radii (o,), the start and the
+        goal (the same entity id: a later update replaces it)."""
         msg = self._SceneUpdate()
         ent = msg.entities.add(id="obstacles", frame_id=FRAME)
         if t > 0:  # (the first, at t = 0, as before moving obstacles)
             ent.timestamp.seconds, ent.timestamp.nanos = divmod(to_ns(t), 1_000_000_000)
-        for c, r, rc in zip(centres.tolist(), ev["obstacle_radii"], ev["constrained_radii"]):
+        for c, r, rc in zip(centres.tolist(), ev["obstacle_radii"], constrained.tolist()):
             for radius, alpha in ((r, 0.8), (rc, 0.15)):
                 s = ent.spheres.add()
                 s.pose.position.x, s.pose.position.y, s.pose.position.z = c
@@ -148,8 +150,13 @@ class _McapFile:
             line.points.add(x=float(p[0]), y=float(p[1]), z=float(p[2]))
         plan.entities[0].timestamp.seconds, plan.entities[0].timestamp.nanos = divmod(to_ns(rec["t"]), 1_000_000_000)
         self._add(PLAN, rec["t"], plan.SerializeToString())
-        if self._motion is not None and rec["t"] > 0:  # the spheres where they are at the sample (t = 0: logged)
-            self._obstacles(self._begin, self._motion.centres(float(rec["t"])), float(rec["t"]))
+        # The scene again where it changed: the spheres where they are at the sample (t = 0: logged), the constrained
+        # radii where the covariance tightening moved them.
+        t, radii = float(rec["t"]), rec["constrained_radius"]
+        moved = self._motion is not None and t > 0
+        if moved or not np.array_equal(radii, self._drawn, equal_nan=True):
+            self._drawn = radii
+            self._obstacles(self._begin, self._centres if self._motion is None else self._motion.centres(t), t, radii)
         return self._json(CONTROL, rec["t"], rec)
 
     def end(self, t: float, record: dict) -> None:

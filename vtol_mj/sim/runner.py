@@ -73,7 +73,7 @@ STEP_BYTES, STEP_OBSTACLE_BYTES, SAMPLE_BYTES = 8 * (1 + 7 + 4 + 1 + 6), 8 * 3, 
 def trace_bytes(sc: Scenario) -> int:
     """What a run's trace takes in memory [bytes], from its duration, sample and physics rates."""
     n = sc.samples
-    per_sample = SAMPLE_BYTES + 8 * (sc.controller.horizon + 1) * 3 + 8 * 5 * sc.spheres.count
+    per_sample = SAMPLE_BYTES + 8 * (sc.controller.horizon + 1) * 3 + 8 * 6 * sc.spheres.count
     return n * (per_sample + sc.substeps * (STEP_BYTES + STEP_OBSTACLE_BYTES * sc.spheres.count))
 
 
@@ -222,6 +222,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.terminal_cbf[k] = controller.terminal_cbf(plan)
             tr.iterations[k], tr.qp_iterations[k] = plan.iterations, plan.qp_iterations
             tr.solve_time[k], tr.qp_time[k], tr.plan_position[k] = plan.solve_time, plan.qp_time, plan.positions
+            tr.constrained_radius[k] = controller.constrained.at(0).radii
             i0 = i
             if plan.error and controller.output == "u":  # no fallback flies for it: the run stops here
                 recorder.sample(tr, k, slice(i, i))

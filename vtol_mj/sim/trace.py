@@ -35,7 +35,8 @@ class Trace:
     ``qp_iterations``, ``solve_time``, ``qp_time`` (the part of ``solve_time`` in QP solves; NaN where not
     measured), ``step_time`` (the controller's compute: reading the state, its solve, the DFL law) and
     ``physics_time`` (the sample's physics steps, the DFL law excluded) [s], ``plan_position`` (n, N+1, 3):
-    the MPC's predicted path.
+    the MPC's predicted path, ``constrained_radius`` (n, n_obs: the radius each obstacle was constrained at in the
+    sample, at its stage 0: the real radius, the inflation and any chance margin of the covariance tightening).
     Physics rate, one row per step (``m``), after the step: ``t_physics``, ``pose`` (m, 7: the vehicle
     body frame's origin and quaternion w x y z, the free joint's ``qpos``; :attr:`com_position` is the
     centre of mass's), ``ctrl`` (m, n_actuators: the controls written, before
@@ -71,6 +72,7 @@ class Trace:
     step_time: np.ndarray
     physics_time: np.ndarray
     plan_position: np.ndarray
+    constrained_radius: np.ndarray
     t_physics: np.ndarray
     pose: np.ndarray
     ctrl: np.ndarray
@@ -124,6 +126,7 @@ class Trace:
             step_time=f(n),
             physics_time=f(n),
             plan_position=f(n, horizon + 1, 3),
+            constrained_radius=f(n, n_obs),
             t_physics=f(m),
             pose=f(m, 7),
             ctrl=f(m, n_ctrl),
