@@ -156,10 +156,11 @@ def test_a_controller_that_fails_in_flight_is_braked_clear_of_the_obstacle(proje
     assert s.fallback_kinds["hover"] > 0
 
 
-def test_a_failing_controller_that_leads_to_a_collision_says_so(project):
-    """A sphere crossing at 1 m/s, an LQR to the goal that raises from t = 0.5 s on: the fallback chain flies its
-    LQR link and holds, which no moving sphere respects (85 contact steps, measured); the outcome names the
-    controller's failure, the reason also the collision it led to (it named only the failure)."""
+def test_a_failing_controller_among_moving_obstacles_is_replanned_around_them(project):
+    """A sphere crossing at 1 m/s, an LQR to the goal that raises from t = 0.5 s on: braking and holding, the chain's
+    links among static obstacles, are struck by a sphere that comes on (85 contact steps, -0.023 m, measured before
+    the link); the chain's replan link (the fast path's plan of each sample) flies around it to the goal. The outcome
+    still names the controller's failure."""
     (project / "boom.py").write_text(textwrap.dedent("""
         class Boom:
             output = "v"
@@ -175,6 +176,32 @@ def test_a_failing_controller_that_leads_to_a_collision_says_so(project):
     (project / "crossing.toml").write_text((ROOT / "scenarios" / "moving-crossing.toml").read_text())
     sc = vtol_mj.sim.scenario.with_overrides(load_scenario(project / "crossing.toml"), solver="boom:Boom")
     s = vtol_mj.run(sc, trust_code=True).summary
+    assert s.outcome == "controller_error" and "raised ValueError: boom" in s.reason and "collided" not in s.reason
+    assert s.contacts == 0 and s.min_geometric_clearance > 0.3
+    assert s.fallback_kinds["replan"] == s.controller_errors == s.samples - 10 and s.fallback_kinds["hover"] == 0
+    assert s.final_position_error < 0.05
+
+
+def test_a_failing_controller_that_collided_says_so(project):
+    """A controller that flies straight at the sphere (its inputs are finite: they are flown) and raises once
+    inside it: the outcome names the controller's failure, the reason also the collision (it named only the
+    failure)."""
+    (project / "ram.py").write_text(textwrap.dedent("""
+        import numpy as np
+        from vtol_mj.model.state import goal_state
+
+        class Ram:
+            output = "v"
+
+            def __init__(self, context):
+                self.problem, self.target = context.problem, goal_state(context.obstacles.centers[0], 0.0)
+
+            def __call__(self, obs):
+                if obs.t >= 4.0:
+                    raise ValueError("rammed")
+                return np.clip(-self.problem.K @ (obs.z - self.target), self.problem.v_min, self.problem.v_max)
+        """))  # fmt: skip
+    s = vtol_mj.run(_scenario(project, "ram:Ram"), duration=6.0, trust_code=True).summary
     assert s.outcome == "controller_error" and s.contacts > 0
     assert f"; collided ({s.contacts} contact steps, geometric clearance {s.min_geometric_clearance:.3f} m)" in s.reason
 

@@ -17,9 +17,17 @@ own deviation from the old prediction.
    decay, the slack limit, the solver's status), but its path may still be clear;
 2. ``shifted`` — the last plan accepted from the solver, ``a`` samples old (``a < N``): its inputs
    ``v_a .. v_{N-1}``, then the terminal law (as :func:`~vtol_mj.model.problem.shift` extends a plan);
-3. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
-4. ``hover`` — brake (:func:`brake_gain`: velocity, acceleration and jerk to zero, the yaw held) and
+3. ``replan`` — where a user's controller failed among moving obstacles, the built-in fast path's plan for the
+   sample (:class:`~vtol_mj.control.checked.CheckedMpc` on the same problem and spheres): against a moving sphere
+   no stop is safe (it comes on), so the chain must plan around it; among static obstacles a stop is, and the
+   link is not built;
+4. ``lqr`` — the terminal LQR gain towards the goal, ``v = clip(-K (z - z_ref))``, over the horizon;
+5. ``hover`` — brake (:func:`brake_gain`: velocity, acceleration and jerk to zero, the yaw held) and
    hold. It is flown unchecked, as the last resort; its margins are logged.
+
+Where obstacles move (``moving``), a link whose path is clear but whose stop is not is flown before ``hover``,
+the first such in this order: a moving sphere comes on whatever the vehicle does, so no stop is a safe state, and a
+clear path is what can be had; among static obstacles only a link with a clear stop is flown.
 
 Every check is made against the sample's constrained spheres (``spheres`` of :meth:`FallbackChain.solve`, static
 or stage-wise: the braked stop, which starts one sample on, against stages 1.. of them, extended past the horizon
@@ -131,8 +139,10 @@ class FallbackChain:
     Same interface as the backend it wraps: ``solve(z0, z_ref, goal) -> Plan``, ``problem``, ``N``.
     """
 
-    def __init__(self, mpc: MpcBackend, max_slack: float = math.inf):
-        self.mpc, self.max_slack = mpc, max_slack
+    def __init__(
+        self, mpc: MpcBackend, max_slack: float = math.inf, replan: MpcBackend | None = None, moving: bool = False
+    ):
+        self.mpc, self.max_slack, self.replan, self.moving = mpc, max_slack, replan, moving
         self.problem: MpcProblem = mpc.problem
         self.N = mpc.N
         #: Samples over which a candidate's path is checked: the scenario's horizon, or the planner's if longer.
@@ -140,6 +150,7 @@ class FallbackChain:
         self._brake, self._stop = brake_gain(self.problem)
         self._accepted: Plan | None = None  # the last plan accepted from the solver
         self._age = 0  # samples since it was solved
+        self._replanned = False  # the last sample flew the replan link's plan (its solver's warm start is current)
 
     def rejects(self, plan: Plan) -> Rejection:
         """Why the solver's plan is rejected, or :attr:`Rejection.NONE` if it is not."""
@@ -173,19 +184,32 @@ class FallbackChain:
                         time.perf_counter() - t0, False)  # fmt: skip
         self._age += 1
         rejected = self.rejects(plan)
+        replanned, self._replanned = self._replanned, False
         if not rejected:
             self._accepted, self._age = plan, 0
             return plan
         pr, n = self.problem, self.check_horizon
-        candidates: list[tuple[Fallback, np.ndarray, np.ndarray]] = []
-        if np.all(np.isfinite(plan.v)) and len(plan.v) == self.N:
-            candidates.append((Fallback.OWN, plan.v, z_ref))
-        if self._accepted is not None and self._age < self.N:
-            candidates.append((Fallback.SHIFTED, self._accepted.v[self._age :], z_ref))
-        candidates.append((Fallback.LQR, np.zeros((0, 4)), z_ref))
-        rolled = ((name, *rollout(pr, z0, v_head, target, n)) for name, v_head, target in candidates)
-        kind, z, v = next((c for c in rolled if self.safe(c[1], spheres)),
-                           (Fallback.HOVER, *braked(pr, z0, self._brake, n)))  # fmt: skip
+
+        def candidates():
+            """The links' inputs, each made only if the ones before it were not clear."""
+            if np.all(np.isfinite(plan.v)) and len(plan.v) == self.N:
+                yield Fallback.OWN, plan.v
+            if self._accepted is not None and self._age < self.N:
+                yield Fallback.SHIFTED, self._accepted.v[self._age :]
+            if self.replan is not None and (v_replan := self._replan(z0, z_ref, goal, given, replanned)) is not None:
+                yield Fallback.REPLAN, v_replan
+            yield Fallback.LQR, np.zeros((0, 4))
+
+        tried, found = [], None
+        for c in ((name, *rollout(pr, z0, v_head, z_ref, n)) for name, v_head in candidates()):
+            if self.safe(c[1], spheres):
+                found = c
+                break
+            tried.append(c)
+        if found is None and self.moving:  # no stop is clear of a sphere that comes on: a clear path, then
+            found = next((c for c in tried if clear(pr, c[1], spheres)), None)
+        kind, z, v = found or (Fallback.HOVER, *braked(pr, z0, self._brake, n))
+        self._replanned = kind is Fallback.REPLAN
         z, v = z[: self.N + 1], v[: self.N]  # the planner's own stages are what is flown and logged
         margin, violation = exact_violation(pr, z, spheres=spheres)
         fallback = Plan(
@@ -209,3 +233,16 @@ class FallbackChain:
         if kind is Fallback.OWN:  # flown as the solver gave it: the plan to shift from next
             self._accepted, self._age = fallback, 0
         return fallback
+
+    def _replan(self, z0: np.ndarray, z_ref: np.ndarray, goal: np.ndarray, spheres: Spheres | None,
+                current: bool) -> np.ndarray | None:  # fmt: skip
+        """The replan link's inputs (N, 4): its solver's plan of the sample, or None where it has none (its warm
+        start is its own last plan where that was flown the sample before, else none)."""
+        assert self.replan is not None
+        if not current:
+            self.replan.warm_start(None)
+        try:
+            plan = self.replan.solve(z0, z_ref, goal, *([] if spheres is None else [spheres]))
+        except Exception:
+            return None
+        return plan.v if plan.ok and np.all(np.isfinite(plan.v)) else None

@@ -100,6 +100,7 @@ class Fallback(StrEnum):
     EXACT = "exact"
     OWN = "own"
     SHIFTED = "shifted"
+    REPLAN = "replan"
     LQR = "lqr"
     HOVER = "hover"
 

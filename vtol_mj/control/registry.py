@@ -352,10 +352,12 @@ def controller_for(
     tightening: CovarianceTightening | None = None,
     nlp_solver: str = NLP_SOLVER,
     trust_code: bool | None = None,
+    moving: bool = False,
 ) -> Cascade | Direct:
     """The closed loop's controller for ``controller.solver = name``; ``estimator``: what the cascade's
     planner reads instead of the measured ``z`` (a direct controller reads the measured state); ``tightening``:
-    the cascade's covariance tightening of the constrained spheres (None: static)."""
+    the cascade's covariance tightening of the constrained spheres (None: static); ``moving``: some obstacle moves
+    (a user's ``"v"`` controller's fallback chain then replans with the fast path, :class:`FallbackChain`)."""
     from .cascade import Cascade, Direct
     from .fallback import FallbackChain
 
@@ -372,14 +374,15 @@ def controller_for(
             **common,
         )
     if name in BACKENDS:
-        chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack)
+        chain = FallbackChain(BACKENDS[name](problem, fast_path or FastPath()), max_slack, moving=moving)
         return Cascade(dfl, lambda obs: chain.solve(obs.z, obs.z_ref, obs.goal, obs.constrained), stages=chain.N,
                        estimator=estimator, tightening=tightening, **common)  # fmt: skip
     user = build_user(name, Context(problem, vehicle, np.asarray(ctrl_range, float), obstacles), search_dir, trust_code)
     if user.output == "u":
         return Direct(dfl, _user_direct(user, problem, vehicle.n_actuators), ctrl_range=ctrl_range, stages=1, **common)
     backend = UserChain(user, problem)
-    chain = FallbackChain(backend, max_slack)
+    replan = BACKENDS[Method.RTI](problem, fast_path or FastPath()) if moving else None
+    chain = FallbackChain(backend, max_slack, replan, moving)
 
     def planner(obs: Observation) -> Plan:
         backend.obs = obs

@@ -175,6 +175,7 @@ def build(sc: Scenario, trust_code: bool | None = None) -> Setup:
             tightening=tightening_for(sc, problem, estimator),
             nlp_solver=sc.controller.nlp_solver,
             trust_code=trust_code,
+            moving=sc.moving,
         )
     except ValueError as err:  # a controller that cannot drive this vehicle (nmpc: four actuators)
         raise ScenarioError(f"controller.solver: {err}") from None
