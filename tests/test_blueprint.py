@@ -17,6 +17,7 @@ from vtol_mj.io.blueprint import (
     Curve,
     Plot,
     chase_eye,
+    encounter,
     eye,
     labelled,
     legend_fit,
@@ -120,6 +121,25 @@ def test_the_eye_frames_everything_from_the_side_the_path_turns_to(side):
     for p in np.asarray(points, float):
         ray = (p - position) / np.linalg.norm(p - position)
         assert np.degrees(np.arccos(np.clip(ray @ axis, -1, 1))) < np.degrees(FOV / 2)
+
+
+def test_a_moving_obstacle_is_framed_where_the_vehicle_passes_nearest():
+    """A sphere that starts 30 m off and sweeps across the detour: framed at its start (as before) the eye backs
+    off to hold both; framed at the encounter (its centre at the step nearest the vehicle) it frames the task as
+    a sphere standing there would be."""
+    path = _detour(1.0)
+    t = np.linspace(0.0, 1.0, len(path))[:, None]
+    crossing = (np.array([3.5, 3.5, 0.0]) + (0.5 - t) * np.array([60.0, -60.0, 0.0]))[:, None, :]  # (m, 1, 3)
+    centre = encounter(path, crossing)
+    gaps = np.linalg.norm(path - crossing[:, 0], axis=1)
+    np.testing.assert_array_equal(centre[0], crossing[np.argmin(gaps), 0])
+    moving = {**BEGIN, "obstacle_centers": crossing[0].tolist()}
+    far, _ = eye(moving, path)
+    near, target = eye(moving, path, centre)
+    standing, standing_target = eye({**BEGIN, "obstacle_centers": centre.tolist()}, path)
+    assert np.linalg.norm(far - target) > 3 * np.linalg.norm(near - target)
+    np.testing.assert_allclose(near, standing)
+    np.testing.assert_allclose(target, standing_target)
 
 
 def test_the_chase_eye_starts_at_the_vehicle_from_the_task_eyes_side():

@@ -135,14 +135,16 @@ def legend_fit(
     return CORNERS[0], labelled(lo, float(lo + (hi - lo) / (1.0 - box_h)), size_px[1], upward=True)
 
 
-def eye(begin: dict[str, Any], path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def eye(begin: dict[str, Any], path: np.ndarray, centers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The 3D eye that frames the task: looking at the middle of the box around start, goal, every
     obstacle and the flown ``path`` (n x 3), :data:`ELEVATION` above the horizon, from the side of the
     start-goal line to which the path turns (so the detour passes in front of the obstacles), far enough
     back that the box fits the field of view with a margin (at 0.85 of this distance the start and goal
-    leave the 3D panel's frame, measured in the web viewer). Returns (position, target)."""
+    leave the 3D panel's frame, measured in the web viewer). ``centers`` (o, 3): where the obstacles are framed
+    (moving ones: where they are when the vehicle passes nearest, :func:`encounter`; default the begin record's
+    centres). Returns (position, target)."""
     start, goal = np.asarray(begin.get("start", begin["start_pose"][:3]), float), np.asarray(begin["goal"], float)
-    centers = np.asarray(begin["obstacle_centers"], float).reshape(-1, 3)
+    centers = np.asarray(begin["obstacle_centers"] if centers is None else centers, float).reshape(-1, 3)
     radii = np.asarray(begin["obstacle_radii"], float)
     path = np.asarray(path, float).reshape(-1, 3)
     lo = np.min([start, goal, *(centers - radii[:, None]), *path], axis=0) - 0.5
@@ -158,6 +160,13 @@ def eye(begin: dict[str, Any], path: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return target + distance * direction, target
 
 
+def encounter(com: np.ndarray, obstacle_position: np.ndarray) -> np.ndarray:
+    """Each obstacle's centre (o, 3) at the physics step where the centre of mass ``com`` (m, 3) passes nearest to it
+    (``obstacle_position`` (m, o, 3): the centres at every step): where a moving obstacle is framed."""
+    nearest = np.argmin(np.linalg.norm(com[:, None, :] - obstacle_position, axis=-1), axis=0)
+    return obstacle_position[nearest, np.arange(obstacle_position.shape[1])]
+
+
 def chase_eye(begin: dict[str, Any], position: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The chase view's eye at the start: from the task eye's direction (``position - target``), at
     :data:`CHASE_RADII` bounding radii from the vehicle. Returns (position, target); the view then
@@ -167,11 +176,13 @@ def chase_eye(begin: dict[str, Any], position: np.ndarray, target: np.ndarray) -
     return start + CHASE_RADII * float(begin["bounding_radius"]) * direction, start
 
 
-def blueprint(begin: dict[str, Any], rows: list[list[Plot]], path: np.ndarray, tracked: str):
+def blueprint(begin: dict[str, Any], rows: list[list[Plot]], path: np.ndarray, tracked: str,
+              centers: np.ndarray | None = None):  # fmt: skip
     """The layout: on the left the task's 3D view above a chase view that follows the entity ``tracked``
     (the viewer follows an entity by its geometry's bounds: one of the vehicle's shapes, not the bare
     transform); on the right the rows of plots (two in a row sit side by side, half wide); the time panel on
-    ``sim_time`` (a blueprint cannot place its cursor in Rerun 0.46: the screenshot script sets it)."""
+    ``sim_time`` (a blueprint cannot place its cursor in Rerun 0.46: the screenshot script sets it); ``centers``: where
+    the 3D view frames the obstacles (:func:`eye`)."""
     import rerun.blueprint as rrb
 
     end = float(begin["samples"]) * int(begin["substeps"]) * float(begin["timestep"])
@@ -187,7 +198,7 @@ def blueprint(begin: dict[str, Any], rows: list[list[Plot]], path: np.ndarray, t
 
     views = [series(row[0], WIDE_PX) if len(row) == 1 else rrb.Horizontal(*(series(p, HALF_PX) for p in row))
              for row in rows]  # fmt: skip
-    position, target = eye(begin, path)
+    position, target = eye(begin, path, centers)
     chase_position, chase_target = chase_eye(begin, position, target)
     up = [0.0, 0.0, 1.0]
     return rrb.Blueprint(

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..sim.trace import Trace
-from .blueprint import Curve, Plot, blueprint
+from .blueprint import Curve, Plot, blueprint, encounter
 from .channels import obstacle_motion
 
 #: Colour of the vehicle's collision geometry.
@@ -172,7 +172,10 @@ class RrdFile:
         rec, tr = self.rec, trace
         rows = plots(self.begin, tr, self.radii)
         tracked = self.shapes[0] if self.shapes else "/world/vehicle"
-        rec.save(self.tmp, default_blueprint=blueprint(self.begin, rows, tr.xbar[:, :3], tracked))
+        framed = None  # moving obstacles are framed where the vehicle passes nearest, not where they start
+        if self.motion is not None and len(tr.t_physics):
+            framed = encounter(tr.com_position, tr.obstacle_position)
+        rec.save(self.tmp, default_blueprint=blueprint(self.begin, rows, tr.xbar[:, :3], tracked, framed))
         poses = np.vstack([tr.start_pose, tr.pose])
         t_phys = np.concatenate([[0.0], tr.t_physics])
         rec.send_columns(
