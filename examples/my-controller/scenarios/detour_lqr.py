@@ -22,7 +22,8 @@ class DetourLqr:
         p, target = obs.z[[0, 4, 8]], obs.z_ref.copy()
         way = obs.goal - p
         span = float(np.dot(way, way))
-        for c, r in zip(obs.constrained.centers, obs.constrained.radii):
+        now = obs.constrained.at(0)  # the spheres as they are now (moving or tightened ones: stage-wise over the plan)
+        for c, r in zip(now.centers, now.radii):
             s = float(np.dot(c - p, way)) / max(span, 1e-12)  # where the centre projects onto the way, 0..1
             if 0.0 < s < 1.0 and np.linalg.norm(p + s * way - c) < r + MARGIN:
                 left = np.cross([0.0, 0.0, 1.0], way)
