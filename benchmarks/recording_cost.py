@@ -7,13 +7,17 @@ Two measurements:
   log writer to finish both files) in a warm process — the writer's start-up overlaps only the
   run's setup, the strictest case;
 * ``vtol-mj run``: wall time of the command a user types, a fresh process each time (the CLI
-  starts the writer before its own imports). Its no-recording mode is the same command with the
-  recorder replaced by the base ``Recorder``, which records nothing.
+  starts the writer before it reads the scenario). Its no-recording mode is the same command with the
+  recorder replaced by the base ``Recorder``, which records nothing (and starts no writer).
+
+Both print, per mode, the closed loop's real-time factor (the summary's ``real_time_factor``: simulated time over
+the loop's wall time) at the median with its range: the loop as fast as it runs with each recording beside it.
 
 Run: python benchmarks/recording_cost.py [SCENARIO] [--repeat K]
 """
 
 import argparse
+import json
 import statistics
 import subprocess
 import sys
@@ -32,7 +36,8 @@ from vtol_mj.sim.trace import Recorder
 
 class Unrecorded(Recorder):
     error = None
-    def __init__(self, directory, rrd=True): pass
+    def __init__(self, directory, rrd=True): self.directory = directory
+    def open(self, directory): self.directory = directory
     def close(self): pass
 
 vtol_mj.io.writer.McapRecorder = Unrecorded
@@ -41,14 +46,16 @@ sys.exit(main())
 """
 
 
-def in_process(scenario, recorder_factory) -> float:
+def in_process(scenario, recorder_factory) -> tuple[float, float]:
+    """Wall time of one ``vtol_mj.run`` call and its closed loop's real-time factor."""
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        vtol_mj.run(scenario, recorder=recorder_factory(Path(tmp)))
-        return time.perf_counter() - t0
+        result = vtol_mj.run(scenario, recorder=recorder_factory(Path(tmp)))
+        return time.perf_counter() - t0, result.summary.real_time_factor
 
 
-def end_to_end(scenario_path: str, mode: str) -> float:
+def end_to_end(scenario_path: str, mode: str) -> tuple[float, float]:
+    """Wall time of one ``vtol-mj run`` process and its closed loop's real-time factor (its ``--json`` summary)."""
     with tempfile.TemporaryDirectory() as tmp:
         args = ["run", scenario_path, "--out", tmp, "--json"] + (["--no-rrd"] if mode == "mcap" else [])
         cmd = (
@@ -57,20 +64,27 @@ def end_to_end(scenario_path: str, mode: str) -> float:
             else [sys.executable, "-m", "vtol_mj.cli", *args]
         )
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=False, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        return time.perf_counter() - t0
+        done = subprocess.run(cmd, check=False, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        try:
+            summary = json.loads(done.stdout)
+        except ValueError:  # a failed run measures nothing: say why and stop
+            sys.exit(f"recording_cost: {' '.join(args)} ({mode}) failed with {done.returncode}: {done.stderr.strip()}")
+        return wall, summary["real_time_factor"]
 
 
-def report(title: str, times: dict[str, list[float]]) -> None:
-    """Median wall time per mode, and the overhead as the median (and quartiles) over rounds of the
-    round's own ratio to its no-recording run (robust to this VM's drift between rounds)."""
-    print(f"{title}\n  {'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}  {'quartiles':>15s}")
+def report(title: str, rounds: dict[str, list[tuple[float, float]]]) -> None:
+    """Median wall time per mode, the overhead as the median (and quartiles) over rounds of the round's own ratio
+    to its no-recording run (robust to this VM's drift between rounds), and the loop's real-time factor."""
+    print(f"{title}\n  {'mode':18s} {'median wall [s]':>16s} {'overhead':>9s}  {'quartiles':>15s}  "
+          f"{'real-time factor: median (range)':>32s}")  # fmt: skip
     for mode, label in (("none", "no recording"), ("mcap", "MCAP (--no-rrd)"), ("rrd", "MCAP + RRD")):
-        ratios = [100 * (t / t0 - 1) for t, t0 in zip(times[mode], times["none"])]
-        q1, q2, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
+        walls, rtfs = [w for w, _ in rounds[mode]], [r for _, r in rounds[mode]]
+        ratios = [100 * (t / t0 - 1) for t, (t0, _) in zip(walls, rounds["none"])]
+        q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
         print(
-            f"  {label:18s} {statistics.median(times[mode]):16.3f} {statistics.median(ratios):8.1f}%  "
-            f"{q1:6.1f}% ..{q3:5.1f}%"
+            f"  {label:18s} {statistics.median(walls):16.3f} {statistics.median(ratios):8.1f}%  "
+            f"{q1:6.1f}% ..{q3:5.1f}%  {statistics.median(rtfs):17.1f} ({min(rtfs):.1f}-{max(rtfs):.1f})"
         )
 
 
@@ -89,8 +103,8 @@ def main() -> None:
         "mcap": lambda d: McapRecorder(d, rrd=False),
         "rrd": lambda d: McapRecorder(d, rrd=True),
     }
-    warm = {mode: [] for mode in factories}
-    cold = {mode: [] for mode in factories}
+    warm: dict[str, list[tuple[float, float]]] = {mode: [] for mode in factories}
+    cold: dict[str, list[tuple[float, float]]] = {mode: [] for mode in factories}
     for _ in range(args.repeat):  # each round runs every mode once, so drift affects all alike
         for mode, factory in factories.items():
             warm[mode].append(in_process(sc, factory))

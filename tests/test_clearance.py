@@ -123,3 +123,29 @@ def test_the_logged_pose_is_the_bodys_frame_with_the_centre_of_mass_at_the_start
     vtol_mj.run(sc, recorder=McapRecorder(tmp_path / "run", rrd=False))
     first = _logged_poses(tmp_path / "run" / "run.mcap")[0]
     np.testing.assert_allclose(first[:3], task["start"]["position"], atol=1e-4)
+
+
+def test_the_clearances_to_every_obstacle_at_one_pose_are_each_obstacles_own():
+    """``Plant.geometric_clearances`` (the run's per-sample clearance row and the falsifier's signal: one kinematics
+    pass for all obstacles) equals ``geometric_clearance`` obstacle by obstacle, exactly, for static spheres and for
+    moving ones placed elsewhere; a call leaves nothing behind for the next (the scratch data is reposed)."""
+    from vtol_mj.sim.build import build
+    from vtol_mj.sim.scenario import load_scenario
+
+    rng = np.random.default_rng(3)
+    plant = build(load_scenario("multi"), None).plant
+    for _ in range(20):
+        pose = np.concatenate([rng.uniform(0.0, 6.0, 3), (q := rng.standard_normal(4)) / np.linalg.norm(q)])
+        row = plant.geometric_clearances(pose)
+        assert row.shape == (3,) and np.all(np.isfinite(row))
+        assert row.tolist() == [plant.geometric_clearance(pose, j) for j in range(3)]
+    moving = build(load_scenario("moving-crossing"), None).plant
+    assert len(moving.moving)
+    pose = moving.pose().copy()
+    (fresh,) = moving.geometric_clearances(pose)
+    for _ in range(10):
+        at = moving.scene.spheres.centers + rng.uniform(-2.0, 2.0, moving.scene.spheres.centers.shape)
+        row = moving.geometric_clearances(pose, at)
+        assert row.tolist() == [moving.geometric_clearance(pose, j, at) for j in range(len(at))]
+        # without centres, the scene's: not where the call before put the moving sphere
+        assert moving.geometric_clearances(pose).tolist() == [fresh] != row.tolist()

@@ -220,8 +220,7 @@ def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
         """)
     )
     chance = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "paper-chance.toml")
-    seen = {}
-    traces = {}
+    seen, traces, summaries = {}, {}, {}
     for name, sc in (("chance", chance), ("static", _scenario())):
         data = sc.model_dump(mode="python")
         data["controller"]["solver"] = "spy:Spy"
@@ -233,6 +232,7 @@ def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
         spy.SEEN.clear()
         assert r.summary.samples == 40
         traces[name] = (r.trace, read_log(tmp_path / name / "run.mcap"))
+        summaries[name] = r.summary
     static = seen["static"]
     assert all(not s.is_staged for s in static) and all(s is static[0] for s in static)
     staged = seen["chance"]
@@ -251,6 +251,12 @@ def test_the_covariance_tightening_in_the_closed_loop(tmp_path):
         np.testing.assert_array_equal(log.trace.constrained_radius, trace.constrained_radius)
     np.testing.assert_array_equal(traces["chance"][0].constrained_radius[:, 0], grow[:, 0])
     np.testing.assert_array_equal(traces["static"][0].constrained_radius, np.full((40, 1), base))
+    # The summary states the chance margin at stage 0 on top of the inflation (none where the tightening is static).
+    margin = grow[:, 0] - base
+    assert summaries["chance"].chance_margin == pytest.approx(
+        {"min": margin.min(), "median": np.median(margin), "max": margin.max()}, abs=1e-12
+    )
+    assert summaries["chance"].chance_margin["min"] > 0 and summaries["static"].chance_margin is None
     scenes = {name: _count(tmp_path / name / "run.mcap", "/scene/obstacles") for name in traces}
     assert scenes["static"] == 1 and scenes["chance"] == 1 + len(np.unique(grow[:, 0]))
     from rerun.chunk import RrdReader  # and the recording: the constrained spheres at every sample, or once

@@ -243,6 +243,9 @@ def test_resource_limits_are_checked_up_front(tmp_path, capsys, args, message):
         (PAPER.read_text().replace('name = "paper"', f'name = "{"n" * 300}"'), "name"),
         (PAPER.read_text().replace("position = [7.0, 7.0, 0.0]", "position = [70.0, 7.0, 0.0]"), "position_max"),
     ],
+    # Short ids: pytest 8.0 (the oldest allowed) puts the whole 5 MB text in the id, and so in PYTEST_CURRENT_TEST, an
+    # environment variable too long for any process the command starts (E2BIG; pytest 9 shortens long ids itself).
+    ids=["dev-zero", "5-MB", "long-name", "outside-the-arena"],
 )
 def test_bad_scenario_files_are_one_line(tmp_path, capsys, text, message):
     path = Path("/dev/zero") if text is None else tmp_path / "s.toml"
@@ -251,6 +254,26 @@ def test_bad_scenario_files_are_one_line(tmp_path, capsys, text, message):
     assert main(["run", str(path), "--out", str(tmp_path / "D")]) == 2
     assert message in _one_line(capsys.readouterr().err)
     assert not (tmp_path / "D").exists()
+
+
+def test_a_log_writer_that_cannot_start_is_one_line_and_nothing_flies(tmp_path, capsys, monkeypatch):
+    """Where no process can be started (an environment too large for exec, E2BIG; no memory; the process limit),
+    ``vtol-mj run`` still reads and checks its input (a bad scenario is said as such, exit 2), then says in one line
+    that the writer could not start: exit 1, nothing flown, no folder (it was a traceback)."""
+    import vtol_mj.io.writer as writer
+
+    def no_process(*args, **kwargs):
+        raise OSError(7, "Argument list too long")
+
+    monkeypatch.setattr(writer.subprocess, "Popen", no_process)
+    out = tmp_path / "D"
+    assert main(["run", str(PAPER), "--out", str(out)]) == 1
+    line = _one_line(capsys.readouterr().err)
+    assert "cannot start the log writer (Argument list too long)" in line and "nothing written" in line
+    assert not out.exists()
+    (tmp_path / "bad.toml").write_text(PAPER.read_text().replace("horizon = 20", "horizon = -1"))
+    assert main(["run", str(tmp_path / "bad.toml"), "--out", str(out)]) == 2
+    assert "horizon" in _one_line(capsys.readouterr().err) and not out.exists()
 
 
 # -- sweeps --------------------------------------------------------------------------------------

@@ -172,6 +172,42 @@ def test_tie_break_turns_only_head_on_points():
     np.testing.assert_allclose(out[1:], pts[1:])  # off the line: untouched
 
 
+def test_the_tie_breaks_plane_read_as_columns_is_the_gathered_one():
+    """Where every obstacle and stage turns in one plane, the tie-break reads the in-plane offsets as two columns
+    (views); turned points and angles are the gathered computation's bit for bit, static and stage-wise, planes
+    about world z and about world y (a goal straight above), and mixed planes take the gather."""
+    rng = np.random.default_rng(4)
+    centres = rng.uniform(-3.0, 3.0, (4, 3))
+    stages = centres + np.arange(6)[:, None, None] * rng.uniform(-0.2, 0.2, (1, 4, 3))
+    above = np.array([centres[0, 0], centres[0, 1], 9.0])  # straight above obstacle 0 only: mixed planes
+    cases = [
+        (Spheres(centres, np.full(4, 0.5)), np.zeros(3)),
+        (Spheres(stages, np.full((6, 4), 0.5)), np.zeros(3)),
+        (Spheres(centres[:1], np.full(1, 0.5)), above),
+        (Spheres(centres, np.full(4, 0.5)), above),
+        (Spheres(np.zeros((0, 3)), np.zeros(0)), np.zeros(3)),  # no obstacle
+    ]
+    for spheres, goal in cases:
+        tie = TieBreak(spheres, goal)
+        gathered = TieBreak(spheres, goal)
+        gathered._axes = None
+        n = len(spheres.centers) if spheres.is_staged else 40
+        # points near each far ray, so that some are turned
+        away = spheres.centers - goal
+        ray = away / np.linalg.norm(away, axis=-1, keepdims=True)
+        if not spheres.count:
+            base = np.zeros(3)
+        elif spheres.is_staged:
+            base = (spheres.centers + 1.5 * ray)[..., 0, :]
+        else:
+            base = (spheres.centers + 1.5 * ray)[0]
+        pts = base + rng.normal(scale=0.05, size=(n, 3))
+        assert tie.turns(pts).tobytes() == gathered.turns(pts).tobytes()
+        assert tie.points(pts).tobytes() == gathered.points(pts).tobytes()
+        assert tie.turns(pts).any() or not spheres.count
+    assert TieBreak(*cases[3])._axes is None and TieBreak(*cases[2])._axes == (2, 0)
+
+
 @pytest.mark.parametrize("safety", ["cbf", "ed"])
 def test_qp_safety_rows_are_the_linearized_constraints(safety):
     """Read off OSQP's sparse matrix (DAQP's dense rows are the same: test_fast_path compares the solvers)."""

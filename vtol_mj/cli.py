@@ -114,6 +114,9 @@ def _summary_lines(s: dict, written: list[Path]) -> list[str]:
                    f"{_fmt(s['real_time_factor'], 'x', 1)}"),
         ("written", _files(written)),
     ]  # fmt: skip
+    if chance := s.get("chance_margin"):  # the covariance tightening: its margin on top of the inflation
+        rows[2:2] = [("tightening", f"chance margin at stage 0 {chance['min']:.3f}-{chance['max']:.3f} m (median "
+                                    f"{chance['median']:.3f} m), on the inflation {s['inflation']:.3f} m")]  # fmt: skip
     rows[2:2] = [("warning", w) for w in s.get("warnings", [])]  # after the clearance: what none could avoid
     head = f"{s['scenario']}: {s['outcome'].upper()}" + (f" ({s['reason']})" if s["reason"] else "")
     lines = _wrap(head, "", "  ")
@@ -236,15 +239,19 @@ def _cmd_run(args) -> int:
     # The log writer starts first, before the scenario module imports MuJoCo, CasADi and SciPy (0.6 s of CPU): its
     # own imports (Rerun's, 0.4 s) overlap them, so that it keeps up with the run instead of catching up after it.
     # It writes nothing until the run begins (bad input below ends it with no file).
-    recorder = McapRecorder(None, rrd=not args.no_rrd)
+    try:
+        recorder = McapRecorder(None, rrd=not args.no_rrd)
+    except OSError as err:  # no process can be started here (E2BIG, EAGAIN, ENOMEM): said once the input is read
+        return _claim_and_run(args, None, f"cannot start the log writer ({err.strerror or err})")
     try:
         return _claim_and_run(args, recorder)
     finally:
         recorder.close()
 
 
-def _claim_and_run(args, recorder) -> int:
-    """``vtol-mj run`` from its scenario to its exit code, recording through the started ``recorder``."""
+def _claim_and_run(args, recorder, unavailable: str | None = None) -> int:
+    """``vtol-mj run`` from its scenario to its exit code, recording through the started ``recorder`` (None: it
+    could not start, ``unavailable`` says why: the input is checked all the same, then nothing flies)."""
     from .sim.scenario import OVERRIDES, ScenarioError, load_scenario, with_overrides
 
     try:
@@ -253,6 +260,9 @@ def _claim_and_run(args, recorder) -> int:
     except ScenarioError as err:
         print(f"vtol-mj: {err}", file=sys.stderr)
         return 2
+    if recorder is None:
+        print(f"vtol-mj: {unavailable}; nothing flown, nothing written", file=sys.stderr)
+        return 1
     from .io.outdir import OutDirError, RunFolder
 
     folder = RunFolder(args.out or _default_out(scenario.name), force=args.force, scenario_dir=scenario.source_dir)

@@ -12,6 +12,8 @@ import scipy.linalg
 
 from ..model.plan import Plan, shift
 from ..model.problem import (
+    POSITION,
+    POSITION_SLICE,
     VERIFY_TOL,
     MpcProblem,
     exact_violation,
@@ -22,12 +24,11 @@ from ..model.problem import (
     terminal_constraints,
 )
 from ..model.safety import Spheres, TieBreak, barrier, constraint_margin, linearize_barrier
-from ..model.state import N_V, N_Z, Z_POSITION
+from ..model.state import N_V, N_Z
 from .options import TIME_BUDGET, FastPath
 from .qp import QP_CLASSES
 from .solvers import QP_SOLVED, QpResult
 
-P = list(Z_POSITION)
 #: The status of a plan whose relaxation (no safety rows) met the exact constraints.
 INACTIVE = "solved (safety inactive)"
 
@@ -93,7 +94,7 @@ class RtiMpc:
         self.N, self.o = N, o
         self.Phi_N, Gamma = prediction_matrices(pr)
         self.Gamma = Gamma.reshape(N * N_Z, N * m)
-        self._Gamma_p = Gamma[:, P].reshape(N, 3, N * m)  # positions of stages 1..N
+        self._Gamma_p = Gamma[:, POSITION].reshape(N, 3, N * m)  # positions of stages 1..N
         self._Gamma_p_flat = self._Gamma_p.reshape(N * 3, N * m)
         # The position chains are decoupled and identical (model.problem.build_problem): position
         # axis a at stage k+1 is p_free + sum_i beta[k, i] v_i[a]. Checked exactly, then used.
@@ -217,7 +218,7 @@ class RtiMpc:
         tie = self._tie_break(goal, spheres)
         z_free = self.Phi_N @ z0
         p_free = np.empty((N + 1, 3))
-        p_free[0], p_free[1:] = z0[P], z_free[:, P]
+        p_free[0], p_free[1:] = z0[POSITION_SLICE], z_free[:, POSITION_SLICE]
         ref = self._reference(z_ref)
         q_v = self.linear_cost(z0, z_ref, z_free)
         zb = self._Phi_b @ z0

@@ -114,9 +114,9 @@ class MpcProblem:
     bounded: tuple[int, ...] = Z_OUTPUT
 
     @cached_property
-    def bounded_index(self) -> list[int]:
-        """``bounded`` as a list, for indexing."""
-        return list(self.bounded)
+    def bounded_index(self) -> np.ndarray:
+        """``bounded`` as an index array (a list would be converted at every use)."""
+        return np.array(self.bounded, dtype=np.intp)
 
     @cached_property
     def bound_scale(self) -> tuple[np.ndarray, np.ndarray]:

@@ -88,6 +88,7 @@ class Summary:
     dt: float
     inflate: bool
     inflation: float
+    chance_margin: dict[str, float] | None
     noise_variance: float
     noise_variances: list[float]
     disturbance: dict[str, Any]
@@ -226,6 +227,10 @@ def summarize(
         outcome = Outcome.TIMEOUT
     sim_time = len(trace.t_physics) * sc.physics.timestep
     pred = trace.prediction_error[np.isfinite(trace.prediction_error)]
+    chance = None  # the covariance tightening's margin at stage 0, on top of the inflation (eq. of chance_margin)
+    if c.tightening == "covariance" and len(trace.t) and o:
+        margin = (trace.constrained_radius - (sc.spheres.radii + inflation)).max(axis=1)
+        chance = {"min": float(margin.min()), "median": float(np.median(margin)), "max": float(margin.max())}
 
     def worst(a):
         return float(np.max(a, initial=0.0))
@@ -243,6 +248,7 @@ def summarize(
         dt=c.dt,
         inflate=c.inflate,
         inflation=inflation,
+        chance_margin=chance,
         noise_variance=sc.noise.variance,
         noise_variances=sc.noise.variances().tolist(),
         disturbance=sc.disturbance.model_dump(mode="json"),

@@ -178,7 +178,8 @@ class Plant:
         """``||p - c|| - r`` (..., n_obstacles) [m] for positions (..., 3), real radii; ``centres`` (..., o, 3):
         the obstacles' centres at each position's time (default: the scene's)."""
         c = self._centers if centres is None else centres
-        return np.linalg.norm(positions[..., None, :] - c, axis=-1) - self._radii
+        d = positions[..., None, :] - c
+        return np.sqrt(np.add.reduce(d * d, axis=-1)) - self._radii  # np.linalg.norm's own sum, without its checks
 
     def geometric_clearance(self, pose: np.ndarray, obstacle: int, centres: np.ndarray | None = None) -> float:
         """Signed distance [m] between the nearest vehicle collision geom and an obstacle with the
@@ -190,12 +191,24 @@ class Plant:
         Poses the vehicle in a scratch ``MjData`` (kinematics only), so it can be evaluated at
         any recorded physics step without touching the running simulation.
         """
+        self._pose_scratch(pose, centres)
+        return self._nearest(int(self.scene.obstacle_geoms[obstacle]))
+
+    def geometric_clearances(self, pose: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`geometric_clearance` to every obstacle (n_obstacles,) at one pose, its kinematics computed once."""
+        self._pose_scratch(pose, centres)
+        return np.array([self._nearest(int(og)) for og in self.scene.obstacle_geoms], dtype=float)
+
+    def _pose_scratch(self, pose: np.ndarray, centres: np.ndarray | None) -> None:
+        """The scratch ``MjData`` at the free-joint ``pose``, the moving obstacles at ``centres`` (None: the scene's,
+        wherever an earlier call put them), kinematics only."""
         qa = self._free_qpos
         self._scratch.qpos[qa : qa + 7] = pose
-        if centres is not None:
-            self.place_obstacles(centres, self._scratch)
+        self.place_obstacles(self._centers if centres is None else centres, self._scratch)
         mujoco.mj_kinematics(self.m, self._scratch)
-        og = int(self.scene.obstacle_geoms[obstacle])
+
+    def _nearest(self, og: int) -> float:
+        """The signed distance from the posed scratch vehicle's nearest collision geom to obstacle geom ``og``."""
         return min(mujoco.mj_geomDistance(self.m, self._scratch, g, og, 1e3, None) for g in self._vehicle_geoms)
 
     def min_geometric_clearance(self, poses: np.ndarray, centres: np.ndarray | None = None) -> np.ndarray:

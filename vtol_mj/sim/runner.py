@@ -186,6 +186,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     delay = dist.sensing_delay_steps
     rng = np.random.default_rng(sc.noise.seed)
     gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
+    gusty = dist.gust_amplitude != 0.0
     sigma = np.sqrt(sc.noise.variances())
     noisy = bool(np.any(sigma > 0))
     reason = None
@@ -199,7 +200,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             if getattr(recorder, "error", None):
                 raise _Abort(LOG_STOPPED)
             x = plant.state()
-            if not np.all(np.isfinite(x)):
+            if not np.isfinite(x).all():
                 raise _Abort("non-finite state read from MuJoCo")
             if bad := plant.warnings():
                 raise _Abort(f"MuJoCo warning {', '.join(bad)} (simulation invalid)")
@@ -214,7 +215,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
             tr.t[k], tr.xbar[k], tr.z[k], tr.v[k] = plant.time, xb_true, z, controller.v
             at = None if plant.motion is None else plant.obstacle_centres(np.array([plant.time]))[0]
             tr.center_clearance[k] = plant.center_clearance(xb_true[:3], at)
-            tr.geometric_clearance[k] = [plant.geometric_clearance(pose, j, at) for j in range(o)]
+            tr.geometric_clearance[k] = plant.geometric_clearances(pose, at)
             tr.margin[k], tr.slack[k] = plan.margin[0], plan.slack.max(axis=0, initial=0.0)
             tr.violation[k], tr.ok[k], tr.status[k] = plan.violation, plan.ok, plan.status
             tr.used_slack[k], tr.budget_cut[k], tr.fallback[k] = plan.used_slack, plan.budget_cut, plan.fallback
@@ -228,11 +229,13 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
                 recorder.sample(tr, k, slice(i, i))
                 completed = k + 1
                 raise _Abort(f'the run stopped at t = {plant.time:.3f} s: a "u" controller has no fallback')
-            # Wind, piecewise constant over the sample (the controller does not know it).
-            plant.apply_force(
-                np.asarray(dist.wind_force)
-                + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
-            )
+            # Wind, piecewise constant over the sample (the controller does not know it); without gusts it is
+            # constant, applied once and held.
+            if gusty or k == 0:
+                plant.apply_force(
+                    np.asarray(dist.wind_force)
+                    + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
+                )
             t_sub = time.perf_counter()
             done, dfl_time, singular = substeps(i0, sub, h)
             tr.physics_time[k] = time.perf_counter() - t_sub - dfl_time

@@ -118,12 +118,10 @@ def signals(plant, trace, goal: np.ndarray) -> tuple[np.ndarray, dict[str, np.nd
     n_obs = plant.scene.spheres.count
     if n_obs and len(plant.moving):  # moving obstacles: against their centres at each step
         centres = np.concatenate([plant.scene.spheres.centers[None], trace.obstacle_position])
-        geometric = np.array(
-            [[plant.geometric_clearance(p, j, c) for j in range(n_obs)] for p, c in zip(poses, centres)]
-        ).min(axis=1)
+        geometric = np.array([plant.geometric_clearances(p, c) for p, c in zip(poses, centres)]).min(axis=1)
         center = plant.center_clearance(positions, centres).min(axis=1)
     elif n_obs:
-        geometric = np.array([[plant.geometric_clearance(p, j) for j in range(n_obs)] for p in poses]).min(axis=1)
+        geometric = np.array([plant.geometric_clearances(p) for p in poses]).min(axis=1)
         center = plant.center_clearance(positions).min(axis=1)
     else:
         geometric = center = np.full(len(poses), math.inf)
