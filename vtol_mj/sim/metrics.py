@@ -227,7 +227,7 @@ def summarize(
         outcome = Outcome.TIMEOUT
     sim_time = len(trace.t_physics) * sc.physics.timestep
     pred = trace.prediction_error[np.isfinite(trace.prediction_error)]
-    chance = None  # the covariance tightening's margin at stage 0, on top of the inflation (eq. of chance_margin)
+    chance = None  # the covariance tightening's margin at stage 0 on top of the inflation (estimator.chance_margin)
     if c.tightening == "covariance" and len(trace.t) and o:
         margin = (trace.constrained_radius - (sc.spheres.radii + inflation)).max(axis=1)
         chance = {"min": float(margin.min()), "median": float(np.median(margin)), "max": float(margin.max())}
