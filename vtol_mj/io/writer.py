@@ -397,7 +397,9 @@ class McapRecorder(Recorder):
             physics = [trace.t_physics[:, None], trace.pose, trace.ctrl, trace.contacts[:, None]]
             fields = [(getattr(trace, name), kind) for name, kind in FIELDS]
             steps = len(trace.t_physics) / max(len(trace.t), 1)  # physics steps a sample
-            numbers = sum(a[0].size for a in floats) + steps * (9 + trace.ctrl.shape[1]) + trace.plan_position[0].size
+            numbers = (
+                sum(a[0].size for a in floats) + steps * sum(a.shape[1] for a in physics) + trace.plan_position[0].size
+            )
             per_sample = 8 * numbers
             self._packing = (trace, floats, physics, fields, max(1, int(BATCH_BYTES // per_sample)))
         return self._packing

@@ -190,7 +190,9 @@ class TieBreak:
         self._away_i, self._away_j = a_i / planar, a_j / planar
         self._cos_angle = np.cos(TIE_BREAK_ANGLE) * (1.0 - 1e-9)
         # One plane for every obstacle and stage (the goal straight above none of them, or above all): the in-plane
-        # coordinates are two columns of the offsets, read as views instead of gathered.
+        # coordinates are two columns of the offsets, sliced instead of gathered (and copied: contiguous, as the
+        # gather's are, so that NumPy's loops, whose SIMD paths serve contiguous arrays, see what they always saw;
+        # never views: points() writes d).
         flat_i, flat_j = np.ravel(self._i), np.ravel(self._j)
         first = (int(flat_i[0]), int(flat_j[0])) if flat_i.size else (0, 1)  # no obstacle: any two columns
         self._axes = first if np.all(flat_i == first[0]) and np.all(flat_j == first[1]) else None
@@ -198,7 +200,7 @@ class TieBreak:
     def _plane(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         d = points[:, None, :] - self.spheres.centers  # (n, o, 3)
         if self._axes is not None:
-            return d, d[..., self._axes[0]], d[..., self._axes[1]]
+            return d, d[..., self._axes[0]].copy(), d[..., self._axes[1]].copy()
         rows = np.arange(len(points))[:, None]
         return d, d[rows, self._cols, self._i], d[rows, self._cols, self._j]
 
@@ -219,7 +221,6 @@ class TieBreak:
         if not turn.any():
             return np.repeat(points[:, None, :], self.spheres.count, axis=1)
         d, di, dj = self._plane(points)
-        di, dj = np.array(di), np.array(dj)  # copies (they may be views of d, which is written below)
         c, s = np.cos(turn), np.sin(turn)
         rows = np.arange(len(points))[:, None]
         d[rows, self._cols, self._i] = c * di - s * dj

@@ -186,7 +186,7 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
     delay = dist.sensing_delay_steps
     rng = np.random.default_rng(sc.noise.seed)
     gust_phase = np.random.default_rng([sc.noise.seed, 1]).uniform(0.0, 2.0 * np.pi, 3)
-    gusty = dist.gust_amplitude != 0.0
+    wind, gusty = np.asarray(dist.wind_force, dtype=float), dist.gust_amplitude != 0.0
     sigma = np.sqrt(sc.noise.variances())
     noisy = bool(np.any(sigma > 0))
     reason = None
@@ -229,13 +229,13 @@ def _fly(setup: Setup, n: int, start_pose: np.ndarray, recorder: Recorder, progr
                 recorder.sample(tr, k, slice(i, i))
                 completed = k + 1
                 raise _Abort(f'the run stopped at t = {plant.time:.3f} s: a "u" controller has no fallback')
-            # Wind, piecewise constant over the sample (the controller does not know it); without gusts it is
-            # constant, applied once and held.
-            if gusty or k == 0:
-                plant.apply_force(
-                    np.asarray(dist.wind_force)
-                    + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
-                )
+            # Wind, piecewise constant over the sample (the controller does not know it); a held force is not
+            # written again (Plant.apply_force).
+            plant.apply_force(
+                wind + dist.gust_amplitude * np.sin(2.0 * np.pi * plant.time / dist.gust_period + gust_phase)
+                if gusty
+                else wind
+            )
             t_sub = time.perf_counter()
             done, dfl_time, singular = substeps(i0, sub, h)
             tr.physics_time[k] = time.perf_counter() - t_sub - dfl_time
