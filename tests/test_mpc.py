@@ -173,9 +173,10 @@ def test_tie_break_turns_only_head_on_points():
 
 
 def test_the_tie_breaks_plane_read_as_columns_is_the_gathered_one():
-    """Where every obstacle and stage turns in one plane, the tie-break reads the in-plane offsets as two columns
-    (views); turned points and angles are the gathered computation's bit for bit, static and stage-wise, planes
-    about world z and about world y (a goal straight above), and mixed planes take the gather."""
+    """Where every obstacle and stage turns in one plane, the tie-break slices the in-plane offsets as two columns
+    instead of gathering them; the columns are the same numbers, contiguous as the gather's, so turned points and
+    angles are the gathered computation's bit for bit on any CPU (the same loops on the same bytes), static and
+    stage-wise, planes about world z and about world y (a goal straight above); mixed planes take the gather."""
     rng = np.random.default_rng(4)
     centres = rng.uniform(-3.0, 3.0, (4, 3))
     stages = centres + np.arange(6)[:, None, None] * rng.uniform(-0.2, 0.2, (1, 4, 3))
